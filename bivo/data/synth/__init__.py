@@ -1,0 +1,1 @@
+"""Synthetic nuScenes-format data: maps, scenarios, tables (`bivo synth`)."""

@@ -1,0 +1,99 @@
+"""Agent categories of the synthetic data: real nuScenes names, sizes, speeds and limits."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# The 23 nuScenes detection/tracking categories (v1.0), in the devkit's order of `category.json`.
+CATEGORIES: list[tuple[str, str]] = [
+    ("human.pedestrian.adult", "Adult subcategory."),
+    ("human.pedestrian.child", "Child subcategory."),
+    ("human.pedestrian.wheelchair", "Wheelchairs."),
+    ("human.pedestrian.stroller", "Strollers."),
+    ("human.pedestrian.personal_mobility", "A small electric or self-propelled vehicle."),
+    ("human.pedestrian.police_officer", "Police officer."),
+    ("human.pedestrian.construction_worker", "Construction worker."),
+    ("animal", "All animals, e.g. cats, rats, dogs, deer, birds."),
+    ("vehicle.car", "Vehicle designed primarily for personal use, e.g. sedans, hatch-backs, vans."),
+    ("vehicle.motorcycle", "Gasoline or electric powered 2-wheeled vehicle designed to move rapidly."),
+    ("vehicle.bicycle", "Human or electric powered 2-wheeled vehicle designed to travel at lower speeds."),
+    ("vehicle.bus.bendy", "Bendy bus subcategory."),
+    ("vehicle.bus.rigid", "Rigid bus subcategory."),
+    ("vehicle.truck", "Vehicles primarily designed to haul cargo including pick-ups, lorries, trucks."),
+    ("vehicle.construction", "Vehicles primarily designed for construction."),
+    ("vehicle.emergency.ambulance", "All types of ambulances."),
+    ("vehicle.emergency.police", "All types of police vehicles."),
+    ("vehicle.trailer", "Any vehicle trailer, both for trucks, cars and bikes."),
+    ("movable_object.barrier", "Temporary road barrier placed in the scene in order to redirect traffic."),
+    ("movable_object.trafficcone", "All types of traffic cone."),
+    ("movable_object.pushable_pullable", "Objects that a pedestrian may push or pull."),
+    ("movable_object.debris", "Movable object that is left on the driveable surface."),
+    ("static_object.bicycle_rack", "Area or device intended to park or secure the bicycles in a row."),
+]
+
+ATTRIBUTES: list[tuple[str, str]] = [
+    ("vehicle.moving", "Vehicle is moving."),
+    ("vehicle.stopped", "Vehicle, with a driver/rider in/on it, is currently stationary but has an intent to move."),
+    ("vehicle.parked", "Vehicle is stationary (usually for longer duration) with no immediate intent to move."),
+    ("cycle.with_rider", "There is a rider on the bicycle or motorcycle."),
+    ("cycle.without_rider", "There is NO rider on the bicycle or motorcycle."),
+    ("pedestrian.sitting_lying_down", "The human is sitting or lying down."),
+    ("pedestrian.standing", "The human is standing."),
+    ("pedestrian.moving", "The human is moving."),
+]
+
+VISIBILITY: list[tuple[str, str, str]] = [
+    ("1", "v0-40", "visibility of whole object is between 0 and 40%"),
+    ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
+    ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
+    ("4", "v80-100", "visibility of whole object is between 80 and 100%"),
+]
+
+
+@dataclass(frozen=True)
+class Kind:
+    """Size distribution (metres: width, length, height; mean and std) and speeds of a kind."""
+
+    category: str
+    size_mean: tuple[float, float, float]
+    size_std: tuple[float, float, float]
+    speed: tuple[float, float] = (0.0, 0.0)  # desired speed range, m/s
+    accel: float = 1.5  # comfortable acceleration, m/s^2
+    decel: float = 2.5  # comfortable deceleration, m/s^2
+
+    def sample_size(self, rng: np.random.Generator) -> tuple[float, float, float]:
+        s = rng.normal(self.size_mean, self.size_std)
+        s = np.maximum(s, np.asarray(self.size_mean) * 0.7)
+        return float(s[0]), float(s[1]), float(s[2])
+
+
+KINDS = {
+    "car": Kind("vehicle.car", (1.95, 4.6, 1.7), (0.08, 0.3, 0.12), (8.0, 14.0), 1.6, 2.5),
+    "van": Kind("vehicle.car", (2.05, 5.3, 2.2), (0.06, 0.3, 0.15), (7.5, 12.5), 1.4, 2.3),
+    "truck": Kind("vehicle.truck", (2.5, 7.8, 3.1), (0.12, 1.3, 0.3), (6.5, 11.0), 1.0, 2.0),
+    "bus": Kind("vehicle.bus.rigid", (2.9, 11.5, 3.4), (0.06, 0.6, 0.15), (6.0, 10.0), 0.9, 1.8),
+    "construction": Kind("vehicle.construction", (2.8, 6.5, 3.0), (0.2, 0.8, 0.3)),
+    "police": Kind("vehicle.emergency.police", (2.0, 4.9, 1.6), (0.05, 0.2, 0.1), (9.0, 14.0), 1.8, 2.5),
+    "motorcycle": Kind("vehicle.motorcycle", (0.8, 2.1, 1.5), (0.08, 0.15, 0.1), (9.0, 15.0), 2.2, 3.0),
+    "bicycle": Kind("vehicle.bicycle", (0.62, 1.75, 1.3), (0.05, 0.1, 0.08), (3.5, 6.0), 0.8, 1.5),
+    "adult": Kind("human.pedestrian.adult", (0.68, 0.73, 1.75), (0.08, 0.1, 0.09), (1.0, 1.6)),
+    "child": Kind("human.pedestrian.child", (0.5, 0.5, 1.25), (0.05, 0.05, 0.1), (0.9, 1.5)),
+    "worker": Kind("human.pedestrian.construction_worker", (0.7, 0.75, 1.78), (0.06, 0.08, 0.08), (0.8, 1.3)),
+    "stroller": Kind("human.pedestrian.stroller", (0.62, 0.95, 1.1), (0.05, 0.08, 0.08), (0.9, 1.3)),
+    "wheelchair": Kind("human.pedestrian.wheelchair", (0.7, 1.1, 1.3), (0.05, 0.08, 0.08), (0.8, 1.2)),
+    "barrier": Kind("movable_object.barrier", (2.4, 0.5, 1.0), (0.3, 0.06, 0.1)),
+    "cone": Kind("movable_object.trafficcone", (0.42, 0.42, 0.95), (0.04, 0.04, 0.08)),
+}
+
+# Mixes by role: (kind, weight).
+PARKED_MIX = [("car", 0.72), ("van", 0.14), ("truck", 0.10), ("bus", 0.02), ("construction", 0.02)]
+MOVING_MIX = [("car", 0.78), ("van", 0.07), ("truck", 0.06), ("bus", 0.04), ("motorcycle", 0.03), ("police", 0.02)]
+PED_MIX = [("adult", 0.86), ("child", 0.06), ("worker", 0.03), ("stroller", 0.03), ("wheelchair", 0.02)]
+
+
+def pick(mix: list[tuple[str, float]], rng: np.random.Generator) -> str:
+    names = [m[0] for m in mix]
+    w = np.array([m[1] for m in mix])
+    return names[int(rng.choice(len(names), p=w / w.sum()))]

@@ -1,0 +1,1 @@
+"""The `bivo` command (installed as `bivo.cli`)."""

@@ -1,0 +1,49 @@
+"""Entry point of the `bivo` command: dispatches subcommands, turns `BivoError` into one line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from bivo import __version__
+from bivo.errors import BivoError
+
+from . import demo as demo_cmd
+from . import synth as synth_cmd
+
+# Each subcommand module exposes `add_parser(subparsers)` and `run(args) -> int`.
+_COMMANDS = [synth_cmd, demo_cmd]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bivo",
+        description="Occlusion-aware planning on nuScenes: synthesize, preprocess, train, plan.",
+    )
+    parser.add_argument("--version", action="version", version=f"bivo {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module in _COMMANDS:
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except BivoError as err:
+        print(f"bivo {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a file system refusal the checks did not foresee: still one line
+        where = f": {err.filename}" if err.filename else ""
+        print(f"bivo {args.command}: error: {err.strerror or err}{where}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"bivo {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

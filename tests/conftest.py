@@ -1,0 +1,22 @@
+"""Shared fixtures: small synthetic nuScenes-format datasets, made once per test session."""
+
+from __future__ import annotations
+
+import pytest
+
+from bivo.data.synth.dataset import SynthConfig, synthesize
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory):
+    """A 6-scene synthetic trainval dataset (seed 0)."""
+    root = tmp_path_factory.mktemp("synth") / "nuscenes"
+    synthesize(root, SynthConfig(scenes=6, seed=0), workers=2, progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def nusc(synth_root):
+    from nuscenes.nuscenes import NuScenes
+
+    return NuScenes("v1.0-trainval", dataroot=str(synth_root), verbose=False)
