@@ -8,11 +8,13 @@ import sys
 from bivo import __version__
 from bivo.errors import BivoError
 
+from . import cache as cache_cmd
 from . import demo as demo_cmd
+from . import preprocess as preprocess_cmd
 from . import synth as synth_cmd
 
 # Each subcommand module exposes `add_parser(subparsers)` and `run(args) -> int`.
-_COMMANDS = [synth_cmd, demo_cmd]
+_COMMANDS = [synth_cmd, preprocess_cmd, cache_cmd, demo_cmd]
 
 
 def build_parser() -> argparse.ArgumentParser:

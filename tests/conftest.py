@@ -20,3 +20,13 @@ def nusc(synth_root):
     from nuscenes.nuscenes import NuScenes
 
     return NuScenes("v1.0-trainval", dataroot=str(synth_root), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def cache_path(synth_root, tmp_path_factory):
+    """The cache of the 6-scene synthetic dataset (default config, 2 workers)."""
+    from bivo.data.preprocess import preprocess
+
+    out = tmp_path_factory.mktemp("cache") / "synth.zarr"
+    preprocess(synth_root, "v1.0-trainval", out, workers=2, progress=False)
+    return out
