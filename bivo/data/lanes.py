@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -46,6 +46,19 @@ from bivo.data.geometry import to_local, wrap_angle
 Segment = tuple[int, float, float]
 
 _EPS = 1e-6
+
+
+class LaneRow(NamedTuple):
+    """One row of :meth:`LaneGraph.nearby`, as lane pieces (for inspection and tests).
+
+    ``pieces``: ``(token, from_s_m, to_s_m)`` in driving order, arc lengths along each lane;
+    ``anchor``: index of the piece on the candidate lane that started the row;
+    ``distance_m``: distance from the ego to that lane's closest point (the ordering key).
+    """
+
+    pieces: tuple[tuple[str, float, float], ...]
+    anchor: int
+    distance_m: float
 
 
 class LaneGraph:
@@ -82,6 +95,7 @@ class LaneGraph:
         self.tokens: tuple[str, ...] = tuple(sorted(lanes))
         self.resolution_m = float(resolution_m)
         index = {t: i for i, t in enumerate(self.tokens)}
+        self._index = index
         pts = [lanes[t] for t in self.tokens]
         counts = np.array([len(p) for p in pts], dtype=np.int64)
         self._start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)  # CSR offsets
@@ -137,20 +151,21 @@ class LaneGraph:
 
     def lane_points(self, token: str) -> NDArray[np.float64]:
         """World (x, y, yaw) [K, 3] of one lane, as stored (devkit points, repeats dropped)."""
-        i = self.tokens.index(token)
+        i = self._index[token]
         return self._points[self._start[i] : self._start[i + 1]].copy()
 
     def successors(self, token: str) -> tuple[str, ...]:
         """Outgoing lanes of ``token`` in the order rows try them (straightest first, then token)."""
-        return tuple(self.tokens[j] for j in self._succ[self.tokens.index(token)])
+        return tuple(self.tokens[j] for j in self._succ[self._index[token]])
 
     # -- queries -------------------------------------------------------------------------------
 
     def _candidates(
         self, x: float, y: float, yaw: float, radius_m: float
-    ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-        """Lanes within ``radius_m`` of (x, y), in row order, and the arc length of their closest point."""
-        empty = (np.zeros(0, np.int64), np.zeros(0))
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+        """Lanes within ``radius_m`` of (x, y) in row order, the arc length of their closest
+        point and its distance to (x, y)."""
+        empty = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
         if self._tree is None:
             return empty
         idx = np.asarray(self._tree.query_ball_point((x, y), radius_m + self._pad), dtype=np.int64)
@@ -184,7 +199,7 @@ class LaneGraph:
         lane, best_d, best_s, best_yaw = lane[inside], best_d[inside], best_s[inside], best_yaw[inside]
         agree = np.cos(best_yaw - yaw)
         order = np.lexsort((lane, -agree, np.round(best_d, 2)))
-        return lane[order], best_s[order]
+        return lane[order], best_s[order], best_d[order]
 
     def _behind(self, lane: int, s0: float) -> tuple[list[Segment], float]:
         """Segments on predecessors covering ``-s0`` metres before ``lane``'s start, and the start s on ``lane``."""
@@ -206,27 +221,28 @@ class LaneGraph:
 
     def _rows(
         self, pose: NDArray[np.float64], radius_m: float, n_lanes: int, length_m: float, back_m: float
-    ) -> list[list[Segment]]:
-        lanes, s_closest = self._candidates(pose[0], pose[1], pose[2], radius_m)
-        rows: list[list[Segment]] = []
+    ) -> list[tuple[list[Segment], int, float]]:
+        """Rows as (pieces, anchor piece index, anchor distance); see the module docstring."""
+        lanes, s_closest, dist = self._candidates(pose[0], pose[1], pose[2], radius_m)
+        rows: list[tuple[list[Segment], int, float]] = []
         covered: dict[int, list[tuple[float, float]]] = {}
         lengths = self.lengths
 
-        def grow(path: list[Segment], acc: float, seen: frozenset[int]) -> None:
+        def grow(path: list[Segment], acc: float, seen: frozenset[int], anchor: int, d: float) -> None:
             if len(rows) >= n_lanes:
                 return
-            last, _, b = path[-1]
+            last = path[-1][0]
             succ = [] if acc >= length_m - _EPS else [j for j in self._succ[last] if j not in seen]
             if not succ:
-                rows.append(path)
+                rows.append((path, anchor, d))
                 return
             for j in succ:
                 take = min(float(lengths[j]), length_m - acc)
-                grow([*path, (j, 0.0, take)], acc + take, seen | {j})
+                grow([*path, (j, 0.0, take)], acc + take, seen | {j}, anchor, d)
                 if len(rows) >= n_lanes:
                     return
 
-        for lane, s_star in zip(lanes.tolist(), s_closest.tolist()):
+        for lane, s_star, d in zip(lanes.tolist(), s_closest.tolist(), dist.tolist()):
             if len(rows) >= n_lanes:
                 break
             if any(a - _EPS <= s_star <= b + _EPS for a, b in covered.get(lane, ())):
@@ -236,8 +252,8 @@ class LaneGraph:
             b = min(float(lengths[lane]), a + length_m - acc)
             first = len(rows)
             seen = frozenset([lane, *(p for p, _, _ in prefix)])
-            grow([*prefix, (lane, a, b)], acc + b - a, seen)
-            for row in rows[first:]:
+            grow([*prefix, (lane, a, b)], acc + b - a, seen, len(prefix), d)
+            for row, _, _ in rows[first:]:
                 for ln, sa, sb in row:
                     covered.setdefault(ln, []).append((sa, sb))
         return rows
@@ -250,11 +266,12 @@ class LaneGraph:
         n_points: int = 40,
         spacing_m: float = 2.0,
         back_m: float = 10.0,
-    ) -> list[list[tuple[str, float, float]]]:
-        """The rows of :meth:`nearby` as lane pieces ``(token, from_s_m, to_s_m)``, in order."""
+    ) -> list[LaneRow]:
+        """The rows of :meth:`nearby` as lane pieces, in order (same arguments)."""
         pose = self._check(pose_xyyaw_world, n_points, spacing_m)
         rows = self._rows(pose, radius_m, n_lanes, (n_points - 1) * spacing_m, back_m)
-        return [[(self.tokens[ln], a, b) for ln, a, b in row] for row in rows]
+        return [LaneRow(tuple((self.tokens[ln], a, b) for ln, a, b in row), anchor, d)
+                for row, anchor, d in rows]
 
     def nearby(
         self,
@@ -276,7 +293,7 @@ class LaneGraph:
         if not rows:
             return out, mask
         lane_ids, qs, rr, pp = [], [], [], []
-        for r, row in enumerate(rows):
+        for r, (row, _, _) in enumerate(rows):
             seg = np.array(row, dtype=np.float64)  # [k, 3]: lane, a, b
             cum = np.concatenate([[0.0], np.cumsum(seg[:, 2] - seg[:, 1])])
             n = min(n_points, int(math.floor(cum[-1] / spacing_m + 1e-6)) + 1)

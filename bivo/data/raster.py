@@ -78,6 +78,8 @@ DEFAULT_RESOLUTION_M = 0.25
 #: Width (m) of drawn lines: the devkit's 2-px cv2 stroke covers 3.0 px across on average.
 DEVKIT_LINE_WIDTH_M = 3.0
 
+_LONG_SPAN_PX = 256  # spans at least this long are filled as slices
+_CHUNK_SPANS = 1 << 15  # short spans filled per numpy call (at most 8M pixels)
 _MAX_CANVAS_PX = 32767  # cv2.warpAffine addresses source pixels with int16 coordinates
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # (col, row) <-> (row, col)
 
@@ -123,39 +125,50 @@ def _fill(packed: NDArray[np.uint8], geom: BaseGeometry, canvas: GridSpec, bit: 
     """Set ``bit`` of the pixels of ``packed`` whose centre lies inside polygon(s) ``geom`` (world).
 
     An exact scanline fill: each pixel row's centre line is crossed with every ring edge (rows
-    half-open in y, so a vertex counts once) and the even-odd parity of the crossings left of a
-    pixel centre says whether it is inside, holes included. cv2.fillPoly is not used because it
-    also fills pixels that an edge merely touches (up to one pixel outside the polygon).
+    half-open in y, so a vertex counts once); sorted along the row, crossings pair up into the
+    spans inside the polygon (even-odd rule, so holes stay out), and a span holds the pixels
+    whose centre x is in [x_in, x_out). The work is the polygon's area in pixels, not its
+    bounding box's. cv2.fillPoly is not used because it also fills pixels that an edge merely
+    touches (up to one pixel outside the polygon).
     """
     h, w = packed.shape
+    flat = packed.reshape(-1)
     value = np.uint8(1 << bit)
     for poly in _polygons_of(geom):
         rings = [_to_px(np.asarray(r.coords, dtype=np.float64)[:, :2], canvas)
                  for r in (poly.exterior, *poly.interiors)]
-        pts = np.concatenate(rings)
-        c_lo, c_hi = max(math.floor(pts[:, 0].min()), 0), min(math.ceil(pts[:, 0].max()), w - 1)
-        r_lo, r_hi = max(math.ceil(pts[:, 1].min()), 0), min(math.floor(pts[:, 1].max()), h - 1)
-        if c_lo > c_hi or r_lo > r_hi:
-            continue
         p0 = np.concatenate([r[:-1] for r in rings])  # shapely rings are closed: last == first
         p1 = np.concatenate([r[1:] for r in rings])
         y_lo, y_hi = np.minimum(p0[:, 1], p1[:, 1]), np.maximum(p0[:, 1], p1[:, 1])
-        first = np.maximum(np.ceil(y_lo), r_lo).astype(np.int64)  # rows r with y_lo <= r < y_hi
-        last = np.minimum(np.ceil(y_hi) - 1, r_hi).astype(np.int64)
+        first = np.maximum(np.ceil(y_lo), 0).astype(np.int64)  # rows r with y_lo <= r < y_hi
+        last = np.minimum(np.ceil(y_hi) - 1, h - 1).astype(np.int64)
         n = np.maximum(last - first + 1, 0)
-        if n.sum() == 0:
+        total = int(n.sum())
+        if total == 0:
             continue
         edge = np.repeat(np.arange(len(n)), n)
-        rows = first[edge] + np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        rows = first[edge] + np.arange(total) - np.repeat(np.cumsum(n) - n, n)
         a, b = p0[edge], p1[edge]
         x = a[:, 0] + (rows - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-        # Pixels whose centre is at or right of a crossing toggle; parity = inside.
-        k = np.clip(np.ceil(x), c_lo, c_hi + 1).astype(np.int64) - c_lo
-        toggles = np.zeros((r_hi - r_lo + 1, c_hi - c_lo + 2), np.uint8)
-        np.bitwise_xor.at(toggles, (rows - r_lo, k), 1)
-        inside = np.bitwise_xor.accumulate(toggles, axis=1)[:, :-1].astype(bool)
-        view = packed[r_lo : r_hi + 1, c_lo : c_hi + 1]
-        view[inside] |= value
+        order = np.lexsort((x, rows))
+        rows, x = rows[order], x[order]
+        # Every closed ring crosses a row an even number of times, so pairs never straddle rows.
+        c0 = np.clip(np.ceil(x[0::2]), 0, w).astype(np.int64)
+        c1 = np.clip(np.ceil(x[1::2]), 0, w).astype(np.int64)
+        span_rows = rows[0::2]
+        length = np.maximum(c1 - c0, 0)
+        starts = span_rows * w + c0
+        # Long spans (a drivable area's) are cheapest as slices; short ones (lines, crossings)
+        # as one fancy-indexed update per chunk, which bounds the index temporaries.
+        long = length >= _LONG_SPAN_PX
+        for s0, ln in zip(starts[long].tolist(), length[long].tolist()):
+            view = flat[s0 : s0 + ln]
+            view |= value
+        starts, length = starts[~long & (length > 0)], length[~long & (length > 0)]
+        for lo in range(0, len(length), _CHUNK_SPANS):
+            ln = length[lo : lo + _CHUNK_SPANS]
+            idx = np.repeat(starts[lo : lo + _CHUNK_SPANS] - (np.cumsum(ln) - ln), ln) + np.arange(int(ln.sum()))
+            flat[idx] |= value
 
 
 def _canvas_for(geoms: Iterable[BaseGeometry], resolution_m: float, pad_m: float) -> GridSpec:
@@ -281,6 +294,8 @@ class MapRaster:
         Cells outside the canvas are 0.
         """
         poses = np.asarray(poses, dtype=np.float64)
+        if poses.size == 0:
+            poses = poses.reshape(0, 3)
         mats = self._warp_matrices(poses, grid)
         h, w = grid.shape
         out = np.empty((len(poses), h, w), np.uint8)

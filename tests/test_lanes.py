@@ -1,0 +1,269 @@
+"""Nearby lane centrelines against the devkit's lanes, connectivity and discretization."""
+
+from __future__ import annotations
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+
+from bivo.data.geometry import to_local, transform_points, wrap_angle, yaw_from_quaternion
+from bivo.data.lanes import LaneGraph
+from bivo.data.synth.dataset import SynthConfig, synthesize
+from bivo.data.synth.mapjson import MAP_NAMES
+
+SPACING = 2.0
+N_POINTS = 40
+
+
+@pytest.fixture(scope="session")
+def lanes_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lanes") / "nuscenes"
+    synthesize(root, SynthConfig(scenes=2, seed=0), workers=1, progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def nusc_maps(lanes_root):
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    return {name: NuScenesMap(dataroot=str(lanes_root), map_name=name) for name in MAP_NAMES}
+
+
+@pytest.fixture(scope="session")
+def graphs(nusc_maps):
+    return {name: LaneGraph.from_nusc_map(m) for name, m in nusc_maps.items()}
+
+
+@pytest.fixture(scope="session")
+def devkit_lanes(nusc_maps):
+    """Per map: token -> the devkit's discretize_lanes points [K, 3] at 0.5 m."""
+    out = {}
+    for name, m in nusc_maps.items():
+        tokens = [r["token"] for r in m.lane + m.lane_connector]
+        out[name] = {t: np.asarray(p) for t, p in m.discretize_lanes(tokens, 0.5).items()}
+    return out
+
+
+def keyframe_poses(root) -> np.ndarray:
+    from nuscenes.nuscenes import NuScenes
+
+    nusc = NuScenes("v1.0-trainval", dataroot=str(root), verbose=False)
+    out = []
+    for sd in nusc.sample_data:
+        if sd["is_key_frame"] and sd["channel"] == "LIDAR_TOP":
+            ep = nusc.get("ego_pose", sd["ego_pose_token"])
+            out.append((ep["translation"][0], ep["translation"][1], float(yaw_from_quaternion(ep["rotation"]))))
+    return np.array(out)
+
+
+def on_lane_poses(dk: dict[str, np.ndarray], n: int, rng: np.random.Generator) -> np.ndarray:
+    """Poses near random lane points, heading roughly along the lane (as an ego drives)."""
+    pts = np.concatenate(list(dk.values()))
+    pick = pts[rng.integers(len(pts), size=n)]
+    return np.column_stack([pick[:, :2] + rng.normal(0, 0.7, (n, 2)), pick[:, 2] + rng.normal(0, 0.15, n)])
+
+
+def dist_to_polyline(p: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Distances [n] of points p [n, 2] to the polyline line [K, 2]."""
+    a, b = line[:-1], line[1:]
+    v = b - a
+    vv = np.maximum((v * v).sum(1), 1e-12)
+    t = np.clip((((p[:, None] - a[None]) * v[None]).sum(-1)) / vv[None], 0, 1)
+    return np.linalg.norm(a[None] + t[..., None] * v[None] - p[:, None], axis=-1).min(1)
+
+
+def all_poses(name, lanes_root, devkit_lanes, n=40, seed=0):
+    poses = on_lane_poses(devkit_lanes[name], n, np.random.default_rng([seed, MAP_NAMES.index(name)]))
+    if name == "boston-seaport":
+        poses = np.concatenate([poses, keyframe_poses(lanes_root)[::3]])
+    return poses
+
+
+def test_first_row_is_the_devkit_closest_lane(lanes_root, nusc_maps, graphs, devkit_lanes):
+    """Where get_closest_lane's lane is closest by a clear margin (0.3 m; its vertices are 0.5 m
+    apart), row 0 passes through it at the ego, and row 0's points near the ego lie on it."""
+    checked = 0
+    for name, nmap in nusc_maps.items():
+        dk = devkit_lanes[name]
+        for pose in all_poses(name, lanes_root, devkit_lanes):
+            tok = nmap.get_closest_lane(pose[0], pose[1], radius=5)
+            if not tok:
+                continue
+            d = sorted(np.linalg.norm(p[:, :2] - pose[:2], axis=1).min() for p in dk.values())
+            if d[1] - d[0] < 0.3:
+                continue
+            segs = graphs[name].nearby_segments(pose, n_points=N_POINTS, spacing_m=SPACING)
+            assert segs[0].pieces[segs[0].anchor][0] == tok, (name, pose)
+            lanes, mask = graphs[name].nearby(pose, n_points=N_POINTS, spacing_m=SPACING)
+            pts = lanes[0][mask[0], :2].astype(np.float64)
+            line = to_local(dk[tok][:, :2], pose)
+            # The points of row 0 on its anchor piece (the devkit's lane), near the ego.
+            cum = np.concatenate([[0.0], np.cumsum([b - a for _, a, b in segs[0].pieces])])
+            along = np.arange(len(pts)) * SPACING
+            on_anchor = (along >= cum[segs[0].anchor] - 1e-9) & (along <= cum[segs[0].anchor + 1] + 1e-9)
+            near = on_anchor & (np.linalg.norm(pts, axis=1) < 4.0)
+            assert near.any()
+            assert dist_to_polyline(pts[near], line).max() < 1e-3
+            # Row 0 comes as close to the ego as the devkit's lane does (up to its vertex spacing).
+            assert abs(dist_to_polyline(np.zeros((1, 2)), pts)[0] - d[0]) < 0.3
+            checked += 1
+    assert checked >= 100
+
+
+def test_points_are_evenly_spaced_with_the_direction_of_travel(lanes_root, graphs, devkit_lanes):
+    gaps, dyaw = [], []
+    for name, graph in graphs.items():
+        for pose in all_poses(name, lanes_root, devkit_lanes, n=30, seed=1):
+            lanes, mask = graph.nearby(pose, n_points=N_POINTS, spacing_m=SPACING)
+            assert lanes.dtype == np.float32 and lanes.shape == (16, N_POINTS, 3) and mask.shape == (16, N_POINTS)
+            for row, m in zip(lanes.astype(np.float64), mask):
+                p = row[m]
+                if len(p) < 2:
+                    continue
+                step = np.diff(p[:, :2], axis=0)
+                gaps.append(np.linalg.norm(step, axis=1))
+                # A chord of a circular arc points along the tangent at its middle.
+                travel = np.arctan2(step[:, 1], step[:, 0])
+                mid = p[:-1, 2] + 0.5 * wrap_angle(p[1:, 2] - p[:-1, 2])
+                dyaw.append(np.abs(wrap_angle(travel - mid)))
+    gaps, dyaw = np.concatenate(gaps), np.concatenate(dyaw)
+    assert np.abs(gaps - SPACING).max() < 0.05, np.abs(gaps - SPACING).max()
+    assert dyaw.max() < 0.05, dyaw.max()
+
+
+def test_extension_follows_devkit_outgoing_lanes(nusc_maps, graphs, devkit_lanes):
+    """At 6 m before the end of a lane with several successors, the rows branch into exactly
+    get_outgoing_lane_ids; every row's pieces follow the devkit's connectivity."""
+    branched = 0
+    for name, nmap in nusc_maps.items():
+        graph, dk = graphs[name], devkit_lanes[name]
+        for tok in sorted(dk):
+            outgoing = nmap.get_outgoing_lane_ids(tok)
+            if len(outgoing) < 2 or len(dk[tok]) < 30:
+                continue
+            end = dk[tok][-13]  # 6 m before the end, at 0.5 m spacing
+            pose = np.array([end[0], end[1], end[2]])
+            segs = graph.nearby_segments(pose, n_points=N_POINTS, spacing_m=SPACING)
+            segs = [row.pieces for row in segs]
+            for row in segs:
+                for (a, _, a_to), (b, b_from, _) in zip(row[:-1], row[1:]):
+                    assert b in nmap.get_outgoing_lane_ids(a)
+                    assert b_from == 0.0 and abs(a_to - graph.lengths[graph.tokens.index(a)]) < 1e-9
+            mine = [row for row in segs if tok in [t for t, _, _ in row]]
+            nxt = {row[[t for t, _, _ in row].index(tok) + 1][0] for row in mine}
+            assert nxt == set(outgoing), (tok, nxt, outgoing)
+            # The branch rows, after the junction, lie on the devkit's successor polylines.
+            lanes, mask = graph.nearby(pose, n_points=N_POINTS, spacing_m=SPACING)
+            for r, row in enumerate(segs):
+                if row not in mine:
+                    continue
+                world = transform_points(lanes[r][mask[r], :2].astype(np.float64), pose)
+                union = np.min([dist_to_polyline(world, dk[t][:, :2]) for t, _, _ in row], axis=0)
+                assert union.max() < 1e-3
+            branched += 1
+    assert branched >= 8
+
+
+def test_rows_start_ten_metres_back_through_predecessors(nusc_maps, graphs, devkit_lanes):
+    """3 m into a lane with a predecessor, row 0 starts ~7 m before the lane, on the predecessor."""
+    nmap, graph, dk = nusc_maps["boston-seaport"], graphs["boston-seaport"], devkit_lanes["boston-seaport"]
+    tok = next(t for t in sorted(dk) if nmap.get_incoming_lane_ids(t) and len(dk[t]) > 40
+               and all(len(dk[p]) > 20 for p in nmap.get_incoming_lane_ids(t)))
+    start = dk[tok][6]  # ~3 m in (the devkit's points are at most 0.5 m apart)
+    into = np.linalg.norm(np.diff(dk[tok][:7, :2], axis=0), axis=1).sum()
+    pose = np.array([start[0], start[1], start[2]])
+    row = graph.nearby_segments(pose)[0].pieces
+    assert row[0][0] in nmap.get_incoming_lane_ids(tok) and row[1][0] == tok
+    pred_len = graph.lengths[graph.tokens.index(row[0][0])]
+    assert abs((pred_len - row[0][1]) - (10.0 - into)) < 1e-6 and abs(row[0][2] - pred_len) < 1e-9
+    lanes, mask = graph.nearby(pose)
+    # Point 5 (10 m along the row) is the ego's own position.
+    assert np.linalg.norm(lanes[0, 5, :2]) < 1e-3 and abs(lanes[0, 5, 2]) < 1e-3
+
+
+def test_masks_when_few_lanes(nusc_maps, graphs, devkit_lanes):
+    name = "singapore-onenorth"
+    graph, dk, nmap = graphs[name], devkit_lanes[name], nusc_maps[name]
+    # Far from every lane: nothing.
+    lanes, mask = graph.nearby((-5000.0, -5000.0, 0.3))
+    assert not mask.any() and not lanes.any()
+    # A lane whose graph ends (no successors), ~20 m before its end: the row runs 10 m back
+    # and then to the lane's end, so it is 30 m long and holds floor(30 / 2) + 1 points.
+    tok = next(t for t in sorted(dk) if not nmap.get_outgoing_lane_ids(t) and len(dk[t]) > 80)
+    line = dk[tok]
+    p = line[-41]
+    to_end = np.linalg.norm(np.diff(line[-41:, :2], axis=0), axis=1).sum()
+    pose = (p[0], p[1], p[2])
+    lanes, mask = graph.nearby(pose)
+    segs = graph.nearby_segments(pose)
+    length = graph.lengths[graph.tokens.index(tok)]
+    assert segs[0].pieces == ((tok, pytest.approx(length - to_end - 10.0), length),)
+    n_expected = math.floor((to_end + 10.0) / SPACING + 1e-6) + 1
+    assert mask[0].sum() == n_expected and mask[0, :n_expected].all()
+    for lanes_, mask_ in ((lanes, mask), graph.nearby(pose, n_lanes=3, n_points=10)):
+        rows = mask_.any(1)
+        assert rows.sum() <= len(mask_)
+        assert not rows[np.argmin(rows):].any() or rows.all()  # used rows come first
+        for m in mask_:
+            assert not m[np.argmin(m):].any() or m.all()  # used points come first
+        assert not lanes_[~mask_].any()
+    assert mask.any(1).sum() == len(segs) < 16
+    three, m3 = graph.nearby(pose, n_lanes=3, n_points=10)
+    assert three.shape == (3, 10, 3) and m3.any(1).sum() == min(3, len(segs))
+    np.testing.assert_array_equal(three[0][m3[0]], lanes[0, :10][m3[0]])
+
+
+def test_points_reproduce_the_devkit_discretization(lanes_root, graphs, devkit_lanes):
+    """Back in the world, every point lies on the devkit's discretized polyline of a lane of its
+    row, with the devkit's heading there."""
+    for name, graph in graphs.items():
+        dk = devkit_lanes[name]
+        for pose in all_poses(name, lanes_root, devkit_lanes, n=15, seed=2):
+            lanes, mask = graph.nearby(pose)
+            segs = graph.nearby_segments(pose)
+            for r, (row, _, _) in enumerate(segs):
+                pts = lanes[r][mask[r]].astype(np.float64)
+                world = transform_points(pts[:, :2], pose)
+                yaw = wrap_angle(pts[:, 2] + pose[2])
+                best = np.full(len(world), np.inf)
+                best_yaw_err = np.zeros(len(world))
+                for t, _, _ in row:
+                    line = dk[t]
+                    d = dist_to_polyline(world, line[:, :2])
+                    # The devkit's heading at its nearest vertex, vs ours (vertices 0.5 m apart).
+                    j = np.linalg.norm(world[:, None] - line[None, :, :2], axis=-1).argmin(1)
+                    err = np.abs(wrap_angle(yaw - line[j, 2]))
+                    better = d < best
+                    best, best_yaw_err = np.where(better, d, best), np.where(better, err, best_yaw_err)
+                assert best.max() < 1e-3
+                assert best_yaw_err.max() < 0.15  # 0.25 m of the tightest synthetic turn
+
+
+def test_order_determinism_and_pickle(lanes_root, nusc_maps, graphs, devkit_lanes):
+    name = "singapore-queenstown"
+    graph = graphs[name]
+    poses = all_poses(name, lanes_root, devkit_lanes, n=20, seed=3)
+    again = pickle.loads(pickle.dumps(graph))
+    fresh = LaneGraph.from_nusc_map(nusc_maps[name])
+    many, many_mask = graph.nearby_many(poses)
+    assert many.shape == (len(poses), 16, N_POINTS, 3)
+    for i, pose in enumerate(poses):
+        lanes, mask = graph.nearby(pose)
+        for other in (again, fresh):
+            l2, m2 = other.nearby(pose)
+            np.testing.assert_array_equal(lanes, l2)
+            np.testing.assert_array_equal(mask, m2)
+        np.testing.assert_array_equal(many[i], lanes)
+        # Rows are ordered by the distance of their anchor lane's closest point to the ego
+        # (rounded to 1 cm), which is the devkit polyline's distance.
+        segs = graph.nearby_segments(pose)
+        dists = [row.distance_m for row in segs]
+        assert all(round(a, 2) <= round(b, 2) for a, b in zip(dists[:-1], dists[1:]))
+        for row in segs:
+            tok = row.pieces[row.anchor][0]
+            ref = dist_to_polyline(pose[None, :2], devkit_lanes[name][tok][:, :2])[0]
+            assert abs(row.distance_m - ref) < 1e-6 and row.distance_m <= 30.0
+    with pytest.raises(ValueError):
+        graph.nearby((math.nan, 0.0, 0.0))
