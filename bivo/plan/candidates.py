@@ -1,0 +1,242 @@
+"""Candidate ego trajectories: terminal points on goal lanes (or a grid), splines, feasibility.
+
+Everything is in the ego frame at t (m, rad, +x ahead, +y left), batched over frames B.
+
+**Start state.** Position and heading from ``ego_state [B, 7] = [x, y, yaw, vx, vy, ax, ay]``;
+speed ``v0 = max(vx cos yaw + vy sin yaw, 0)``, the signed speed along the heading with
+reversing clamped to 0 (the candidate grids plan forward motion). The spline starts with
+velocity ``v0 (cos yaw, sin yaw)``: DiffStack's planner takes a scalar speed, so side slip (and
+finite-difference noise in the cache's velocity) is dropped here too.
+
+**Goal lanes** (DiffStack's ``get_goal_lanes`` on the cache's rows). The goal is the true ego
+state at t+T, ``goal [B, 3 or 7]`` (x, y, yaw first). Every lane row (see
+:mod:`bivo.plan.lanes`) is projected onto by the goal; the row is a goal lane when
+
+- the distance from the goal to the row's polyline is <= 20 m,
+- the goal's distance to the line of the segment nearest to it is < 4.5 m (lateral), and
+- ``|wrap(goal_yaw - lane_yaw)|`` < pi/4 at the goal's foot point on that segment.
+
+DiffStack measures lateral offset in the frame of every lane point and heading at the lane's
+first point; the foot point is the precise version of both. Rows of the cache that share a
+stretch (branches) both qualify and then give near-identical candidates; ties in the argmin go
+to the lower index.
+
+**Lane terminal points.** For each goal lane, offset o (m, + left) and acceleration a
+(m/s^2): ``vf = max(v0 + a T, 0)``, arc length ``s = s0 + (v0 + vf) / 2 * T`` from the ego's
+projection ``s0`` onto that row (before the row's start ``s0`` is negative, on the extended
+first segment), position = row point at ``s`` + ``o`` times the row's left normal there,
+velocity ``vf`` along the row's heading there. Past the row's end the last segment is extended
+(``PlannerConfig.extrapolate_lanes``; DiffStack dropped such points instead, which at speed
+leaves only braking plans on the cache's 68 m of lane ahead).
+
+**No goal lane.** Frames with no goal lane use DiffStack's grid around the constant-velocity
+point: in the ego's heading frame, ``(dx + (v0 + vf) / 2 * T, dy)`` with heading ``yaw + dyaw``
+and speed ``vf``. (ours: the same stop clamp as for lanes, so braking plans stop rather than
+reverse; DiffStack's grid code also adds the start state twice, which is not reproduced.)
+
+**Fixed size.** Slot j of the J = L * |offsets| * |accels| + |dx| |dy| |dyaw| |accels|
+candidates always means the same thing: ``j = (l * n_off + i_off) * n_acc + i_acc`` for lane
+row l, then the grid as ``((i_dx * n_dy + i_dy) * n_acc + i_acc) * n_dyaw + i_dyaw``
+(DiffStack's order). ``valid`` is True where the slot's family is in use for the frame (lane
+slots of goal lanes, or the grid when a frame has no goal lane) and the spline is dynamically
+feasible (:func:`bivo.plan.spline.feasible`). :meth:`Candidates.compact` drops invalid slots;
+``generate_candidates(..., only_in_use=True)`` skips the slots of the family not in use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import torch
+from torch import Tensor
+
+from bivo.plan.config import PlannerConfig
+from bivo.plan.lanes import LaneRows, interpolate_rows, project_onto_rows, wrap_angle
+from bivo.plan.spline import feasible, spline_trajectories
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Candidate trajectories of B frames (ego frame at t).
+
+    ``traj`` [B, J, K, 7] states ``[x, y, yaw, vx, vy, ax, ay]`` at t, t+dt, ..., t+T;
+    ``valid`` [B, J]; ``slot`` [B, J] long, the slot in the full grid (module docstring);
+    ``lane`` [B, J] long, the lane row (-1 on the grid); ``offset_m`` [B, J] lateral offset
+    (grid: dy); ``accel_mps2`` [B, J] the grid acceleration; ``uses_lanes`` [B] whether the
+    frame had a goal lane (else the grid is in use).
+    """
+
+    traj: Tensor
+    valid: Tensor
+    slot: Tensor
+    lane: Tensor
+    offset_m: Tensor
+    accel_mps2: Tensor
+    uses_lanes: Tensor
+
+    @property
+    def num(self) -> int:
+        """J, the number of slots per frame."""
+        return self.traj.shape[1]
+
+    def compact(self) -> Candidates:
+        """The valid candidates first (in slot order), J cut to the largest valid count (>= 1)."""
+        order = _first_in_use(self.valid)
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "uses_lanes":
+                out[f.name] = v
+            elif v.dim() == 2:
+                out[f.name] = v.gather(1, order)
+            else:
+                idx = order.reshape(*order.shape, *([1] * (v.dim() - 2))).expand(-1, -1, *v.shape[2:])
+                out[f.name] = v.gather(1, idx)
+        return replace(self, **out)
+
+
+def start_speed(ego_state: Tensor) -> Tensor:
+    """``v0`` [B] (m/s): speed along the heading, reversing clamped to 0 (module docstring)."""
+    yaw = ego_state[:, 2]
+    return (ego_state[:, 3] * torch.cos(yaw) + ego_state[:, 4] * torch.sin(yaw)).clamp_min(0.0)
+
+
+def goal_lanes(rows: LaneRows, goal: Tensor, config: PlannerConfig) -> Tensor:
+    """Which rows are goal lanes, bool [B, L] (module docstring); ``goal`` [B, >=3]."""
+    proj = project_onto_rows(rows, goal[:, None, :2])
+    dyaw = wrap_angle(goal[:, None, None, 2] - proj.yaw)
+    ok = (
+        (proj.dist <= config.goal_lane_range_m)
+        & (proj.lateral < config.goal_lane_max_lateral_m)
+        & (dyaw.abs() < config.goal_lane_max_heading_rad)
+    )
+    return ok[..., 0] & rows.row_valid
+
+
+def lane_terminals(
+    rows: LaneRows, ego_state: Tensor, v0: Tensor, config: PlannerConfig
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Terminal position and velocity [B, L*O*A, 2], offset and acceleration [B, L*O*A] per lane slot."""
+    b, l_, _ = rows.shape
+    dtype, dev = ego_state.dtype, ego_state.device
+    t = config.horizon_s
+    acc = torch.tensor(config.accelerations, dtype=dtype, device=dev)
+    off = torch.tensor(config.lane_offsets_m, dtype=dtype, device=dev)
+    vf = (v0[:, None] + acc * t).clamp_min(0.0)  # [B, A]
+    s0 = project_onto_rows(rows, ego_state[:, None, :2]).s  # [B, L, 1]
+    s = s0 + ((v0[:, None] + vf) * 0.5 * t)[:, None, :]  # [B, L, A]
+    xy, yaw, _ = interpolate_rows(rows, s, extrapolate=config.extrapolate_lanes)
+    normal = torch.stack([-torch.sin(yaw), torch.cos(yaw)], -1)  # left of the lane
+    pos = xy[:, :, None] + off[None, None, :, None, None] * normal[:, :, None]  # [B, L, O, A, 2]
+    heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
+    vel = (vf[:, None, :, None] * heading)[:, :, None].expand_as(pos)
+    n = l_ * len(off) * len(acc)
+    offset = off[None, None, :, None].expand(b, l_, -1, len(acc)).reshape(b, n)
+    accel = acc.expand(b, l_, len(off), -1).reshape(b, n)
+    return pos.reshape(b, n, 2), vel.reshape(b, n, 2), offset, accel
+
+
+def grid_terminals(ego_state: Tensor, v0: Tensor, config: PlannerConfig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Terminal position and velocity [B, G, 2], dy and acceleration [B, G] of the no-lane grid."""
+    dtype, dev = ego_state.dtype, ego_state.device
+    t = config.horizon_s
+    axes = (config.fallback_dx_m, config.fallback_dy_m, config.accelerations, config.fallback_dyaw_rad)
+    dx, dy, acc, dyaw = torch.meshgrid(*(torch.tensor(v, dtype=dtype, device=dev) for v in axes), indexing="ij")
+    dx, dy, acc, dyaw = (v.reshape(-1) for v in (dx, dy, acc, dyaw))  # [G], DiffStack's order
+    vf = (v0[:, None] + acc * t).clamp_min(0.0)  # [B, G]
+    lon = dx + (v0[:, None] + vf) * 0.5 * t
+    yaw0 = ego_state[:, 2:3]
+    c, s = torch.cos(yaw0), torch.sin(yaw0)
+    pos = torch.stack([ego_state[:, 0:1] + c * lon - s * dy, ego_state[:, 1:2] + s * lon + c * dy], -1)
+    heading = yaw0 + dyaw
+    vel = vf[..., None] * torch.stack([torch.cos(heading), torch.sin(heading)], -1)
+    return pos, vel, dy.expand_as(vf), acc.expand_as(vf)
+
+
+def _first_in_use(mask: Tensor) -> Tensor:
+    """Column order [B, J'] that puts the True entries of ``mask`` [B, J] first, in order; J' = max count (>= 1)."""
+    keep = max(int(mask.sum(1).max()), 1) if mask.numel() else 1
+    return torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :keep]
+
+
+def generate_candidates(
+    ego_state: Tensor,
+    goal: Tensor,
+    lanes: Tensor,
+    lanes_mask: Tensor,
+    config: PlannerConfig,
+    only_in_use: bool = False,
+) -> Candidates:
+    """The candidate slots of each frame (module docstring).
+
+    ``ego_state`` [B, 7], ``goal`` [B, 3 or 7] (x, y, yaw, ...), ``lanes`` [B, L, P, 3],
+    ``lanes_mask`` [B, L, P]; ego frame at t (m, rad, m/s). Returns :class:`Candidates` with all
+    J = L * |offsets| * |accels| + |grid| slots, or with ``only_in_use`` just the slots of the
+    family in use per frame (goal-lane slots, or the grid), in slot order, padded to the
+    largest count in the batch (padding invalid). Splines and feasibility are computed only for
+    the slots returned, so ``only_in_use`` saves most of the work.
+    """
+    dtype, dev = ego_state.dtype, ego_state.device
+    b = ego_state.shape[0]
+    rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
+    v0 = start_speed(ego_state)
+    sel = goal_lanes(rows, goal.to(dtype), config)  # [B, L]
+    uses_lanes = sel.any(1)
+    lp, lv, loff, lacc = lane_terminals(rows, ego_state, v0, config)
+    gp, gv, goff, gacc = grid_terminals(ego_state, v0, config)
+    n_grid = gp.shape[1]
+    lane_idx = torch.arange(rows.shape[1], device=dev).repeat_interleave(config.candidates_per_lane)
+    pf = torch.cat([lp, gp], 1)  # [B, J, 2]
+    vf = torch.cat([lv, gv], 1)
+    family = torch.cat([sel[:, lane_idx], (~uses_lanes)[:, None].expand(b, n_grid)], 1)
+    j = pf.shape[1]
+    slot = torch.arange(j, device=dev).expand(b, j)
+    lane = torch.cat([lane_idx, torch.full((n_grid,), -1, device=dev)]).expand(b, j)
+    offset = torch.cat([loff, goff], 1)
+    accel = torch.cat([lacc, gacc], 1)
+    if only_in_use:
+        order = _first_in_use(family)
+        pf = pf.gather(1, order[..., None].expand(-1, -1, 2))
+        vf = vf.gather(1, order[..., None].expand(-1, -1, 2))
+        family, slot, lane, offset, accel = (t.gather(1, order) for t in (family, slot, lane, offset, accel))
+    yaw0 = ego_state[:, 2]
+    start_v = v0[:, None] * torch.stack([torch.cos(yaw0), torch.sin(yaw0)], -1)
+    traj = spline_trajectories(ego_state[:, None, :2], start_v[:, None], yaw0[:, None], pf, vf, config)
+    return Candidates(
+        traj=traj,
+        valid=family & feasible(traj, config),
+        slot=slot,
+        lane=lane,
+        offset_m=offset,
+        accel_mps2=accel,
+        uses_lanes=uses_lanes,
+    )
+
+
+def brake_trajectory(ego_state: Tensor, config: PlannerConfig) -> Tensor:
+    """States [B, K, 7]: brake at ``brake_decel_mps2`` along the current heading until stopped.
+
+    The plan of last resort when a frame has no valid candidate (always defined, needs no lane).
+    """
+    dtype, dev = ego_state.dtype, ego_state.device
+    v0 = start_speed(ego_state)[:, None]
+    dec = config.brake_decel_mps2
+    t = torch.arange(config.steps, dtype=dtype, device=dev) * config.dt_s
+    tt = torch.minimum(t, v0 / dec)  # [B, K]: time spent braking
+    s = v0 * tt - 0.5 * dec * tt * tt
+    v = (v0 - dec * tt).clamp_min(0.0)
+    a = torch.where(v > 1e-6, torch.full_like(v, -dec), torch.zeros_like(v))  # 0 from the stop on
+    yaw0 = ego_state[:, 2:3]
+    c, sn = torch.cos(yaw0), torch.sin(yaw0)
+    return torch.stack(
+        [
+            ego_state[:, 0:1] + c * s,
+            ego_state[:, 1:2] + sn * s,
+            yaw0.expand_as(s),
+            c * v,
+            sn * v,
+            c * a,
+            sn * a,
+        ],
+        -1,
+    )

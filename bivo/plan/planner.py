@@ -1,0 +1,229 @@
+"""The sampling planner (DiffStack's fan planner, BiVO's horizon) and the hindsight cost.
+
+``Planner(config).plan(...)`` generates every candidate (:mod:`bivo.plan.candidates`), costs
+the valid ones (:mod:`bivo.plan.cost`) and picks the argmin per frame, batched over B frames in
+torch on the inputs' device. A frame with no valid candidate gets the brake plan
+(:func:`bivo.plan.candidates.brake_trajectory`), flagged in ``PlanResult.fallback``.
+
+Agents enter the collision term as positions ``[B, N, K, 2]`` with a mask ``[B, N, K]`` and a
+weight ``[B, N]``; :func:`agent_set` builds them from visible agents (weight 1) and K sampled
+occluded trajectories (weight ``pi_e / K`` each). The occlusion-agnostic baseline is
+``pi_e = 0``; the oracle passes every agent's true future with weight 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from bivo.plan.candidates import Candidates, brake_trajectory, generate_candidates
+from bivo.plan.config import PlannerConfig
+from bivo.plan.cost import CostTerms, trajectory_cost
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """The plans of B frames (ego frame at t).
+
+    ``traj`` [B, K, 7] chosen states; ``cost`` [B] its total; ``terms`` its weighted terms [B];
+    ``index`` [B] long, its column in ``candidates`` / ``costs`` (-1: brake plan); ``slot`` [B]
+    long, its slot in the full candidate grid (-1: brake plan), comparable across batches;
+    ``fallback`` [B] bool, True where no candidate was valid and ``traj`` is the brake plan;
+    ``candidates`` the evaluated set (the valid ones first when ``config.compact``); ``costs``
+    [B, J] totals with inf where a candidate is invalid; ``all_terms`` the terms [B, J].
+    """
+
+    traj: Tensor
+    cost: Tensor
+    terms: CostTerms
+    index: Tensor
+    slot: Tensor
+    fallback: Tensor
+    candidates: Candidates
+    costs: Tensor
+    all_terms: CostTerms
+
+
+def agent_set(
+    visible_xy: Tensor,
+    visible_mask: Tensor,
+    sampled_xy: Tensor | None = None,
+    sampled_mask: Tensor | None = None,
+    pi_e: float = 1.0,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Agents for the collision term: (xy [B, N+S, K, 2], mask [B, N+S, K], weight [B, N+S]).
+
+    Visible agents ``visible_xy`` [B, N, K, 2] (true futures) get weight 1. Sampled occluded
+    trajectories ``sampled_xy`` [B, S, K, 2] get ``pi_e / K_b`` each, K_b the number of samples
+    of frame b with at least one valid, finite state (the paper's pi_k = pi_e / K).
+    """
+    vmask = visible_mask.bool()
+    vw = torch.ones(visible_xy.shape[:2], dtype=visible_xy.dtype, device=visible_xy.device)
+    if sampled_xy is None:
+        return visible_xy, vmask, vw
+    smask = (
+        sampled_mask.bool()
+        if sampled_mask is not None
+        else torch.ones(sampled_xy.shape[:3], dtype=torch.bool, device=sampled_xy.device)
+    )
+    alive = (smask & torch.isfinite(sampled_xy).all(-1)).any(-1)  # [B, S]
+    k = alive.sum(1, keepdim=True).clamp_min(1).to(visible_xy.dtype)
+    sw = torch.where(alive, pi_e / k, torch.zeros_like(k))
+    return (
+        torch.cat([visible_xy, sampled_xy.to(visible_xy.dtype)], 1),
+        torch.cat([vmask, smask], 1),
+        torch.cat([vw, sw], 1),
+    )
+
+
+def _no_agents(b: int, k: int, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    return like.new_zeros(b, 0, k, 2), torch.zeros(b, 0, k, dtype=torch.bool, device=like.device), like.new_zeros(b, 0)
+
+
+def _check(ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor) -> None:
+    b = ego_state.shape[0]
+    if ego_state.dim() != 2 or ego_state.shape[1] != 7:
+        raise ValueError(f"ego_state must be [B, 7] = [x, y, yaw, vx, vy, ax, ay], got {tuple(ego_state.shape)}")
+    if goal.dim() != 2 or goal.shape[0] != b or goal.shape[1] < 3:
+        raise ValueError(f"goal must be [B, 3] or [B, 7] with B = {b}, got {tuple(goal.shape)}")
+    if (
+        lanes.dim() != 4
+        or lanes.shape[0] != b
+        or lanes.shape[3] != 3
+        or tuple(lanes_mask.shape) != tuple(lanes.shape[:3])
+    ):
+        raise ValueError(
+            f"lanes must be [B, L, P, 3] with lanes_mask [B, L, P], got {tuple(lanes.shape)} and "
+            f"{tuple(lanes_mask.shape)}"
+        )
+    bad = ~(torch.isfinite(ego_state[:, :5]).all(1) & torch.isfinite(goal[:, :3]).all(1))
+    if bool(bad.any()):
+        raise ValueError(
+            f"ego_state[:, :5] and goal[:, :3] must be finite; frames {bad.nonzero().flatten().tolist()} are not"
+        )
+
+
+def _check_agents(xy: Tensor, mask: Tensor, weight: Tensor, b: int, k: int) -> None:
+    if xy.dim() != 4 or xy.shape[0] != b or xy.shape[2] != k or xy.shape[3] != 2:
+        raise ValueError(f"agents_xy must be [B, N, {k}, 2] with B = {b}, got {tuple(xy.shape)}")
+    if tuple(mask.shape) != tuple(xy.shape[:3]) or tuple(weight.shape) != tuple(xy.shape[:2]):
+        raise ValueError(
+            f"agents_mask must be [B, N, K] and agents_weight [B, N] for agents_xy {tuple(xy.shape)}, "
+            f"got {tuple(mask.shape)} and {tuple(weight.shape)}"
+        )
+
+
+class Planner:
+    """Sampling planner over lane-based spline candidates (module docstring)."""
+
+    def __init__(self, config: PlannerConfig | None = None) -> None:
+        self.config = config or PlannerConfig()
+
+    def candidates(
+        self, ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor, only_in_use: bool = False
+    ) -> Candidates:
+        """The candidate slots of each frame; see :func:`bivo.plan.candidates.generate_candidates`."""
+        _check(ego_state, goal, lanes, lanes_mask)
+        return generate_candidates(ego_state, goal, lanes, lanes_mask, self.config, only_in_use)
+
+    def cost(
+        self,
+        traj: Tensor,
+        goal: Tensor,
+        lanes: Tensor,
+        lanes_mask: Tensor,
+        agents_xy: Tensor | None = None,
+        agents_mask: Tensor | None = None,
+        agents_weight: Tensor | None = None,
+    ) -> CostTerms:
+        """Weighted cost terms [B, J] of trajectories ``traj`` [B, J, K, 7]; see :mod:`bivo.plan.cost`."""
+        b, _, k, _ = traj.shape
+        if agents_xy is None:
+            agents_xy, agents_mask, agents_weight = _no_agents(b, k, traj)
+        _check_agents(agents_xy, agents_mask, agents_weight, b, k)
+        return trajectory_cost(traj, goal, lanes, lanes_mask, agents_xy, agents_mask, agents_weight, self.config)
+
+    def plan(
+        self,
+        ego_state: Tensor,
+        goal: Tensor,
+        lanes: Tensor,
+        lanes_mask: Tensor,
+        agents_xy: Tensor | None = None,
+        agents_mask: Tensor | None = None,
+        agents_weight: Tensor | None = None,
+    ) -> PlanResult:
+        """Plan B frames.
+
+        ``ego_state`` [B, 7] ``[x, y, yaw, vx, vy, ax, ay]``; ``goal`` [B, 3 or 7] the true ego
+        state at t+T; ``lanes`` [B, L, P, 3], ``lanes_mask`` [B, L, P] (the cache's arrays);
+        ``agents_xy`` [B, N, K, 2], ``agents_mask`` [B, N, K], ``agents_weight`` [B, N] (see
+        :func:`agent_set`; None: no agents). All in the ego frame at t; K = ``config.steps``.
+        """
+        cfg = self.config
+        if cfg.compact:
+            cand = self.candidates(ego_state, goal, lanes, lanes_mask, only_in_use=True).compact()
+        else:
+            cand = self.candidates(ego_state, goal, lanes, lanes_mask)
+        brake = brake_trajectory(ego_state, cfg)
+        # The brake plan is costed with the candidates, as one extra column.
+        traj = torch.cat([cand.traj, brake[:, None]], 1)
+        terms = self.cost(traj, goal, lanes, lanes_mask, agents_xy, agents_mask, agents_weight)
+        total = terms.total
+        j = cand.num
+        costs = torch.where(cand.valid, total[:, :j], torch.full_like(total[:, :j], float("inf")))
+        best = costs.argmin(1)
+        has_valid = cand.valid.any(1)
+        pick = torch.where(has_valid, best, torch.full_like(best, j))  # column j: the brake plan
+        rows = torch.arange(traj.shape[0], device=traj.device)
+        slot = torch.where(has_valid, cand.slot[rows, best], -1)
+        return PlanResult(
+            traj=traj[rows, pick],
+            cost=total[rows, pick],
+            terms=terms.map(lambda t: t[rows, pick]),
+            index=torch.where(has_valid, best, -1),
+            slot=slot,
+            fallback=~has_valid,
+            candidates=cand,
+            costs=costs,
+            all_terms=terms.map(lambda t: t[:, :j]),
+        )
+
+    def hindsight_cost(
+        self,
+        traj: Tensor,
+        goal: Tensor,
+        lanes: Tensor,
+        lanes_mask: Tensor,
+        all_agents_xy: Tensor,
+        all_agents_mask: Tensor,
+    ) -> CostTerms:
+        """The cost [B] of plans ``traj`` [B, K, 7] with every agent's true future, weight 1.
+
+        ``all_agents_xy`` [B, N, K, 2], ``all_agents_mask`` [B, N, K]: visible and occluded
+        agents alike (the paper's hindsight cost).
+        """
+        return hindsight_cost(traj, goal, lanes, lanes_mask, all_agents_xy, all_agents_mask, self.config)
+
+
+def hindsight_cost(
+    traj: Tensor,
+    goal: Tensor,
+    lanes: Tensor,
+    lanes_mask: Tensor,
+    all_agents_xy: Tensor,
+    all_agents_mask: Tensor,
+    config: PlannerConfig | None = None,
+) -> CostTerms:
+    """Weighted cost terms [B] of one plan per frame ``traj`` [B, K, 7], every agent weight 1.
+
+    Same cost as the planner's (:mod:`bivo.plan.cost`), re-evaluated with all true futures
+    ``all_agents_xy`` [B, N, K, 2] / ``all_agents_mask`` [B, N, K] (ego frame at t).
+    """
+    cfg = config or PlannerConfig()
+    weight = torch.ones(all_agents_xy.shape[:2], dtype=traj.dtype, device=traj.device)
+    _check_agents(all_agents_xy, all_agents_mask, weight, traj.shape[0], traj.shape[1])
+    terms = trajectory_cost(traj[:, None], goal, lanes, lanes_mask, all_agents_xy, all_agents_mask, weight, cfg)
+    return terms.map(lambda t: t[:, 0])
