@@ -10,11 +10,14 @@ from bivo.errors import BivoError
 
 from . import cache as cache_cmd
 from . import demo as demo_cmd
+from . import evaluate as evaluate_cmd
+from . import fuse as fuse_cmd
 from . import preprocess as preprocess_cmd
 from . import synth as synth_cmd
+from . import train as train_cmd
 
 # Each subcommand module exposes `add_parser(subparsers)` and `run(args) -> int`.
-_COMMANDS = [synth_cmd, preprocess_cmd, cache_cmd, demo_cmd]
+_COMMANDS = [synth_cmd, preprocess_cmd, cache_cmd, fuse_cmd, evaluate_cmd, demo_cmd]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,11 +29,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in _COMMANDS:
         module.add_parser(sub)
+    for name in train_cmd.SUBCOMMANDS:  # listed for --help; dispatched to LightningCLI in main()
+        sub.add_parser(name, help=f"Lightning {name} (bivo {name} --help for its options)", add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in train_cmd.SUBCOMMANDS:
+        return train_cmd.main(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -1,0 +1,459 @@
+"""LightningDataModules over a bivo cache: DriverSensor samples and occluded trajectories.
+
+Both read the cache in chunk-aligned blocks and shuffle within a buffer of blocks
+(`bivo.data.blocks`), open the cache lazily in every worker process, and are rank-aware
+under DDP (rank and world size come from the Lightning trainer), so multi-GPU and
+multi-node training need no extra code. `cache` is a path or any fsspec URL Zarr opens.
+
+## Split policy (`split_policy`)
+
+nuScenes' own test split has no annotations, so the DataModules make their `val` and `test`
+sets from the official `val` scenes. Scenes are taken in cache order (scene rows):
+
+- `"official"` (default): `train` = the scenes of split `train` (or `mini_train`); the
+  scenes of split `val` (or `mini_val`), in order, alternate: the 1st, 3rd, 5th, ... (even
+  positions 0, 2, 4, ... of the val list) are `val`, the 2nd, 4th, ... (odd positions) are
+  `test`. A cache with no val scenes falls back to `"holdout"`.
+- `"holdout"`: from the train scenes (in order), every 5th one (positions 4, 9, 14, ...) is
+  held out and the rest are `train`; the held-out scenes alternate into `val` (even
+  positions) and `test` (odd positions), as above.
+
+Scenes of any other split (e.g. nuScenes `test`) are not used. A split is a whole number of
+scenes, so no scene is in two sets. `split_scenes` implements this; each DataModule keeps the
+result in `.scenes` and the sample rows of each set in `.split_rows`.
+
+## Batches and DDP
+
+Training batches are reshuffled every epoch from `(seed, epoch)`; under W ranks each epoch
+drops `N mod W` (< W) random training samples so that every rank gets `N // W` samples and
+the same number of batches, and every kept sample is seen exactly once per epoch across
+ranks (see `bivo.data.blocks`). `val`, `test` and `predict` keep every row, in row order;
+ranks then get `N // W` or `N // W + 1` rows, so one rank may run one evaluation batch more:
+metrics logged per epoch (Lightning's default in evaluation) are fine, a collective
+operation in every evaluation step is not. Loader workers are persistent; they learn each
+epoch from shared memory. Within a batch, rows come grouped by block (their order inside a
+batch carries no meaning). `in_memory=True` reads the group (and, for the generator, every
+frame's grids) into RAM once in `setup`, for small caches; batches are the same.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import lightning as L
+import numpy as np
+import torch
+
+from bivo.data.blocks import (
+    ArraySource,
+    Batch,
+    Block,
+    BlockDataset,
+    BlockSource,
+    EpochLoader,
+    Parts,
+    as_float32,
+    take,
+)
+from bivo.data.cache import Cache, open_cache
+from bivo.errors import BivoError
+
+SplitPolicy = Literal["official", "holdout"]
+Conditioning = Literal["fused", "obs", "none"]
+
+TRAIN_SPLITS = ("train", "mini_train")
+VAL_SPLITS = ("val", "mini_val")
+#: Held-out fraction of the "holdout" policy: every HOLDOUT_EVERY-th train scene.
+HOLDOUT_EVERY = 5
+
+#: `frames/obs_ogm` code -> occupancy probability: 0 free, 1 occupied, 2 occluded (0.5).
+OBS_PROBABILITY = np.array([0.0, 1.0, 0.5], np.float32)
+
+
+def split_scenes(scene_splits: Sequence[str] | np.ndarray, policy: str = "official") -> dict[str, np.ndarray]:
+    """Scene rows (int64, ascending) of `train`, `val` and `test` under `policy` (module doc)."""
+    splits = np.asarray(scene_splits, dtype=object)
+    train = np.flatnonzero(np.isin(splits, TRAIN_SPLITS)).astype(np.int64)
+    official_val = np.flatnonzero(np.isin(splits, VAL_SPLITS)).astype(np.int64)
+    if policy == "official" and len(official_val):
+        pool = official_val
+    elif policy in ("official", "holdout"):
+        held = np.zeros(len(train), bool)
+        held[HOLDOUT_EVERY - 1 :: HOLDOUT_EVERY] = True
+        pool, train = train[held], train[~held]
+    else:
+        raise BivoError(f"unknown split_policy {policy!r} (choose official or holdout)")
+    return {"train": train, "val": pool[0::2], "test": pool[1::2]}
+
+
+def scene_rows(cache: Cache, scenes: np.ndarray, interval: str) -> np.ndarray:
+    """Rows (ascending) of a per-frame CSR group for `scenes`: `interval` is `driver` or `occluded`.
+
+    A scene's frames are contiguous and the CSR intervals tile the group in frame order, so
+    a scene's rows are one contiguous run `[start[first frame], stop[last frame])`.
+    """
+    f_start, f_stop = cache.scenes["frame_start"][:], cache.scenes["frame_stop"][:]
+    start, stop = cache.frames[f"{interval}_start"][:], cache.frames[f"{interval}_stop"][:]
+    runs = [np.arange(start[f_start[s]], stop[f_stop[s] - 1], dtype=np.int64) for s in scenes if f_stop[s] > f_start[s]]
+    return np.concatenate(runs) if runs else np.zeros(0, np.int64)
+
+
+class _BlockDataModule(L.LightningDataModule, ABC):
+    """Shared machinery: splits, the block source, rank-aware loaders."""
+
+    #: The per-frame CSR interval (`frames/<interval>_start`) that maps scenes to sample rows.
+    interval: str
+
+    def __init__(
+        self,
+        cache: str,
+        batch_size: int,
+        num_workers: int,
+        shuffle_buffer_blocks: int,
+        in_memory: bool,
+        seed: int,
+        split_policy: str,
+        storage_options: dict[str, Any] | None,
+    ) -> None:
+        super().__init__()
+        if batch_size < 1 or num_workers < 0 or shuffle_buffer_blocks < 1:
+            raise BivoError(
+                f"batch_size ({batch_size}) and shuffle_buffer_blocks ({shuffle_buffer_blocks}) must be >= 1, "
+                f"num_workers ({num_workers}) >= 0"
+            )
+        self.cache = str(cache)
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.shuffle_buffer_blocks = shuffle_buffer_blocks
+        self.in_memory = in_memory
+        self.seed = seed
+        self.split_policy = split_policy
+        self.storage_options = storage_options
+        self.source: BlockSource | None = None
+        self.scenes: dict[str, np.ndarray] = {}
+        self.split_rows: dict[str, np.ndarray] = {}
+        #: What setup found and filtered: row counts per set and per filter.
+        self.stats: dict[str, Any] = {}
+
+    @abstractmethod
+    def _make_source(self, cache: Cache) -> tuple[BlockSource, np.ndarray]:
+        """(source, keep): the block source and a bool mask over its rows of usable samples."""
+
+    def setup(self, stage: str | None = None) -> None:
+        """Open the cache, make the splits and the source; idempotent (every rank calls it)."""
+        if self.source is not None:
+            return
+        cache = open_cache(self.cache, self.storage_options)
+        self.scenes = split_scenes(cache.scene_splits, self.split_policy)
+        source, keep = self._make_source(cache)
+        self.split_rows = {}
+        for name, scenes in self.scenes.items():
+            rows = scene_rows(cache, scenes, self.interval)
+            self.split_rows[name] = rows[keep[rows]]
+            self.stats[f"{name}_scenes"] = len(scenes)
+            self.stats[f"{name}_samples"] = len(self.split_rows[name])
+        if self.in_memory:
+            source.load()  # once, here: forked workers share it, spawned ones get a copy
+        self.source = source
+
+    def _distributed(self) -> tuple[int | None, int | None]:
+        trainer = self.trainer
+        if trainer is None:
+            return None, None
+        return trainer.global_rank, trainer.world_size
+
+    def _epoch(self) -> int | None:
+        return None if self.trainer is None else self.trainer.current_epoch
+
+    def dataset(self, split: str) -> BlockDataset:
+        """The dataset of `train`, `val`, `test` or `predict` (all rows of the group, in order)."""
+        self.setup()
+        assert self.source is not None
+        if split == "predict":
+            rows = np.arange(self.source.n_rows, dtype=np.int64)
+        elif split in self.split_rows:
+            rows = self.split_rows[split]
+        else:
+            raise BivoError(f"unknown split {split!r} (train, val, test or predict)")
+        if split == "train" and not len(rows):
+            raise BivoError(f"{self.cache}: no training samples (split_policy {self.split_policy!r})")
+        rank, world = self._distributed()
+        return BlockDataset(
+            self.source,
+            rows,
+            batch_size=self.batch_size,
+            shuffle=split == "train",
+            buffer_blocks=self.shuffle_buffer_blocks,
+            seed=self.seed,
+            rank=rank,
+            world_size=world,
+        )
+
+    def _loader(self, split: str) -> EpochLoader:
+        return EpochLoader(
+            self.dataset(split),
+            epoch_fn=self._epoch if split == "train" else None,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,  # the epoch reaches them through shared memory
+            pin_memory=torch.cuda.is_available(),
+        )
+
+    def train_dataloader(self) -> EpochLoader:
+        return self._loader("train")
+
+    def val_dataloader(self) -> EpochLoader:
+        return self._loader("val")
+
+    def test_dataloader(self) -> EpochLoader:
+        return self._loader("test")
+
+
+class DriverSensorDataModule(_BlockDataModule):
+    """DriverSensor samples (`drivers` rows): a visible agent's past -> occupancy ahead of it.
+
+    Batch (B rows of `drivers`):
+
+    - `past` float32 [B, Tp, 7]: the driver's past states `[x, y, yaw, vx, vy, ax, ay]` (m, m,
+      rad, m/s, m/s, m/s^2, m/s^2) in the driver's frame at t, oldest first;
+    - `past_mask` bool [B, Tp]: where `past` is valid;
+    - `gt_ogm` float32 [B, 20, 30]: true occupancy (0/1) of the driver grid (ahead of the driver);
+    - `pose_in_ego` float32 [B, 3]: the driver's pose (m, m, rad) in the ego frame at t;
+    - `frame` int64 [B] (frames row), `row` int64 [B] (global drivers row).
+
+    `min_speed_mps` > 0 drops training/val/test samples whose driver moves slower than that
+    (speed `hypot(vx, vy)` of `agents/state`, m/s); the count is in `stats["slow_dropped"]`.
+    `predict` yields every drivers row in row order, unfiltered (for `bivo fuse`).
+    Blocks are `block_rows` rows (default `cache.block_rows("drivers")`, chunk-aligned; see
+    `ArraySource`); the shuffle buffer holds `shuffle_buffer_blocks` of them. Memory per
+    loader worker: about two buffers, e.g. 2 x 4 x 65536 rows x ~0.75 kB = 400 MB at the
+    full nuScenes' chunking (a smaller `block_rows` such as 8192 cuts it, and lets more
+    workers share an epoch, at the cost of decoding the small per-row arrays' chunks again).
+    """
+
+    interval = "driver"
+    ARRAYS = ("past", "past_mask", "gt_ogm", "pose_in_ego", "frame")
+
+    def __init__(
+        self,
+        cache: str,
+        batch_size: int = 256,
+        num_workers: int = 0,
+        shuffle_buffer_blocks: int = 4,
+        in_memory: bool = False,
+        seed: int = 0,
+        split_policy: SplitPolicy = "official",
+        min_speed_mps: float = 0.0,
+        block_rows: int | None = None,
+        storage_options: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__(
+            cache, batch_size, num_workers, shuffle_buffer_blocks, in_memory, seed, split_policy, storage_options
+        )
+        self.min_speed_mps = min_speed_mps
+        self.block_rows = block_rows
+        self.save_hyperparameters()
+
+    def _make_source(self, cache: Cache) -> tuple[BlockSource, np.ndarray]:
+        source = ArraySource(
+            self.cache,
+            "drivers",
+            self.ARRAYS,
+            as_float=("gt_ogm",),
+            block_rows=self.block_rows,
+            storage_options=self.storage_options,
+        )
+        keep = np.ones(source.n_rows, bool)
+        if self.min_speed_mps > 0 and source.n_rows:
+            state = cache.agents["state"][:]  # [A, 7]; one pass, a few tens of MB for nuScenes
+            v = state[cache.drivers["agent"][:], 3:5]
+            keep = np.hypot(v[:, 0], v[:, 1]) >= self.min_speed_mps
+        self.stats["slow_dropped"] = int((~keep).sum())
+        return source, keep
+
+    def predict_dataloader(self) -> EpochLoader:
+        return self._loader("predict")
+
+
+def vehicle_categories(names: Sequence[str]) -> list[str]:
+    """The generator's default subject: `vehicle.*` categories except `vehicle.bicycle`."""
+    return [n for n in names if n.startswith("vehicle.") and n != "vehicle.bicycle"]
+
+
+def _frame_chunk(arrays: Sequence[Any]) -> int:
+    return max(int(a.chunks[0]) for a in arrays)
+
+
+class OccludedSource(BlockSource):
+    """Occluded trajectories with the grids of their frames (see `GeneratorDataModule`).
+
+    A block is the occluded rows of a chunk-aligned run of frames (as many frames as the
+    largest frame chunk of the grids read), so one read of each frame grid serves all the
+    rows of that frame. Per-row data that is small (agent, frame, category, state at t) is
+    held in memory from setup; futures and frame grids are read per block.
+    """
+
+    def __init__(
+        self,
+        location: str,
+        occ_agent: np.ndarray,
+        occ_frame: np.ndarray,
+        occ_category: np.ndarray,
+        occ_state: np.ndarray,
+        frame_bounds: np.ndarray,
+        conditioning: str,
+        storage_options: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__(location, storage_options)
+        self.occ_agent, self.occ_frame = occ_agent, occ_frame
+        self.occ_category, self.occ_state = occ_category, occ_state
+        self._bounds = frame_bounds
+        self.conditioning = conditioning
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.occ_agent)
+
+    def bounds(self) -> np.ndarray:
+        return self._bounds
+
+    def read(self, start: int, stop: int) -> Block:
+        agent, frame = self.occ_agent[start:stop], self.occ_frame[start:stop]
+        a0, a1 = int(agent[0]), int(agent[-1]) + 1  # occluded rows are in agent order
+        f0, f1 = int(frame[0]), int(frame[-1]) + 1
+        rows = {
+            "row": np.arange(start, stop, dtype=np.int64),
+            "agent": agent,
+            "frame": frame,
+            "category": self.occ_category[start:stop],
+            "state": self.occ_state[start:stop],
+            "future": self.array("agents/future")[a0:a1][agent - a0],
+            "frame_local": frame - f0,
+        }
+        shared = {"road": self.array("frames/road")[f0:f1], "obs_ogm": self.array("frames/obs_ogm")[f0:f1]}
+        if self.conditioning == "fused":
+            shared["ego_ogm"] = self.array("fused/ego_ogm")[f0:f1]
+        return Block(rows, shared)  # rows["frame_local"] indexes the shared frame grids
+
+    def collate(self, parts: Parts) -> Batch:
+        def rows(name: str) -> torch.Tensor:
+            return torch.from_numpy(take([(b.rows[name], i) for b, i in parts]))
+
+        def grids(name: str) -> torch.Tensor:
+            return torch.from_numpy(take([(b.shared[name], b.rows["frame_local"][i]) for b, i in parts]))
+
+        batch = {k: rows(k) for k in ("state", "future", "category", "frame", "row", "agent")}
+        road = grids("road")
+        torch.clamp_(road, max=1)  # codes: 0 absent, > 0 present; clamped while still uint8 (4x fewer bytes)
+        batch["road"], batch["obs_ogm"] = road, grids("obs_ogm")  # uint8 until finish
+        if self.conditioning == "fused":
+            batch["cond"] = grids("ego_ogm")[:, None]
+        return batch
+
+    def finish(self, batch: Batch) -> Batch:
+        state, future = batch.pop("state"), batch.pop("future")
+        traj_state = torch.cat([state[:, None], future], dim=1)
+        codes = batch.pop("obs_ogm")
+        obs = as_float32(codes).masked_fill_(codes == 2, float(OBS_PROBABILITY[2]))  # 0, 1 stay; occluded: 0.5
+        road = as_float32(batch["road"])
+        if self.conditioning == "fused":
+            batch["cond"] = as_float32(batch["cond"])
+        elif self.conditioning == "obs":
+            batch["cond"] = obs[:, None].clone()
+        elif self.conditioning == "none":
+            batch["cond"] = torch.zeros((len(obs), 1, *obs.shape[1:]), dtype=torch.float32)
+        batch.update(
+            traj=traj_state[..., :2].contiguous(),
+            traj_state=traj_state,
+            category=batch["category"].long(),
+            road=road,
+            obs=obs,
+        )
+        return batch
+
+
+class GeneratorDataModule(_BlockDataModule):
+    """Occluded trajectories (`occluded` rows) with a full future, for the trajectory generator.
+
+    Samples are agents whose trajectory starts in occluded space, whose `agents/future_mask`
+    is all true, and whose category is in `categories` (default: `vehicle_categories`, the
+    paper's subject). Batch (B rows), all in the ego frame at t of the sample's frame:
+
+    - `traj` float32 [B, Tf+1, 2]: position (m) at t, then the Tf future positions;
+    - `traj_state` float32 [B, Tf+1, 7]: the full states `[x, y, yaw, vx, vy, ax, ay]`;
+    - `category` int64 [B]: code into the cache's `category_names`;
+    - `road` float32 [B, C, H, W]: the frame's map layers (0/1), channels `road_channels`;
+    - `cond` float32 [B, 1, H, W]: the conditioning occupancy: `fused/ego_ogm` (M_ego of
+      `bivo fuse`) for `"fused"`, the line-of-sight grid as probabilities for `"obs"`,
+      zeros for `"none"`;
+    - `obs` float32 [B, H, W]: `frames/obs_ogm` as probabilities: 0 free, 1 occupied, 0.5
+      occluded (samplers need the occluded mask);
+    - `frame` int64, `row` int64 (occluded row), `agent` int64 (agents row).
+
+    A block is the occluded rows of `frames_per_block` frames (default: the largest chunk of
+    the frame grids read, so each grid chunk is decoded once per epoch); the buffer holds
+    `shuffle_buffer_blocks` blocks. Memory per loader worker: about two buffers of frame
+    grids, e.g. 2 x 16 x 64 frames x ~83 kB (road, obs, fused at 80 x 80) = 170 MB.
+    """
+
+    interval = "occluded"
+
+    def __init__(
+        self,
+        cache: str,
+        batch_size: int = 128,
+        num_workers: int = 0,
+        shuffle_buffer_blocks: int = 16,
+        in_memory: bool = False,
+        seed: int = 0,
+        split_policy: SplitPolicy = "official",
+        conditioning: Conditioning = "fused",
+        categories: list[str] | None = None,
+        frames_per_block: int | None = None,
+        storage_options: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__(
+            cache, batch_size, num_workers, shuffle_buffer_blocks, in_memory, seed, split_policy, storage_options
+        )
+        if conditioning not in ("fused", "obs", "none"):
+            raise BivoError(f"unknown conditioning {conditioning!r} (choose fused, obs or none)")
+        self.conditioning = conditioning
+        self.categories = categories
+        self.frames_per_block = frames_per_block
+        self.category_names: list[str] = []
+        self.save_hyperparameters()
+
+    def _make_source(self, cache: Cache) -> tuple[BlockSource, np.ndarray]:
+        grids = [cache.frames["road"], cache.frames["obs_ogm"]]
+        if self.conditioning == "fused":
+            if cache.fused is None or "ego_ogm" not in cache.fused:
+                raise BivoError(f"{self.cache}: no fused/ego_ogm for conditioning 'fused'; run bivo fuse first")
+            grids.append(cache.fused["ego_ogm"])
+        self.category_names = list(cache.attrs["category_names"])
+        wanted = vehicle_categories(self.category_names) if self.categories is None else list(self.categories)
+        unknown = sorted(set(wanted) - set(self.category_names))
+        if unknown:
+            raise BivoError(
+                f"{self.cache}: unknown categories {', '.join(unknown)} (known: {', '.join(self.category_names)})"
+            )
+        codes = np.array([self.category_names.index(n) for n in wanted], np.int64)
+
+        occ_agent = cache.occluded["agent"][:]
+        start, stop = cache.frames["occluded_start"][:], cache.frames["occluded_stop"][:]
+        occ_frame = np.repeat(np.arange(len(start), dtype=np.int64), stop - start)
+        category = cache.agents["category"][:][occ_agent]
+        full = cache.agents["future_mask"][:][occ_agent].all(axis=1)
+        state = cache.agents["state"][:][occ_agent]
+        keep = full & np.isin(category, codes)
+        self.stats.update(
+            occluded=len(occ_agent), partial_future=int((~full).sum()), other_category=int((full & ~keep).sum())
+        )
+
+        per_block = self.frames_per_block or _frame_chunk(grids)
+        frame_starts = np.arange(0, len(start), per_block)
+        bounds = np.unique(np.append(start[frame_starts], len(occ_agent))).astype(np.int64)
+        source = OccludedSource(
+            self.cache, occ_agent, occ_frame, category, state, bounds, self.conditioning, self.storage_options
+        )
+        return source, keep

@@ -1,0 +1,145 @@
+"""`bivo fuse`: write M_ego (`fused/ego_ogm`) into a cache from a DriverSensor checkpoint.
+
+For every frame, each visible driver's predicted 20 x 30 grid (the prior's most likely
+class) is fused into the ego grid with Dempster-Shafer (`bivo.models.fusion.fuse`); driver
+evidence only fills cells the ego sees as occluded. Frames are processed in blocks aligned
+with the `fused/ego_ogm` chunks, so a block is written whole or not at all:
+
+- the group is built as `fused_partial/` with a `block_done` array marking finished blocks;
+  an interrupted run with the same checkpoint and fusion parameters resumes from there;
+- when every block is done, `block_done` is dropped, `complete: true` is set and the group
+  is renamed to `fused/`
+  (after moving an old `fused/` aside, which needs `--overwrite` if it came from another
+  checkpoint), and the cache's consolidated metadata is rewritten.
+
+Attributes of `fused`: `checkpoint_sha256` (first 16 hex of the file's sha256),
+`checkpoint_name`, `fusion` (the FusionConfig), `model_hparams`, `complete`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import warnings
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+from tqdm import tqdm
+from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
+
+from bivo.data.cache import open_cache
+from bivo.errors import BivoError
+from bivo.models.fusion import FusionConfig, fuse
+
+BLOCK_FRAMES = 64
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def load_driver_sensor(checkpoint: str | Path):
+    """The DriverSensor LightningModule of a Lightning checkpoint, in eval mode on the CPU."""
+    from bivo.models.driver_sensor import DriverSensor
+
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise BivoError(f"--checkpoint {path} does not exist")
+    try:
+        model = DriverSensor.load_from_checkpoint(str(path), map_location="cpu")
+    except (KeyError, RuntimeError, TypeError, ValueError) as err:
+        raise BivoError(f"--checkpoint {path} is not a DriverSensor checkpoint ({type(err).__name__})") from None
+    return model.eval()
+
+
+def _create(root: zarr.Group, name: str, n: int, shape: tuple[int, int], attrs: dict) -> zarr.Group:
+    g = root.create_group(name, overwrite=True, attributes=attrs)
+    g.create_array("ego_ogm", shape=(n, *shape), chunks=(BLOCK_FRAMES, *shape), dtype="float32",
+                   dimension_names=("frame", "row", "col"), fill_value=0.5,
+                   compressors=[BloscCodec(cname="zstd", clevel=5, shuffle=BloscShuffle.shuffle), Crc32cCodec()],
+                   config={"write_empty_chunks": True})
+    n_blocks = -(-n // BLOCK_FRAMES)
+    g.create_array("block_done", shape=(n_blocks,), chunks=(max(n_blocks, 1),), dtype="bool",
+                   dimension_names=("block",), fill_value=False)
+    return g
+
+
+def fuse_cache(cache: str | Path, checkpoint: str | Path, cfg: FusionConfig | None = None, overwrite: bool = False,
+               batch_drivers: int = 4096, progress: bool = True) -> dict:
+    """Writes `fused/ego_ogm` [N, H, W] float32 (P(occupied)) into a local cache. Returns the attrs."""
+    cfg = cfg or FusionConfig()
+    path = Path(cache)
+    if "://" in str(cache):
+        raise BivoError("bivo fuse writes into a local cache path, not a URL")
+    c = open_cache(path)
+    ck_hash = file_sha256(checkpoint)
+    model = load_driver_sensor(checkpoint)
+    want = {"checkpoint_sha256": ck_hash, "checkpoint_name": Path(checkpoint).name, "fusion": asdict(cfg),
+            "model_hparams": json.loads(json.dumps(dict(model.hparams), default=str)), "complete": False}
+    root = zarr.open_group(str(path), mode="r+")
+    if c.fused is not None:
+        old = dict(c.fused.attrs)
+        same = old.get("checkpoint_sha256") == ck_hash and old.get("fusion") == want["fusion"]
+        if same and old.get("complete"):
+            return old
+        if not overwrite:
+            raise BivoError(f"{path} already holds fused/ego_ogm from checkpoint {old.get('checkpoint_name')!r} "
+                            f"({old.get('checkpoint_sha256')}); pass --overwrite to replace it")
+    N, (H, W) = c.n_frames, c.ego_grid.shape
+    part = None
+    if (path / "fused_partial").is_dir():
+        g = zarr.open_group(str(path / "fused_partial"), mode="r+")
+        a = dict(g.attrs)
+        if a.get("checkpoint_sha256") == ck_hash and a.get("fusion") == want["fusion"] \
+                and g["ego_ogm"].shape[0] == N:
+            part = g  # resume
+    if part is None:
+        part = _create(root, "fused_partial", N, (H, W), want)
+    done = part["block_done"][:]
+    d_start, d_stop = c.frames["driver_start"][:], c.frames["driver_stop"][:]
+    ego_grid, driver_grid = c.ego_grid, c.driver_grid
+    bar = tqdm(total=len(done), initial=int(done.sum()), desc="fuse", unit="block", disable=not progress)
+    with torch.no_grad():
+        for b in np.flatnonzero(~done):
+            f0, f1 = b * BLOCK_FRAMES, min(N, (b + 1) * BLOCK_FRAMES)
+            obs = torch.from_numpy(c.frames["obs_ogm"][f0:f1])
+            r0, r1 = int(d_start[f0]), int(d_stop[f1 - 1])
+            probs = []
+            for s in range(r0, r1, batch_drivers):
+                e = min(r1, s + batch_drivers)
+                past = torch.from_numpy(c.drivers["past"][s:e])
+                mask = torch.from_numpy(c.drivers["past_mask"][s:e])
+                probs.append(model.predict_ogm(past, mask))
+            h, w = driver_grid.shape
+            probs_t = torch.cat(probs) if probs else torch.zeros(0, h, w)
+            poses = torch.from_numpy(c.drivers["pose_in_ego"][r0:r1].astype(np.float32))
+            fidx = torch.from_numpy(c.drivers["frame"][r0:r1].astype(np.int64) - f0)
+            fused = fuse(obs, probs_t, poses, fidx, ego_grid, driver_grid, cfg)
+            part["ego_ogm"][f0:f1] = fused.numpy().astype(np.float32)
+            done[b] = True
+            part["block_done"][:] = done
+            bar.update(1)
+    bar.close()
+    part.attrs["complete"] = True
+    shutil.rmtree(path / "fused_partial" / "block_done")  # resume bookkeeping, not part of the schema
+    # Publish: the finished group replaces any old one, then metadata is consolidated again.
+    old_dir, new_dir, aside = path / "fused", path / "fused_partial", path / "fused.previous"
+    if old_dir.exists():
+        if aside.exists():
+            shutil.rmtree(aside)
+        old_dir.rename(aside)
+    new_dir.rename(old_dir)
+    if aside.exists():
+        shutil.rmtree(aside)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        zarr.consolidate_metadata(str(path))
+    return dict(zarr.open_group(str(path / "fused"), mode="r").attrs)

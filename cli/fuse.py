@@ -1,0 +1,32 @@
+"""`bivo fuse`: DriverSensor outputs fused into M_ego for every frame of a cache."""
+
+from __future__ import annotations
+
+import json
+
+from bivo.models.fusion import FusionConfig
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("fuse", help="write fused/ego_ogm (M_ego) into a cache from a DriverSensor checkpoint",
+                       description="Predict every driver sample's occupancy with a DriverSensor checkpoint and "
+                                   "fuse them per frame (Dempster-Shafer) into fused/ego_ogm.")
+    p.add_argument("--cache", required=True, help="a local cache made by bivo preprocess")
+    p.add_argument("--checkpoint", required=True, help="a DriverSensor checkpoint (.ckpt) from bivo fit")
+    p.add_argument("--evidence", type=float, default=FusionConfig().evidence,
+                   help="mass a driver's prediction carries (default 0.95; the rest is ignorance)")
+    p.add_argument("--overwrite", action="store_true", help="replace fused/ from another checkpoint")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from bivo.errors import BivoError
+    from bivo.models.fused_cache import fuse_cache
+
+    if not 0.0 < args.evidence <= 1.0:
+        raise BivoError(f"--evidence must be in (0, 1], got {args.evidence}")
+    attrs = fuse_cache(args.cache, args.checkpoint, FusionConfig(evidence=args.evidence), overwrite=args.overwrite,
+                       progress=not args.quiet)
+    print(json.dumps({k: attrs[k] for k in ("checkpoint_name", "checkpoint_sha256", "fusion", "complete")}))
+    return 0
