@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 
 from bivo.data import preprocess as P
-from bivo.data.cache import build_cache, open_cache
 from bivo.data.cache import build as build_mod
+from bivo.data.cache import build_cache, open_cache
 from bivo.data.config import PreprocessConfig
 
 

@@ -20,6 +20,12 @@ SUBCOMMANDS = ("fit", "validate", "test", "predict")
 # Short name -> (LightningModule, its DataModule, default DataModule arguments).
 MODELS: dict[str, tuple[str, str, dict]] = {
     "driver-sensor": ("bivo.models.driver_sensor.DriverSensor", "bivo.data.datamodules.DriverSensorDataModule", {}),
+    "generator": ("bivo.models.generator.BiVOGenerator", "bivo.data.datamodules.GeneratorDataModule",
+                  {"conditioning": "fused"}),
+    "traj-cvae": ("bivo.models.generator.TrajectoryCVAE", "bivo.data.datamodules.GeneratorDataModule",
+                  {"conditioning": "obs"}),
+    "simple-cvae": ("bivo.models.generator.SimpleCVAE", "bivo.data.datamodules.GeneratorDataModule",
+                    {"conditioning": "none"}),
 }
 
 
@@ -48,9 +54,11 @@ def _resolve(argv: list[str]) -> tuple[list[str], str]:
             raise BivoError(f"unknown --model {value!r}; available: {', '.join(MODELS)} (or a class path)")
         out.append(f"{key}={value}")
     if name and not has_data:
-        # Before any --data.X option: jsonargparse needs the class first.
+        # Before any --data.X option: jsonargparse needs the class first; then the
+        # DataModule arguments the model requires (the user's own, later, win).
         first = next((i for i, a in enumerate(out) if a.startswith("--data.")), len(out))
-        out.insert(first, f"--data={MODELS[name][1]}")
+        defaults = [f"--data.{k}={v}" for k, v in MODELS[name][2].items()]
+        out[first:first] = [f"--data={MODELS[name][1]}", *defaults]
     return out, name or "model"
 
 

@@ -54,12 +54,15 @@ def test_loss_terms_match_an_independent_computation():
     assert out["loss"].item() == pytest.approx(expect.item(), rel=1e-4)
 
 
-def test_prediction_is_the_prior_argmax_decoding():
+def test_prediction_is_the_prior_mixture_or_argmax():
     torch.manual_seed(1)
-    m = DriverSensor(num_classes=5, lstm_hidden=8, enc_channels=8, dec_hidden=16).eval()
     b = _batch(6)
-    k = m.net.prior_logits(b["past"], b["past_mask"]).argmax(1)
-    expect = torch.sigmoid(m.net.decode_all()[k])
+    m = DriverSensor(num_classes=5, lstm_hidden=8, enc_channels=8, dec_hidden=16, inference="argmax").eval()
+    p = torch.softmax(m.net.prior_logits(b["past"], b["past_mask"]), 1)
+    dec = torch.sigmoid(m.net.decode_all())
+    torch.testing.assert_close(m.predict_ogm(b["past"], b["past_mask"]), dec[p.argmax(1)])
+    m.hparams.inference = "mixture"
+    expect = sum(p[:, k, None, None] * dec[k] for k in range(5))
     torch.testing.assert_close(m.predict_ogm(b["past"], b["past_mask"]), expect)
 
 
@@ -83,7 +86,7 @@ def test_learns_a_planted_cue():
         opt.step()
     with torch.no_grad():
         pred = m.eval().predict_ogm(past, mask)
-    assert pred[brake, 9:11, 2:7].mean() > 0.3 > 0.05 > pred[~brake, 9:11, 2:7].mean()
+    assert pred[brake, 9:11, 2:7].mean() > 0.3 > 0.1 > pred[~brake, 9:11, 2:7].mean()
 
 
 def test_metrics_by_hand():

@@ -24,7 +24,9 @@ latent classes in the beginning of training"; a loss that is minimised maximises
 entropy only with a minus sign, so bivo subtracts the entropy of the batch-averaged posterior
 (see docs/models.md).
 
-Inference (what `bivo fuse` uses) decodes the most likely class of the prior p(z | x).
+Inference (what `bivo fuse` uses) is the prior's expected grid, E_{p(z|x)}[p(M|z)], by default
+(`inference="mixture"`); `inference="argmax"` decodes the prior's most likely class, as People
+as Sensors do. On the synthetic data the mixture has the lower error (docs/models.md).
 """
 
 from __future__ import annotations
@@ -107,10 +109,17 @@ class DriverSensorNet(nn.Module):
         eye = torch.eye(self.num_classes, device=self.prior_head.weight.device)
         return self.decode_logits(eye)
 
-    def forward(self, past: Tensor, past_mask: Tensor) -> Tensor:
-        """Occupancy probabilities [B, 20, 30] of the prior's most likely class (inference)."""
-        k = self.prior_logits(past, past_mask).argmax(dim=1)
-        return torch.sigmoid(self.decode_all()[k])
+    def forward(self, past: Tensor, past_mask: Tensor, mixture: bool = True) -> Tensor:
+        """Occupancy probabilities [B, 20, 30] from the past (inference).
+
+        mixture=True: the prior's expected grid, sum_k p(k | x) sigmoid(decoder(k)), which is
+        calibrated; False: the grid of the prior's most likely class (People as Sensors).
+        """
+        logits = self.prior_logits(past, past_mask)
+        dec = torch.sigmoid(self.decode_all())
+        if mixture:
+            return torch.einsum("bk,khw->bhw", torch.softmax(logits, dim=1), dec)
+        return dec[logits.argmax(dim=1)]
 
 
 def _entropy(p: Tensor, dim: int = -1) -> Tensor:
@@ -136,13 +145,17 @@ class DriverSensor(L.LightningModule):
         beta_center: training fraction at which beta = 0.5 (sigmoid annealing 0 -> 1).
         beta_width: training fraction over which beta rises (sigmoid temperature).
         past_steps, lstm_hidden, enc_channels, dec_hidden: network sizes.
+        inference: "mixture" (the prior's expected grid, default) or "argmax" (its most
+            likely class's grid) for `predict_ogm`, `bivo fuse` and the export.
     """
 
     def __init__(self, num_classes: int = 100, lr: float = 1e-3, pos_weight: float | None = 1.0,
                  mi_weight: float = 10.0, entropy_weight: float = 100.0, beta_center: float = 0.3,
                  beta_width: float = 0.05, past_steps: int = 4,
-                 lstm_hidden: int = 32, enc_channels: int = 32, dec_hidden: int = 400):
+                 lstm_hidden: int = 32, enc_channels: int = 32, dec_hidden: int = 400, inference: str = "mixture"):
         super().__init__()
+        if inference not in ("mixture", "argmax"):
+            raise ValueError(f"inference must be mixture or argmax, got {inference!r}")
         self.save_hyperparameters()
         self.net = DriverSensorNet(past_steps=past_steps, num_classes=num_classes, lstm_hidden=lstm_hidden,
                                    enc_channels=enc_channels, dec_hidden=dec_hidden)
@@ -181,8 +194,8 @@ class DriverSensor(L.LightningModule):
                 "active_classes": torch.tensor(float(active)), "log_p": log_p, "dec": dec}
 
     def predict_ogm(self, past: Tensor, past_mask: Tensor) -> Tensor:
-        """Occupancy probabilities [B, 20, 30] of the prior's most likely class."""
-        return self.net(past, past_mask)
+        """Occupancy probabilities [B, 20, 30] (see `inference`)."""
+        return self.net(past, past_mask, mixture=self.hparams.get("inference", "mixture") == "mixture")
 
     # -- the Lightning hooks --------------------------------------------------------------
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
@@ -198,7 +211,11 @@ class DriverSensor(L.LightningModule):
     def _eval_step(self, batch: dict[str, Tensor], stage: str) -> None:
         out = self.losses(batch, beta=1.0)
         bs = batch["past"].shape[0]
-        pred = torch.sigmoid(out["dec"][out["log_p"].argmax(1)])  # prior's most likely class
+        dec = torch.sigmoid(out["dec"])
+        if self.hparams.get("inference", "mixture") == "mixture":
+            pred = torch.einsum("bk,khw->bhw", out["log_p"].exp(), dec)
+        else:
+            pred = dec[out["log_p"].argmax(1)]
         gt = batch["gt_ogm"].float()
         occ, free = gt > 0.5, gt < 0.5
         occ_acc = ((pred >= 0.6) & occ).sum() / occ.sum().clamp_min(1)

@@ -82,12 +82,14 @@ def fuse_cache(cache: str | Path, checkpoint: str | Path, cfg: FusionConfig | No
     c = open_cache(path)
     ck_hash = file_sha256(checkpoint)
     model = load_driver_sensor(checkpoint)
+    hparams = {"inference": "mixture", **json.loads(json.dumps(dict(model.hparams), default=str))}
     want = {"checkpoint_sha256": ck_hash, "checkpoint_name": Path(checkpoint).name, "fusion": asdict(cfg),
-            "model_hparams": json.loads(json.dumps(dict(model.hparams), default=str)), "complete": False}
+            "model_hparams": hparams, "complete": False}
     root = zarr.open_group(str(path), mode="r+")
-    if c.fused is not None:
+    if c.fused is not None and (path / "fused").is_dir():
         old = dict(c.fused.attrs)
-        same = old.get("checkpoint_sha256") == ck_hash and old.get("fusion") == want["fusion"]
+        same = old.get("checkpoint_sha256") == ck_hash and old.get("fusion") == want["fusion"] and \
+            old.get("model_hparams", {}).get("inference") == hparams["inference"]
         if same and old.get("complete"):
             return old
         if not overwrite:

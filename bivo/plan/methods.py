@@ -1,0 +1,610 @@
+"""The planners of Table II: how each builds the agent set of the collision term.
+
+Every method turns a :class:`FrameBatch` (B frames, ego frame at t, everything the replay read
+from the cache or recomputed for a replayed ego pose) into an :class:`AgentSet` for
+:meth:`bivo.plan.Planner.plan`:
+
+- :class:`Oracle` ("nuScenes Oracle"): every agent's true future, visible or not, weight 1;
+- :class:`OcclusionAgnostic`: the visible agents' true futures only (the paper's pi_k = 0);
+- :class:`SampledMethod`: the visible agents' true futures (weight 1) plus K trajectories
+  sampled from an :class:`OcclusionModel`, weighted ``pi_e / K`` each (the paper's
+  ``pi_k = pi_e / K``). BiVO and the Trajectory CVAE are instances with exported generator
+  artifacts; the DriverSensor heuristic is one with :class:`DriverSensorHeuristic`, and
+  :class:`ReplayOcclusionModel` is a test double that "samples" the hidden agents' truth.
+
+An :class:`OcclusionModel` sees a dict of tensors (:meth:`FrameBatch.model_inputs`): the grids
+``obs_ogm`` (codes 0 free, 1 occupied, 2 occluded), ``road``, ``fused`` (``fused/ego_ogm``, M_ego)
+where the cache has it, ``lanes``/``lanes_mask``, the ego state and the visible agents. Keys
+starting with ``truth_`` hold the hidden agents too; only test doubles may read them.
+
+Also here: :func:`estimate_pi_e` (the prior that any occluded agent exists) and
+:func:`estimate_typical_speed` (the DriverSensor heuristic's speed), both from the training
+split of a cache. This module imports torch, numpy and ``bivo.plan``; the cache reader is
+imported inside the functions that read a cache (``bivo.plan`` must stay importable without
+it, see ``tests/test_plan_planner.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from bivo.data.grid import GridSpec
+from bivo.plan.lanes import LaneRows, interpolate_rows, project_onto_rows
+
+#: ``frames/obs_ogm`` code of occluded space.
+OCCLUDED_CODE = 2
+
+#: Scene splits of the official policy (as ``bivo.data.datamodules``, which imports Lightning).
+TRAIN_SPLITS = ("train", "mini_train")
+VAL_SPLITS = ("val", "mini_val")
+HOLDOUT_EVERY = 5
+
+
+def split_scene_rows(scene_splits: Sequence[str] | np.ndarray, policy: str = "official") -> dict[str, np.ndarray]:
+    """Scene rows of ``train``, ``val``, ``test`` (and ``all``): ``bivo.data.datamodules.split_scenes``.
+
+    The same rule, restated here because ``bivo.plan`` must not import Lightning (a test checks
+    that both agree): train = split ``train``/``mini_train``; the official val scenes alternate
+    into val (even positions) and test (odd positions); without val scenes every 5th train
+    scene is held out and alternates likewise (``"holdout"``).
+    """
+    splits = np.asarray(scene_splits, dtype=object)
+    train = np.flatnonzero(np.isin(splits, TRAIN_SPLITS)).astype(np.int64)
+    official_val = np.flatnonzero(np.isin(splits, VAL_SPLITS)).astype(np.int64)
+    if policy == "official" and len(official_val):
+        pool = official_val
+    elif policy in ("official", "holdout"):
+        held = np.zeros(len(train), bool)
+        held[HOLDOUT_EVERY - 1 :: HOLDOUT_EVERY] = True
+        pool, train = train[held], train[~held]
+    else:
+        raise ValueError(f"unknown split policy {policy!r} (choose official or holdout)")
+    return {
+        "train": train,
+        "val": pool[0::2],
+        "test": pool[1::2],
+        "all": np.arange(len(splits), dtype=np.int64),
+    }
+
+
+def generator_categories(names: Sequence[str]) -> list[str]:
+    """The generator's subject: ``vehicle.*`` except ``vehicle.bicycle`` (as ``GeneratorDataModule``)."""
+    return [n for n in names if n.startswith("vehicle.") and n != "vehicle.bicycle"]
+
+
+# --------------------------------------------------------------------------------------------
+# Frames and agent sets
+
+
+@dataclass
+class FrameBatch:
+    """B frames as the planner and the occlusion models see them (ego frame at t; m, rad).
+
+    ``ego_state`` [B, 7] (x = y = yaw = 0 at the ego's own pose), ``goal`` [B, 7] the true ego
+    state at t+T, ``lanes`` [B, L, P, 3] / ``lanes_mask`` [B, L, P]. Agents, padded to N:
+    ``agents_xy`` [B, N, K, 2] positions at t, t+dt, ..., t+T (K = 11) with ``agents_mask``
+    [B, N, K] (False for padding and unknown states), ``agents_state`` [B, N, 7] at t,
+    ``agents_size`` [B, N, 2] (width, length), ``agents_category`` [B, N] long,
+    ``agents_visible`` [B, N] bool (line of sight from the ego), ``agents_valid`` [B, N] (False:
+    padding), ``agents_instance`` [B, N] long (instance rows, -1 padding). Grids on the ego grid:
+    ``obs_ogm`` [B, H, W] uint8 codes, ``road`` [B, C, H, W] uint8, ``fused`` [B, H, W] float
+    (M_ego) or None. ``frame`` [B] and ``scene`` [B] long are the cache rows of the logged frames.
+    """
+
+    ego_state: Tensor
+    goal: Tensor
+    lanes: Tensor
+    lanes_mask: Tensor
+    agents_xy: Tensor
+    agents_mask: Tensor
+    agents_state: Tensor
+    agents_size: Tensor
+    agents_category: Tensor
+    agents_visible: Tensor
+    agents_valid: Tensor
+    agents_instance: Tensor
+    obs_ogm: Tensor
+    road: Tensor
+    fused: Tensor | None
+    frame: Tensor
+    scene: Tensor
+    extra: dict[str, Tensor] = field(default_factory=dict)
+
+    @property
+    def size(self) -> int:
+        return int(self.ego_state.shape[0])
+
+    @property
+    def visible_mask(self) -> Tensor:
+        """[B, N, K]: the states of visible agents (what a non-oracle planner may use)."""
+        return self.agents_mask & self.agents_visible[..., None]
+
+    @property
+    def hidden(self) -> Tensor:
+        """[B, N] bool: real agents that are not visible."""
+        return self.agents_valid & ~self.agents_visible
+
+    @property
+    def hidden_mask(self) -> Tensor:
+        """[B, N, K]: the states of hidden agents."""
+        return self.agents_mask & self.hidden[..., None]
+
+    def model_inputs(self) -> dict[str, Tensor]:
+        """The dict an :class:`OcclusionModel` samples from (module docstring)."""
+        out = {
+            "obs_ogm": self.obs_ogm,
+            "road": self.road,
+            "lanes": self.lanes,
+            "lanes_mask": self.lanes_mask,
+            "ego_state": self.ego_state,
+            "visible_xy": self.agents_xy,
+            "visible_mask": self.visible_mask,
+            "visible_state": self.agents_state,
+            "visible_size": self.agents_size,
+            "visible_category": self.agents_category,
+            "visible_valid": self.agents_valid & self.agents_visible,
+            "frame": self.frame,
+            # Test doubles only: the truth, hidden agents included.
+            "truth_xy": self.agents_xy,
+            "truth_mask": self.agents_mask,
+            "truth_visible": self.agents_visible,
+            "truth_valid": self.agents_valid,
+        }
+        if self.fused is not None:
+            out["fused"] = self.fused
+        out.update(self.extra)
+        return out
+
+
+@dataclass
+class AgentSet:
+    """Agents of the collision term: ``xy`` [B, M, K, 2], ``mask`` [B, M, K], ``weight`` [B, M].
+
+    ``samples_xy`` [B, S, K, 2] / ``samples_mask`` [B, S, K]: the sampled occluded trajectories
+    among them (for figures), or None.
+    """
+
+    xy: Tensor
+    mask: Tensor
+    weight: Tensor
+    samples_xy: Tensor | None = None
+    samples_mask: Tensor | None = None
+
+
+class OcclusionModel(ABC):
+    """Samples trajectories of possibly occluded agents for B frames.
+
+    :meth:`sample` gets :meth:`FrameBatch.model_inputs` and returns ``(xy, mask)``: ``xy``
+    [B, K, 11, 2] positions at t .. t+T in the ego frame at t, ``mask`` [B, K, 11] (False:
+    no sample / state). It may return a third tensor ``mass`` [B, K] (>= 0): the share of the
+    existence prior each sample carries; without it every valid sample gets ``1 / K_b``
+    (the paper's ``pi_k = pi_e / K``).
+    """
+
+    name: str = "occlusion model"
+    #: Whether :meth:`sample` reads ``fused`` (M_ego); the replay checks that the cache has it.
+    needs_fused: bool = False
+
+    @abstractmethod
+    def sample(self, frames_batch: dict[str, Tensor]) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
+        """(xy [B, K, 11, 2], mask [B, K, 11]) or (xy, mask, mass [B, K]); see the class docstring."""
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready settings, recorded in the results."""
+        return {"model": type(self).__name__}
+
+
+class Method(ABC):
+    """A planner setup of Table II: a name and how it builds the agent set."""
+
+    name: str
+    needs_fused: bool = False
+    #: True for methods whose samples are random (the replay seeds torch once per run).
+    stochastic: bool = False
+
+    @abstractmethod
+    def agent_set(self, batch: FrameBatch) -> AgentSet:
+        """The agents (and weights) the planner costs collisions against."""
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.name, "kind": type(self).__name__}
+
+
+class Oracle(Method):
+    """Every agent's true future, visible or not, weight 1 (the hindsight cost's own agent set)."""
+
+    def __init__(self, name: str = "Oracle") -> None:
+        self.name = name
+
+    def agent_set(self, batch: FrameBatch) -> AgentSet:
+        w = batch.agents_valid.to(batch.agents_xy.dtype)
+        return AgentSet(batch.agents_xy, batch.agents_mask, w)
+
+
+class OcclusionAgnostic(Method):
+    """Only the visible agents' true futures (pi_k = 0 for anything occluded)."""
+
+    def __init__(self, name: str = "Occlusion agnostic") -> None:
+        self.name = name
+
+    def agent_set(self, batch: FrameBatch) -> AgentSet:
+        w = (batch.agents_valid & batch.agents_visible).to(batch.agents_xy.dtype)
+        return AgentSet(batch.agents_xy, batch.visible_mask, w)
+
+
+def start_in_occluded(xy0: Tensor, obs_ogm: Tensor, grid: GridSpec) -> Tensor:
+    """[B, K] bool: whether positions ``xy0`` [B, K, 2] (ego frame) lie in an occluded cell of ``obs_ogm``."""
+    b, h, w = obs_ogm.shape
+    res = grid.resolution_m
+    col = torch.floor((xy0[..., 0] - grid.x_min) / res)
+    row = torch.floor((grid.y_max - xy0[..., 1]) / res)
+    finite = torch.isfinite(col) & torch.isfinite(row)
+    inside = finite & (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    r = torch.where(inside, row, torch.zeros_like(row)).long()
+    c = torch.where(inside, col, torch.zeros_like(col)).long()
+    flat = obs_ogm.reshape(b, h * w)
+    code = flat.gather(1, (r * w + c).reshape(b, -1)).reshape(r.shape)
+    return inside & (code == OCCLUDED_CODE)
+
+
+class SampledMethod(Method):
+    """Visible agents' true futures + K samples of ``model``, each weighted ``pi_e * mass_k``.
+
+    ``mass_k`` is ``1 / K_b`` (K_b the frame's valid samples; the paper's ``pi_k = pi_e / K``)
+    unless the model returns its own. With ``start_filter`` (the paper: "generated trajectories
+    that ... begin on a non-occluded area are filtered out") samples whose position at t is not
+    in an occluded cell of ``obs_ogm`` are dropped before K_b is counted; it needs ``grid``.
+    ``max_samples`` keeps the first that many samples (None: all).
+    """
+
+    stochastic = True
+
+    def __init__(
+        self,
+        name: str,
+        model: OcclusionModel,
+        pi_e: float,
+        start_filter: bool = True,
+        grid: GridSpec | None = None,
+        max_samples: int | None = None,
+    ) -> None:
+        if not (pi_e >= 0 and math.isfinite(pi_e)):
+            raise ValueError(f"pi_e must be a finite number >= 0, got {pi_e}")
+        if start_filter and grid is None:
+            raise ValueError("start_filter needs the ego grid (grid=cache.ego_grid)")
+        self.name = name
+        self.model = model
+        self.pi_e = float(pi_e)
+        self.start_filter = start_filter
+        self.grid = grid
+        self.max_samples = max_samples
+        self.needs_fused = bool(getattr(model, "needs_fused", False))
+
+    def samples(self, batch: FrameBatch) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The model's samples after filtering: xy [B, K, T, 2], mask [B, K, T], mass [B, K] or None."""
+        out = self.model.sample(batch.model_inputs())
+        if len(out) == 3:
+            xy, mask, mass = out
+        else:
+            (xy, mask), mass = out, None
+        dtype, dev = batch.agents_xy.dtype, batch.agents_xy.device
+        xy = xy.to(device=dev, dtype=dtype)
+        mask = mask.to(dev).bool()
+        b, t = batch.size, batch.agents_xy.shape[2]
+        if xy.dim() != 4 or xy.shape[0] != b or xy.shape[2] != t or xy.shape[3] != 2:
+            raise ValueError(f"{self.name}: model samples must be [B={b}, K, {t}, 2], got {tuple(xy.shape)}")
+        if tuple(mask.shape) != tuple(xy.shape[:3]):
+            raise ValueError(f"{self.name}: sample mask must be {tuple(xy.shape[:3])}, got {tuple(mask.shape)}")
+        if self.max_samples is not None:
+            xy, mask = xy[:, : self.max_samples], mask[:, : self.max_samples]
+            mass = mass[:, : self.max_samples] if mass is not None else None
+        mask = mask & torch.isfinite(xy).all(-1)
+        if self.start_filter:
+            ok = start_in_occluded(xy[:, :, 0], batch.obs_ogm.to(dev), self.grid) & mask[:, :, 0]
+            mask = mask & ok[..., None]
+        if mass is not None:
+            mass = mass.to(device=dev, dtype=dtype)
+        return xy, mask, mass
+
+    def agent_set(self, batch: FrameBatch) -> AgentSet:
+        xy, mask, mass = self.samples(batch)
+        alive = mask.any(-1)  # [B, K]
+        if mass is None:
+            k = alive.sum(1, keepdim=True).clamp_min(1).to(xy.dtype)
+            sw = torch.where(alive, self.pi_e / k, torch.zeros_like(xy[..., 0, 0]))
+        else:
+            sw = torch.where(alive, self.pi_e * mass, torch.zeros_like(mass))
+        vw = (batch.agents_valid & batch.agents_visible).to(xy.dtype)
+        return AgentSet(
+            torch.cat([batch.agents_xy, xy], 1),
+            torch.cat([batch.visible_mask, mask], 1),
+            torch.cat([vw, sw], 1),
+            samples_xy=xy,
+            samples_mask=mask,
+        )
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "kind": type(self).__name__,
+            "pi_e": self.pi_e,
+            "start_filter": self.start_filter,
+            "max_samples": self.max_samples,
+            **{f"model_{k}": v for k, v in self.model.describe().items()},
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# Occlusion models without learning
+
+
+class ReplayOcclusionModel(OcclusionModel):
+    """Test double: the "samples" are the true futures of the hidden agents (``truth_*`` inputs).
+
+    With ``mass="agent"`` (default) each sample carries mass 1, so ``SampledMethod(..., pi_e=1,
+    start_filter=False)`` costs exactly the Oracle's agent set (visible + hidden, weight 1) and
+    picks its plans. ``mass="uniform"`` gives the paper's ``pi_e / K`` instead (equal to the
+    Oracle where a frame hides one agent).
+    """
+
+    name = "replay"
+
+    def __init__(self, mass: str = "agent") -> None:
+        if mass not in ("agent", "uniform"):
+            raise ValueError(f"mass must be 'agent' or 'uniform', got {mass!r}")
+        self.mass = mass
+
+    def sample(self, frames_batch: dict[str, Tensor]):
+        hidden = frames_batch["truth_valid"] & ~frames_batch["truth_visible"]
+        xy = frames_batch["truth_xy"]
+        mask = frames_batch["truth_mask"] & hidden[..., None]
+        if self.mass == "uniform":
+            return xy, mask
+        return xy, mask, hidden.to(xy.dtype)
+
+    def describe(self) -> dict[str, Any]:
+        return {"model": type(self).__name__, "mass": self.mass}
+
+
+@dataclass(frozen=True)
+class HeuristicConfig:
+    """Settings of :class:`DriverSensorHeuristic` (metres, seconds, m/s)."""
+
+    speed_mps: float = 5.0
+    max_agents: int = 5  # top-n cells
+    threshold: float = 0.6  # P(occupied) >= this counts as occupied (People as Sensors' metric)
+    car_size_m: tuple[float, float] = (1.95, 4.6)  # width, length of the placed vehicle (a car)
+    lane_snap_m: float = 5.0  # farther than this from every lane: the vehicle stands still
+    dt_s: float = 0.5
+    steps: int = 11  # states t .. t+T
+
+
+class DriverSensorHeuristic(OcclusionModel):
+    """The paper's DriverSensor baseline: vehicles at the most likely occupied occluded cells of M_ego.
+
+    Per frame: among cells that the ego sees as occluded (``obs_ogm == 2``) with
+    ``M_ego >= threshold``, the highest cell is taken, a car footprint (``car_size_m``, along the
+    nearest lane's heading there) around it is suppressed, and so on, ``max_agents`` times
+    (greedy non-maximum suppression). Each placed vehicle drives along its nearest lane row
+    (the cache's ``lanes``, nearest by distance to the polyline) at ``speed_mps`` for the
+    horizon, keeping its offset from the lane's centre line: ``p(t) = c + lane(s0 + v t) -
+    lane(s0)`` with ``s0`` the cell's foot point (past the row's end the last segment is
+    extended). A cell farther than ``lane_snap_m`` from every lane (car parks, kerbs) gets a
+    vehicle standing still. The planner weights the placed vehicles ``pi_e / K``.
+    """
+
+    name = "driver-sensor heuristic"
+    needs_fused = True
+
+    def __init__(self, grid: GridSpec, config: HeuristicConfig | None = None, **kw: Any) -> None:
+        self.grid = grid
+        self.config = config or HeuristicConfig(**kw)
+        if config is not None and kw:
+            raise ValueError("pass either config or keyword settings, not both")
+        centres = grid.cell_centers().reshape(-1, 2)
+        self._centres = torch.as_tensor(centres)
+
+    @classmethod
+    def from_cache(cls, cache: Any, split: str = "train", **kw: Any) -> DriverSensorHeuristic:
+        """With ``speed_mps`` = :func:`estimate_typical_speed` of ``cache``'s ``split`` (unless given)."""
+        if "speed_mps" not in kw and "config" not in kw:
+            kw["speed_mps"] = estimate_typical_speed(cache, split)["speed_mps"]
+        model = cls(cache.ego_grid, **kw)
+        return model
+
+    def describe(self) -> dict[str, Any]:
+        c = self.config
+        return {
+            "model": type(self).__name__,
+            "speed_mps": c.speed_mps,
+            "max_agents": c.max_agents,
+            "threshold": c.threshold,
+            "car_size_m": list(c.car_size_m),
+            "lane_snap_m": c.lane_snap_m,
+        }
+
+    def _nearest_row(self, rows: LaneRows, xy: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Nearest row to points ``xy`` [B, M, 2]: (row [B, M] long, s0, dist, yaw [B, M])."""
+        proj = project_onto_rows(rows, xy)  # [B, L, M]
+        dist, row = proj.dist.min(1)
+        s0 = proj.s.gather(1, row[:, None]).squeeze(1)
+        yaw = proj.yaw.gather(1, row[:, None]).squeeze(1)
+        return row, s0, dist, yaw
+
+    def sample(self, frames_batch: dict[str, Tensor]):
+        if "fused" not in frames_batch:
+            raise ValueError("the DriverSensor heuristic needs fused/ego_ogm (run bivo fuse on the cache)")
+        cfg = self.config
+        fused = frames_batch["fused"]
+        obs = frames_batch["obs_ogm"]
+        lanes = frames_batch["lanes"]
+        dtype, dev = lanes.dtype, lanes.device
+        b, h, w = fused.shape
+        centres = self._centres.to(device=dev, dtype=dtype)  # [HW, 2]
+        p = fused.to(device=dev, dtype=dtype).reshape(b, h * w)
+        score = torch.where((obs.to(dev).reshape(b, h * w) == OCCLUDED_CODE) & (p >= cfg.threshold), p, -1.0)
+        rows = LaneRows.build(lanes.to(dtype), frames_batch["lanes_mask"].to(dev).bool())
+        has_lane = rows.row_valid.any(1)  # [B]
+        hw_, hl_ = 0.5 * cfg.car_size_m[0], 0.5 * cfg.car_size_m[1]
+        picks, oks, rows_i, s0s, movings = [], [], [], [], []
+        for _ in range(cfg.max_agents):
+            best, idx = score.max(1)
+            ok = best >= cfg.threshold
+            xy = centres[idx]  # [B, 2]
+            if rows.shape[1]:
+                row, s0, dist, yaw = self._nearest_row(rows, xy[:, None])
+                row, s0, dist, yaw = row[:, 0], s0[:, 0], dist[:, 0], yaw[:, 0]
+            else:
+                row = torch.zeros(b, dtype=torch.long, device=dev)
+                s0 = dist = torch.full((b,), math.inf, dtype=dtype, device=dev)
+                yaw = torch.zeros(b, dtype=dtype, device=dev)
+            moving = ok & has_lane & (dist <= cfg.lane_snap_m)
+            yaw = torch.where(moving, yaw, torch.zeros_like(yaw))
+            # Suppress the car footprint around the pick (and the pick itself).
+            d = centres[None] - xy[:, None]  # [B, HW, 2]
+            c, s = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+            along = d[..., 0] * c + d[..., 1] * s
+            across = d[..., 1] * c - d[..., 0] * s
+            inside = (along.abs() <= hl_) & (across.abs() <= hw_)
+            inside[torch.arange(b, device=dev), idx] = True
+            score = torch.where(inside & ok[:, None], torch.full_like(score, -1.0), score)
+            picks.append(xy)
+            oks.append(ok)
+            rows_i.append(row)
+            s0s.append(torch.where(moving, s0, torch.zeros_like(s0)))
+            movings.append(moving)
+        xy0 = torch.stack(picks, 1)  # [B, n, 2]
+        ok = torch.stack(oks, 1)
+        moving = torch.stack(movings, 1)
+        t = torch.arange(cfg.steps, dtype=dtype, device=dev) * cfg.dt_s
+        traj = xy0[:, :, None].expand(-1, -1, cfg.steps, -1).clone()
+        if rows.shape[1] and bool(moving.any()):
+            row = torch.stack(rows_i, 1)  # [B, n]
+            s0 = torch.stack(s0s, 1)
+            s = s0[..., None] + cfg.speed_mps * t  # [B, n, T]
+            n = s.shape[1]
+            # interpolate_rows wants [B, L, M]: put every (agent, time) on every row, pick its row.
+            s_all = s.reshape(b, 1, n * cfg.steps).expand(-1, rows.shape[1], -1)
+            pts, _, _ = interpolate_rows(rows, s_all, extrapolate=True)  # [B, L, n*T, 2]
+            sel = row[:, None, :, None].expand(-1, 1, -1, cfg.steps).reshape(b, 1, n * cfg.steps)
+            pts = pts.gather(1, sel[..., None].expand(-1, -1, -1, 2)).reshape(b, n, cfg.steps, 2)
+            shift = pts - pts[:, :, :1]
+            shift = torch.nan_to_num(shift, nan=0.0)
+            traj = torch.where(moving[..., None, None], xy0[:, :, None] + shift, traj)
+        mask = ok[..., None].expand(-1, -1, cfg.steps)
+        return traj, mask
+
+
+# --------------------------------------------------------------------------------------------
+# Statistics of the training split
+
+
+def _cache(cache_or_path: Any):
+    if isinstance(cache_or_path, (str, bytes)) or hasattr(cache_or_path, "__fspath__"):
+        from bivo.data.cache import open_cache
+
+        return open_cache(cache_or_path)
+    return cache_or_path
+
+
+def split_frame_rows(cache: Any, split: str, policy: str = "official") -> np.ndarray:
+    """Frame rows (ascending) of the scenes of ``split`` (train/val/test/all) under ``policy``."""
+    scenes = split_scene_rows(cache.scene_splits, policy)
+    if split not in scenes:
+        raise ValueError(f"unknown split {split!r} (choose {', '.join(scenes)})")
+    fs, fe = cache.scenes["frame_start"][:], cache.scenes["frame_stop"][:]
+    rows = [np.arange(fs[s], fe[s], dtype=np.int64) for s in scenes[split]]
+    return np.concatenate(rows) if rows else np.zeros(0, np.int64)
+
+
+PI_E_DEFINITIONS = ("generator", "any")
+
+
+def pi_e_statistics(cache_or_path: Any, split: str = "train", policy: str = "official") -> dict[str, Any]:
+    """The counts behind :func:`estimate_pi_e`, for every definition (recorded in the results)."""
+    cache = _cache(cache_or_path)
+    frames = split_frame_rows(cache, split, policy)
+    full_ego = cache.frames["ego_future_mask"][:][frames].all(1)
+    frames = frames[full_ego]
+    names = list(cache.attrs["category_names"])
+    codes = np.array([names.index(n) for n in generator_categories(names)], np.int64)
+    occ_agent = cache.occluded["agent"][:]
+    start, stop = cache.frames["occluded_start"][:], cache.frames["occluded_stop"][:]
+    occ_frame = np.repeat(np.arange(len(start), dtype=np.int64), stop - start)
+    cat = cache.agents["category"][:][occ_agent]
+    full = cache.agents["future_mask"][:][occ_agent].all(1)
+    subject = full & np.isin(cat, codes)
+    n = max(len(frames), 1)
+    has_gen = np.isin(frames, occ_frame[subject])
+    has_any = np.isin(frames, occ_frame)
+    return {
+        "split": split,
+        "frames": int(len(frames)),
+        "frames_with_generator_subject": int(has_gen.sum()),
+        "frames_with_any_occluded": int(has_any.sum()),
+        "generator": float(has_gen.sum() / n),
+        "any": float(has_any.sum() / n),
+        "generator_categories": generator_categories(names),
+    }
+
+
+def estimate_pi_e(
+    cache_or_path: Any, split: str = "train", definition: str = "generator", policy: str = "official"
+) -> float:
+    """The prior that any occluded agent exists, ``pi_e``, from the ``split`` scenes of a cache.
+
+    Definition ``"generator"`` (default): the fraction of the split's frames with a full ego
+    future (the frames a planner is evaluated on) that hold at least one occluded-start agent
+    (a row of the cache's ``occluded`` group: centre in an occluded cell, not in line of sight)
+    of the generator's categories (``vehicle.*`` but bicycles) with a full 5 s future. Why:
+    the paper's pi_e is "the prior for the existence of any occluded agent", and pi_e / K
+    weights each of K samples of the generator, which is trained on exactly these agents, so
+    pi_e is the probability that what the samples describe exists in a frame at all.
+    ``"any"``: at least one occluded-start agent of any category, any future.
+    """
+    if definition not in PI_E_DEFINITIONS:
+        raise ValueError(f"unknown pi_e definition {definition!r} (choose {', '.join(PI_E_DEFINITIONS)})")
+    return float(pi_e_statistics(cache_or_path, split, policy)[definition])
+
+
+def estimate_typical_speed(
+    cache_or_path: Any, split: str = "train", min_speed_mps: float = 1.0, policy: str = "official"
+) -> dict[str, Any]:
+    """The DriverSensor heuristic's speed: median speed (m/s) at t of the split's moving occluded vehicles.
+
+    Occluded vehicles are rows of the ``occluded`` group with a ``vehicle.*`` category
+    (bicycles excluded, as for the generator); "moving" is speed >= ``min_speed_mps``. Most
+    occluded vehicles are parked (the median of all is 0 m/s on nuScenes-like data), and a
+    heuristic of parked vehicles would never model one that emerges, so the moving ones set
+    the speed. Returns ``speed_mps`` and the statistics behind it (recorded in the results).
+    """
+    cache = _cache(cache_or_path)
+    frames = split_frame_rows(cache, split, policy)
+    names = list(cache.attrs["category_names"])
+    codes = np.array([names.index(n) for n in generator_categories(names)], np.int64)
+    occ_agent = cache.occluded["agent"][:]
+    start, stop = cache.frames["occluded_start"][:], cache.frames["occluded_stop"][:]
+    occ_frame = np.repeat(np.arange(len(start), dtype=np.int64), stop - start)
+    keep = np.isin(occ_frame, frames) & np.isin(cache.agents["category"][:][occ_agent], codes)
+    rows = occ_agent[keep]
+    st = cache.agents["state"].oindex[(rows, slice(None))] if len(rows) else np.zeros((0, 7), np.float32)
+    speed = np.hypot(st[:, 3], st[:, 4]).astype(np.float64)
+    moving = speed >= min_speed_mps
+    med_moving = float(np.median(speed[moving])) if moving.any() else 0.0
+    return {
+        "speed_mps": med_moving,
+        "split": split,
+        "occluded_vehicles": int(len(speed)),
+        "moving": int(moving.sum()),
+        "min_speed_mps": float(min_speed_mps),
+        "median_all_mps": float(np.median(speed)) if len(speed) else 0.0,
+        "median_moving_mps": med_moving,
+    }
