@@ -1,4 +1,4 @@
-"""`bivo evaluate driver-sensor`: evaluation tables and figures."""
+"""`bivo evaluate driver-sensor | elbo`: evaluation tables and figures."""
 
 from __future__ import annotations
 
@@ -13,12 +13,30 @@ def add_parser(sub) -> None:
     ds.add_argument("--split", default="test", choices=["train", "val", "test"])
     ds.add_argument("--split-policy", default="official", choices=["official", "holdout"])
     ds.set_defaults(run=run_driver_sensor)
+    el = ev.add_parser("elbo", help="Table I: train/test -ELBO of BiVO, Trajectory CVAE and Simple CVAE over seeds")
+    el.add_argument("--cache", required=True, help="a cache with fused/ego_ogm (bivo fuse)")
+    el.add_argument("--out", default="runs/evaluate", help="folder for elbo.{json,csv,png} and the checkpoints")
+    el.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    el.add_argument("--epochs", type=int, default=5, help="training epochs per model and seed (paper: 5)")
+    el.add_argument("--split", default="test", choices=["val", "test"], help="split of the test column")
+    el.add_argument("--quiet", action="store_true")
+    el.set_defaults(run=run_elbo)
 
 
 def run_driver_sensor(args) -> int:
     from bivo.models.eval_driver_sensor import evaluate_driver_sensor, format_table
 
     res = evaluate_driver_sensor(args.cache, args.out, split=args.split, split_policy=args.split_policy)
+    print(format_table(res))
+    print("wrote " + ", ".join(res["files"]))
+    return 0
+
+
+def run_elbo(args) -> int:
+    from bivo.models.eval_elbo import evaluate_elbo, format_table
+
+    res = evaluate_elbo(args.cache, args.out, seeds=tuple(args.seeds), max_epochs=args.epochs,
+                        progress=not args.quiet, eval_split=args.split)
     print(format_table(res))
     print("wrote " + ", ".join(res["files"]))
     return 0

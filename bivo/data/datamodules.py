@@ -191,6 +191,10 @@ class _BlockDataModule(L.LightningDataModule, ABC):
             world_size=world,
         )
 
+    def loader(self, split: str) -> EpochLoader:
+        """A loader of any split outside a Trainer (train is shuffled, the rest in row order)."""
+        return self._loader(split)
+
     def _loader(self, split: str) -> EpochLoader:
         return EpochLoader(
             self.dataset(split),

@@ -17,7 +17,8 @@ The loss per sample, in nats (summed over cells):
     L = rec + beta * KL(q || p) - w_MI * MI_q(M; z) - w_H * (1 - beta) * H(mean_batch q)
 
 with `rec = sum_k q_k * BCE(M, decoder(k))` (occupied cells weighted by `pos_weight`; 1 by
-default so that probabilities stay calibrated for fusion, see the argument), `MI_q = H(mean_batch q) - mean_batch H(q)`, and beta
+default so that probabilities stay calibrated for fusion, see the argument),
+`MI_q = H(mean_batch q) - mean_batch H(q)`, and beta
 annealed from 0 to 1 with a sigmoid. The paper writes the last term as
 `+(1 - beta) H(q)` "calculated over the batch, that maximises the number of active discrete
 latent classes in the beginning of training"; a loss that is minimised maximises that

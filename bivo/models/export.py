@@ -51,12 +51,15 @@ Write a `prepare` function and register it, here, next to `_prepare_driver_senso
             meta={"num_samples": ..., "class_limits": {...}},  # merged into model.json
         )
 
-    register(ModelKind("generator", "bivo.models.generator.Generator", _prepare_generator))
+    register(ModelKind("generator", "bivo.models.generator.BiVOGenerator", _prepare_generator))  # (as below)
 
-`prepare` gets the LightningModule in eval mode on the CPU and the cache attributes (or
-None). The module's forward must take only tensors and return a tensor or a tuple of them;
-it is traced once, so Python control flow on tensor values is frozen (use `torch.where`,
-argmax and indexing, which trace fine). Export checks the artifact against the eager module
+One entry per LightningModule class (the name is the `bivo fit --model` short name); several
+classes may share a `prepare`. `prepare` gets the LightningModule in eval mode on the CPU and
+the cache attributes (or None). The module's forward must take only tensors and return a
+tensor or a tuple of them. It is traced once: Python branches on hyperparameters are frozen
+(the checkpoint's choice is what is exported), branches on tensor values fail to export (use
+`torch.where`, argmax and indexing, which trace fine), and the module runs as in eval mode
+(an exported program cannot be switched to training). Export checks the artifact against the eager module
 on several batch sizes; set `check=False` for a module that samples internally (pass the
 noise as an input instead where possible, which keeps it checkable and reproducible).
 """
@@ -462,3 +465,41 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def _prepare_generator(model: L.LightningModule, cache: Mapping[str, Any] | None) -> ExportSpec:
+    """GeneratorSampler: road [B, C, H, W], cond [B, 1, H, W] -> mu, log_sigma [B, K, 11, 2], log_prior [B, K]."""
+    from bivo.data.trajectories import CYCLIST_LIMITS, PEDESTRIAN_LIMITS, VEHICLE_LIMITS
+    from bivo.models.generator import TRAJ_STEPS
+
+    c = int(model.hparams.road_channels)
+    h, w = 80, 80
+    if cache is not None:
+        h, w = (int(v) for v in cache["ego_grid"]["shape"])
+        if len(cache["road_channels"]) != c:
+            raise BivoError(f"the checkpoint's generator reads {c} road channels, the cache has "
+                            f"{len(cache['road_channels'])}")
+        if int(cache["future_steps"]) + 1 != TRAJ_STEPS:
+            raise BivoError(f"the checkpoint's generator makes {TRAJ_STEPS} states, the cache has "
+                            f"{cache['future_steps']} future steps + 1")
+    g = torch.Generator().manual_seed(0)
+    b = 3
+    road = (torch.rand(b, c, h, w, generator=g) < 0.3).float()
+    cond = torch.rand(b, 1, h, w, generator=g)
+    cond_name = {"fused": "fused/ego_ogm (M_ego)", "obs": "obs_ogm as {0, 1, 0.5} (M_obs)",
+                 "none": "unused (zeros)"}[model.hparams.conditioning]
+    return ExportSpec(
+        module=model.sampler(), example_inputs=(road, cond), input_names=("road", "cond"),
+        output_names=("mu", "log_sigma", "log_prior"), batch_dims=(0, 0),
+        meta={"conditioning": model.hparams.conditioning, "cond_input": cond_name, "traj_steps": TRAJ_STEPS,
+              "codes": int(model.hparams.codes), "units": "metres, ego frame at t; log_prior natural log",
+              "class_limits": {"vehicle": VEHICLE_LIMITS.to_dict(), "cyclist": CYCLIST_LIMITS.to_dict(),
+                               "pedestrian": PEDESTRIAN_LIMITS.to_dict()},
+              "sampling": "bivo.data.trajectories.sample: codes ~ prior, + Gaussian noise, start in an "
+                          "occluded cell, within class_limits"},
+    )
+
+
+register(ModelKind("generator", "bivo.models.generator.BiVOGenerator", _prepare_generator))
+register(ModelKind("traj-cvae", "bivo.models.generator.TrajectoryCVAE", _prepare_generator))
+register(ModelKind("simple-cvae", "bivo.models.generator.SimpleCVAE", _prepare_generator))

@@ -16,6 +16,8 @@ An :class:`OcclusionModel` sees a dict of tensors (:meth:`FrameBatch.model_input
 ``obs_ogm`` (codes 0 free, 1 occupied, 2 occluded), ``road``, ``fused`` (``fused/ego_ogm``, M_ego)
 where the cache has it, ``lanes``/``lanes_mask``, the ego state and the visible agents. Keys
 starting with ``truth_`` hold the hidden agents too; only test doubles may read them.
+:func:`generator_grids` converts the grids to the float layout of ``GeneratorDataModule``
+batches (``road``, ``obs``, ``cond``), for wrapping an exported generator.
 
 Also here: :func:`estimate_pi_e` (the prior that any occluded agent exists) and
 :func:`estimate_typical_speed` (the DriverSensor heuristic's speed), both from the training
@@ -202,6 +204,29 @@ class OcclusionModel(ABC):
         return {"model": type(self).__name__}
 
 
+def generator_grids(frames_batch: dict[str, Tensor], conditioning: str = "fused") -> dict[str, Tensor]:
+    """The grids as ``GeneratorDataModule`` batches hold them, for wrapping an exported generator.
+
+    ``road`` float32 [B, C, H, W] in {0, 1}; ``obs`` float32 [B, H, W] (0 free, 1 occupied, 0.5
+    occluded); ``cond`` float32 [B, 1, H, W]: M_ego (``"fused"``), ``obs`` (``"obs"``, the
+    Trajectory CVAE's input) or zeros (``"none"``).
+    """
+    road = frames_batch["road"].clamp(max=1).float()
+    codes = frames_batch["obs_ogm"]
+    obs = codes.float().masked_fill(codes == OCCLUDED_CODE, 0.5)
+    if conditioning == "fused":
+        if "fused" not in frames_batch:
+            raise ValueError("conditioning 'fused' needs fused/ego_ogm (run bivo fuse on the cache)")
+        cond = frames_batch["fused"].float()[:, None]
+    elif conditioning == "obs":
+        cond = obs[:, None].clone()
+    elif conditioning == "none":
+        cond = torch.zeros_like(obs)[:, None]
+    else:
+        raise ValueError(f"unknown conditioning {conditioning!r} (choose fused, obs or none)")
+    return {"road": road, "obs": obs, "cond": cond}
+
+
 class Method(ABC):
     """A planner setup of Table II: a name and how it builds the agent set."""
 
@@ -338,7 +363,7 @@ class SampledMethod(Method):
             "pi_e": self.pi_e,
             "start_filter": self.start_filter,
             "max_samples": self.max_samples,
-            **{f"model_{k}": v for k, v in self.model.describe().items()},
+            "model": self.model.describe(),
         }
 
 

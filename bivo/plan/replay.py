@@ -49,7 +49,11 @@ costed with the same function as in the open loop, with the goal, lanes and ever
 future of keyframe i (the inputs the planner had there, plus the hidden agents); the result is
 the mean over windows (a 30-keyframe scene has 20). Also per scene: collisions (the ego's box,
 ``ego_size_m`` of the cache config, overlapping an agent's box at a keyframe after the start;
-counted once per (scene, agent instance)) and the minimum centre distance to any agent.
+counted once per (scene, agent instance)) and the minimum centre distance to any agent. The
+ego's box is centred on ``frames/ego_pose``, as preprocessing places it. The logged ego motion
+is replayed the same way as a reference (``closed_loop_logged_ego`` in the results): its
+collisions are overlaps that the log itself contains (the synthetic data has some: agents
+passing through the ego's box), so a planner's count is only meaningful next to it.
 
 :func:`evaluate` runs all three and writes ``plan_results.json``, ``plan_results.csv``,
 ``plan_frames.csv`` (per frame and method) and a figure per critical scene
@@ -791,7 +795,8 @@ def summarize(
         }
         row["open_loop_all_pct"] = _pct(row["open_loop_all"], ref["open_loop_all"])
         row["open_loop_critical_pct"] = _pct(row["open_loop_critical"], ref["open_loop_critical"])
-        row["same_plan_as_oracle"] = float(np.mean(open_loop.slot[m] == open_loop.slot[methods[0]])) if len(hs) else math.nan
+        same = open_loop.slot[m] == open_loop.slot[methods[0]]
+        row["same_plan_as_oracle"] = float(np.mean(same)) if len(hs) else math.nan
         row["fallback_frames"] = int(open_loop.fallback[m].sum())
         t = open_loop.hindsight_terms[m]
         terms[m] = {"open_loop_all": {n: _mean(t[:, i]) for i, n in enumerate(TERMS)},
@@ -888,8 +893,22 @@ def evaluate(
             for m in methods:
                 torch.manual_seed(config.seed)
                 closed[m.name] = run_closed_loop(logged, m, planner, config, "plan", progress)
+    logged_ego = None
+    if config.closed_loop:
+        # Reference: the logged ego motion, costed and checked the same way (not a method).
+        ref = run_closed_loop(logged, None, planner, config, "log")
+        finite = ref.min_distance_m[np.isfinite(ref.min_distance_m)]
+        logged_ego = {
+            "closed_loop_all": ref.mean_window_cost,
+            "collisions": ref.n_collisions,
+            "collision_scenes": int(sum(1 for x in ref.collisions if x)),
+            "min_distance_m": _mean(finite),
+            "min_distance_min_m": float(finite.min()) if len(finite) else math.nan,
+        }
     t_closed = time.perf_counter() - t0
     summary = summarize(ol, closed, names, config.critical_tol, cache.scene_names)
+    if logged_ego is not None:
+        summary["closed_loop_logged_ego"] = logged_ego
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     train_stats: dict[str, Any] = {}
@@ -922,6 +941,8 @@ def evaluate(
             "collisions": "distinct (scene, agent) pairs whose box overlaps the ego's box at an executed keyframe",
             "min_distance_m": "mean over scenes of the minimum ego-agent centre distance at executed keyframes",
             "pi_e": "see bivo.plan.methods.estimate_pi_e",
+            "closed_loop_logged_ego": "the logged ego motion replayed and costed the same way (a reference for the "
+            "mechanics; its collisions are overlaps present in the log itself)",
         },
         **summary,
         "timing_s": {"read": t_read, "open_loop": t_open, "closed_loop": t_closed},
@@ -930,7 +951,9 @@ def evaluate(
     if config.figures:
         for s, data in sorted(ol.figure_frames.items()):
             path = out / "figures" / f"critical_{cache.scene_names[s]}.png"
-            report.plot_critical_frame(path, data, cache.ego_grid, title=f"{cache.scene_names[s]}, frame {data['frame']}")
+            title = f"{cache.scene_names[s]}, frame {data['frame']} (hindsight cost in the legend)"
+            ego_size = tuple(cache.attrs["config"].get("ego_size_m", (1.73, 4.084)))
+            report.plot_critical_frame(path, data, cache.ego_grid, title=title, ego_size_m=ego_size)
             figures.append(str(path))
     results["figures"] = figures
     results = _json_safe(results)

@@ -3,7 +3,7 @@
 The figure (:func:`plot_critical_frame`) shows one frame in the ego frame at t: the drivable
 area (``road`` channel 0), occluded space (``obs_ogm == 2``) shaded, visible agents (blue) and
 hidden agents (red, their true futures dashed), the samples of sampled methods (thin lines in
-the method's colour), each method's chosen plan (thick lines, legend with its hindsight cost),
+the method's colour, a dot at each start), each method's chosen plan (thick lines, legend with its hindsight cost),
 the ego (black box), the goal (star) and a 10 m scale bar. matplotlib is imported when a
 figure is drawn (Agg backend), not at import time.
 """
@@ -84,6 +84,12 @@ def format_table(results: dict[str, Any]) -> str:
         title += f", {counts['closed_loop_windows']} closed-loop windows"
     out = [title, line(head), line(["-" * w for w in widths])]
     out += [line(b) for b in body]
+    ref_log = results.get("closed_loop_logged_ego")
+    if ref_log:
+        out.append(
+            f"logged ego (reference, closed-loop mechanics): closed loop {_num(ref_log.get('closed_loop_all'))}, "
+            f"collisions {ref_log.get('collisions')}, min dist {_num(ref_log.get('min_distance_m'), '{:.2f}')} m"
+        )
     ident = counts.get("scenes_identical_fraction")
     if ident is not None:
         out.append(f"scenes where Oracle and Occlusion agnostic plans cost the same in every frame: {100 * ident:.1f}%")
@@ -145,7 +151,8 @@ def plot_critical_frame(path: str | Path, data: dict[str, Any], grid: GridSpec, 
     shade = np.zeros((*occ.shape, 4))
     shade[occ] = (0.35, 0.35, 0.45, 0.35)
     ax.imshow(shade, extent=extent, origin="upper", interpolation="nearest")
-    st, size, vis = np.asarray(data["agents_state"]), np.asarray(data["agents_size"]), np.asarray(data["agents_visible"])
+    st, size = np.asarray(data["agents_state"]), np.asarray(data["agents_size"])
+    vis = np.asarray(data["agents_visible"])
     xy, mask = np.asarray(data["agents_xy"]), np.asarray(data["agents_mask"])
     for a in range(len(st)):
         corners = box_corners(st[a, :2], st[a, 2], size[a, 0], size[a, 1])
@@ -162,7 +169,9 @@ def plot_critical_frame(path: str | Path, data: dict[str, Any], grid: GridSpec, 
         for k in range(len(sx)):
             ok = np.asarray(sm[k])
             if ok.any():
-                ax.plot(sx[k, ok, 0], sx[k, ok, 1], color=colour_of.get(n, "m"), lw=0.4, alpha=0.35)
+                c = colour_of.get(n, "m")
+                ax.plot(sx[k, ok, 0], sx[k, ok, 1], color=c, lw=0.5, alpha=0.4)
+                ax.plot(sx[k, ok, 0][:1], sx[k, ok, 1][:1], color=c, marker=".", ms=3, alpha=0.6, ls="none")
     for i, n in enumerate(names):
         p = np.asarray(data["plans"][n])
         hs = data.get("hindsight", {}).get(n)

@@ -1,0 +1,162 @@
+"""The occluded-trajectory generators: the bound, the sampler, the filters, export, Table I."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from bivo.data.grid import ego_grid
+from bivo.data.trajectories import VEHICLE_LIMITS, feasible, sample, starts_occluded
+from bivo.models.generator import BiVOGenerator, SimpleCVAE, TrajectoryCVAE
+
+
+def _batch(b=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"traj": torch.cumsum(torch.randn(b, 11, 2, generator=g), 1) + 10.0,
+            "road": (torch.rand(b, 8, 80, 80, generator=g) < 0.3).float(),
+            "cond": torch.rand(b, 1, 80, 80, generator=g)}
+
+
+def test_neg_elbo_is_the_gaussian_nll_plus_the_code_prior():
+    torch.manual_seed(0)
+    m = BiVOGenerator(codes=8, code_dim=4, hidden=32, feat=32).eval()
+    b = _batch()
+    got = m.neg_elbo(b)
+    net = m.net
+    for i in range(len(got)):
+        c = net.features(b["road"][i:i + 1], b["cond"][i:i + 1])
+        z_e = net.encoder(torch.cat([b["traj"][i:i + 1].flatten(1) / 20.0, c], 1))
+        k = int(((z_e - net.codebook) ** 2).sum(1).argmin())
+        mu, log_sigma = net.decode(net.codebook[k:k + 1], c)
+        sigma = log_sigma.exp()
+        x = b["traj"][i:i + 1]
+        nll = (((x - mu) ** 2) / (2 * sigma**2) + torch.log(sigma * math.sqrt(2 * math.pi))).sum()
+        log_prior = torch.log_softmax(net.prior(c), -1)[0, k]
+        assert got[i].item() == pytest.approx((nll - log_prior).item(), rel=1e-5)
+
+
+def test_simple_cvae_ignores_the_map_and_the_others_do_not():
+    torch.manual_seed(0)
+    b = _batch()
+    b2 = dict(b, cond=torch.rand_like(b["cond"]))
+    s = SimpleCVAE(hidden=32, feat=32).eval()
+    torch.testing.assert_close(s.neg_elbo(b), s.neg_elbo(b2))
+    t = TrajectoryCVAE(hidden=32, feat=32).eval()
+    assert not torch.allclose(t.neg_elbo(b), t.neg_elbo(b2))
+
+
+def test_training_lowers_the_bound():
+    torch.manual_seed(0)
+    m = BiVOGenerator(codes=8, hidden=64, feat=32)
+    b = _batch(64)
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    before = m.neg_elbo(b).mean().item()
+    for _ in range(60):
+        opt.zero_grad()
+        m.losses(b)["loss"].backward()
+        opt.step()
+    assert m.neg_elbo(b).mean().item() < before - 10
+
+
+def test_filters_drop_starts_in_seen_cells_and_impossible_motion():
+    g = ego_grid()
+    c2f = torch.tensor(g.cell_to_frame(), dtype=torch.float32)
+    traj = torch.zeros(1, 3, 11, 2)
+    traj[0, :, :, 0] = torch.arange(11) * 0.5 * 10.0  # 10 m/s straight ahead
+    traj[0, 1, :, 0] += 30.0  # starts 30 m ahead
+    traj[0, 2, :, 0] = torch.arange(11) * 0.5 * 40.0  # 40 m/s: too fast
+    obs = torch.zeros(1, 80, 80, dtype=torch.long)
+    r, c, _ = g.points_to_cells(np.array([[30.0, 0.0]]))
+    obs[0, r[0], c[0]] = 2  # only the cell at (30, 0) is occluded
+    occ = starts_occluded(traj, obs, c2f)
+    assert occ.tolist() == [[False, True, False]]
+    ok = feasible(traj, VEHICLE_LIMITS)
+    assert ok.tolist() == [[True, True, False]]
+    obs_p = torch.where(obs == 2, 0.5, obs.float())  # probabilities {0, 1, 0.5} work too
+    assert starts_occluded(traj, obs_p, c2f).tolist() == [[False, True, False]]
+
+
+def test_sample_reports_acceptance_and_probabilities():
+    torch.manual_seed(0)
+    m = TrajectoryCVAE(codes=8, hidden=32, feat=32).eval()
+    b = _batch(2)
+    c2f = torch.tensor(ego_grid().cell_to_frame(), dtype=torch.float32)
+    all_occ = torch.full((2, 80, 80), 2)
+    traj, ok, prob, rate = m.sample({**b, "obs": all_occ}, 200, c2f, generator=torch.Generator().manual_seed(0))
+    assert traj.shape == (2, 200, 11, 2) and 0 <= rate <= 1
+    for i in range(2):
+        if ok[i].any():
+            assert prob[i][ok[i]].sum().item() == pytest.approx(1.0)
+    none_occ = torch.zeros(2, 80, 80, dtype=torch.long)
+    _, ok0, _, rate0 = m.sample({**b, "obs": none_occ}, 200, c2f)
+    assert rate0 == 0.0 and not ok0.any()
+    mu, log_sigma, log_prior = m.sampler()(b["road"], b["cond"])
+    _, ok1, _, _ = sample(mu, log_sigma, log_prior, all_occ, c2f, 200, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(ok1, ok)
+
+
+def _bivo(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "bivo.cli.main", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_fit_traj_cvae_then_export_matches(cache_path, tmp_path):
+    r = _bivo("fit", "--model", "traj-cvae", "--data.cache", str(cache_path), "--trainer.max_epochs", "1",
+              "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1",
+              "--trainer.enable_progress_bar", "false", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ck = next((tmp_path / "runs" / "traj-cvae").glob("version_*/checkpoints/*.ckpt"))
+    cfg = (ck.parent.parent / "config.yaml").read_text()
+    assert "conditioning: obs" in cfg  # the model's DataModule conditioning was filled in
+    out = tmp_path / "art"
+    r = _bivo("export", "--checkpoint", str(ck), "--out", str(out), "--cache", str(cache_path))
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["kind"] == "traj-cvae" and meta["conditioning"] == "obs"
+    from bivo.plan.artifacts import load_artifact
+
+    art = load_artifact(out)
+    model = TrajectoryCVAE.load_from_checkpoint(str(ck), map_location="cpu").eval()
+    b = _batch(3)
+    with torch.no_grad():
+        want = model.sampler()(b["road"], b["cond"])
+    got = art(b["road"], b["cond"])
+    for w, g_ in zip(want, got):
+        torch.testing.assert_close(g_, w, atol=1e-5, rtol=1e-5)
+
+
+def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
+    import lightning as L
+
+    from bivo.models.driver_sensor import DriverSensor
+    from bivo.models.eval_elbo import evaluate_elbo, format_table
+    from bivo.models.fused_cache import fuse_cache
+
+    work = tmp_path / "c.zarr"
+    shutil.copytree(cache_path, work)
+    ds = DriverSensor(num_classes=4, lstm_hidden=8, enc_channels=8, dec_hidden=16)
+    trainer = L.Trainer(max_steps=0, logger=False, enable_checkpointing=False)
+    trainer.strategy.connect(ds)
+    trainer.save_checkpoint(str(tmp_path / "ds.ckpt"))
+    fuse_cache(work, tmp_path / "ds.ckpt", progress=False)
+    # The 6-scene cache has one val scene and no test scene: evaluate on val.
+    res = evaluate_elbo(work, tmp_path / "ev", seeds=(0, 1), max_epochs=1, batch_size=64, progress=False,
+                        eval_split="val")
+    table = res["table"]
+    assert set(table) == {"generator", "traj-cvae", "simple-cvae"}
+    for row in table.values():
+        v = np.array(row["test"]["per_seed"])
+        assert len(v) == 2 and np.isfinite(v).all()
+        assert row["test"]["se"] == pytest.approx(v.std(ddof=1) / np.sqrt(2))
+    assert (tmp_path / "ev" / "elbo.png").stat().st_size > 10_000
+    assert "BiVO" in format_table(res)
+    # A second call loads the checkpoints instead of training, and gives the same numbers.
+    again = evaluate_elbo(work, tmp_path / "ev", seeds=(0, 1), max_epochs=1, batch_size=64, progress=False,
+                          eval_split="val")
+    assert again["table"] == table
