@@ -1,35 +1,157 @@
-"""`bivo demo`: the pipeline end to end on a synthetic dataset."""
+"""`bivo demo`: the whole method on a synthetic nuScenes-format dataset, stage by stage.
+
+synthesize -> preprocess -> fit the DriverSensor -> fuse -> fit the generator and its two
+baselines over seeds (Table I) -> export -> evaluate the DriverSensor and the planners
+(Table II). Every stage writes under `--out` and is skipped on a re-run when its output
+exists (`--fresh` redoes everything). The defaults fit in about ten minutes on two cores;
+`--scenes` and `--epochs` trade time for quality.
+"""
 
 from __future__ import annotations
 
+import json
+import shutil
 import time
 from pathlib import Path
-
-from bivo.data.synth.dataset import SynthConfig, synthesize
 
 from .synth import positive_int
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("demo", help="run the pipeline on a synthetic dataset",
-                       description="Synthesize a nuScenes-format dataset and run every pipeline stage on it.")
+    p = sub.add_parser("demo", help="run the whole pipeline on a synthetic dataset",
+                       description="Synthesize a nuScenes-format dataset and run every pipeline stage on it, "
+                                   "printing the tables and the paths of the figures and artifacts.")
     p.add_argument("--out", default="runs/demo", help="folder for everything the demo makes (default runs/demo)")
-    p.add_argument("--scenes", type=positive_int, default=24, help="synthetic scenes (default 24)")
+    p.add_argument("--scenes", type=positive_int, default=40, help="synthetic scenes (default 40)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ds-epochs", type=positive_int, default=3, help="DriverSensor epochs (default 3)")
+    p.add_argument("--gen-epochs", type=positive_int, default=3, help="generator epochs per model and seed (3)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="generator seeds for Table I")
+    p.add_argument("--samples", type=positive_int, default=200, help="generator samples per frame when planning")
     p.add_argument("--fresh", action="store_true", help="redo every stage instead of reusing finished ones")
     p.set_defaults(run=run)
 
 
+class _Stages:
+    def __init__(self, total: int):
+        self.n, self.total, self.t0 = 0, total, time.perf_counter()
+
+    def start(self, what: str) -> float:
+        self.n += 1
+        print(f"\n[{self.n}/{self.total}] {what}", flush=True)
+        return time.perf_counter()
+
+    def done(self, t: float, note: str = "") -> None:
+        print(f"      done in {time.perf_counter() - t:.0f} s{'; ' + note if note else ''} "
+              f"(total {time.perf_counter() - self.t0:.0f} s)", flush=True)
+
+
+def _fit_driver_sensor(cache: Path, out: Path, epochs: int, seed: int) -> Path:
+    import lightning as L
+
+    from bivo.data.datamodules import DriverSensorDataModule
+    from bivo.models.driver_sensor import DriverSensor
+
+    ckpt = out / "checkpoints" / "driver-sensor.ckpt"
+    L.seed_everything(seed, verbose=False)
+    model = DriverSensor()
+    trainer = L.Trainer(max_epochs=epochs, accelerator="cpu", devices=1, default_root_dir=str(out / "runs"),
+                        logger=L.pytorch.loggers.CSVLogger(str(out / "runs"), name="driver-sensor"),
+                        enable_checkpointing=False, enable_model_summary=False, num_sanity_val_steps=0)
+    trainer.fit(model, datamodule=DriverSensorDataModule(str(cache), batch_size=256, seed=seed))
+    model.hparams["_class_path"] = "bivo.models.driver_sensor.DriverSensor"
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    trainer.save_checkpoint(str(ckpt))
+    return ckpt
+
+
 def run(args) -> int:
+    from bivo.data.cache import open_cache
+    from bivo.data.preprocess import preprocess
+    from bivo.data.synth.dataset import SynthConfig, synthesize
+
     out = Path(args.out)
-    dataroot = out / "nuscenes"
+    if args.fresh and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    dataroot, cache = out / "nuscenes", out / "cache" / "synth.zarr"
+    ev = out / "evaluate"
+    st = _Stages(8)
     t0 = time.perf_counter()
-    print(f"[1/1] synthesize {args.scenes} scenes -> {dataroot}")
-    if args.fresh or not (dataroot / "bivo_synth.json").exists():
-        summary = synthesize(dataroot, SynthConfig(scenes=args.scenes, seed=args.seed), overwrite=True)
-        print(f"      {summary['samples']} samples, {summary['annotations']} annotations, "
-              f"{summary['critical_scenes']} critical scenes, splits {summary['splits']}")
+
+    t = st.start(f"synthesize {args.scenes} scenes in the nuScenes format -> {dataroot}")
+    if not (dataroot / "bivo_synth.json").exists():
+        s = synthesize(dataroot, SynthConfig(scenes=args.scenes, seed=args.seed), overwrite=True)
+        st.done(t, f"{s['samples']} samples, {s['annotations']} annotations, {s['critical_scenes']} critical scenes")
     else:
-        print("      reusing the finished dataset (pass --fresh to redo it)")
-    print(f"demo finished in {time.perf_counter() - t0:.1f} s; dataset at {dataroot}")
+        st.done(t, "reused")
+
+    t = st.start(f"preprocess (bivo preprocess) -> {cache}")
+    if not (cache / "zarr.json").exists():
+        preprocess(dataroot, "v1.0-trainval", cache, workers=2, overwrite=True)
+    c = open_cache(cache)
+    st.done(t, f"{c.n_frames} frames, {c.n_occluded} occluded trajectories, {c.n_drivers} driver samples")
+
+    t = st.start(f"fit the DriverSensor ({args.ds_epochs} epochs)")
+    ds_ckpt = out / "checkpoints" / "driver-sensor.ckpt"
+    if not ds_ckpt.exists():
+        _fit_driver_sensor(cache, out, args.ds_epochs, args.seed)
+    st.done(t, str(ds_ckpt))
+
+    t = st.start("fuse the DriverSensor outputs into M_ego (bivo fuse)")
+    from bivo.models.fused_cache import fuse_cache
+
+    fuse_cache(cache, ds_ckpt, overwrite=True)
+    st.done(t)
+
+    t = st.start(f"fit BiVO's generator, the Trajectory CVAE and the Simple CVAE over seeds {args.seeds} (Table I)")
+    from bivo.models.eval_elbo import evaluate_elbo
+    from bivo.models.eval_elbo import format_table as format_elbo
+
+    elbo = evaluate_elbo(cache, ev, seeds=tuple(args.seeds), max_epochs=args.gen_epochs, progress=False)
+    st.done(t)
+
+    t = st.start("export the DriverSensor, BiVO and the Trajectory CVAE (bivo export)")
+    from bivo.models.export import export_checkpoint
+
+    arts = out / "artifacts"
+    s0 = args.seeds[0]
+    for name, ck in (("driver-sensor", ds_ckpt), ("generator", ev / "checkpoints" / f"generator-seed{s0}.ckpt"),
+                     ("traj-cvae", ev / "checkpoints" / f"traj-cvae-seed{s0}.ckpt")):
+        export_checkpoint(ck, arts / name, cache=cache, overwrite=True)
+    st.done(t, str(arts))
+
+    t = st.start("evaluate the DriverSensor on occluded cells (bivo evaluate driver-sensor)")
+    from bivo.models.eval_driver_sensor import evaluate_driver_sensor
+    from bivo.models.eval_driver_sensor import format_table as format_ds
+
+    ds = evaluate_driver_sensor(cache, ev)
+    st.done(t)
+
+    t = st.start(f"plan with every method in open and closed loop, {args.samples} samples per frame (Table II)")
+    from bivo.plan.generator_model import GeneratorOcclusionModel
+    from bivo.plan.methods import DriverSensorHeuristic, SampledMethod, estimate_pi_e
+    from bivo.plan.replay import evaluate as evaluate_plan
+    from bivo.plan.report import format_table as format_plan
+
+    grid = c.ego_grid
+    pi_e = estimate_pi_e(cache)
+    methods = [SampledMethod("BiVO", GeneratorOcclusionModel(arts / "generator", grid, args.samples), pi_e, grid=grid),
+               SampledMethod("Trajectory CVAE", GeneratorOcclusionModel(arts / "traj-cvae", grid, args.samples), pi_e,
+                             grid=grid),
+               SampledMethod("DriverSensor", DriverSensorHeuristic(grid), pi_e, grid=grid)]
+    plan = evaluate_plan(cache, methods, ev / "plan", split="test")
+    st.done(t)
+
+    print("\n" + "=" * 78)
+    print(format_elbo(elbo))
+    print()
+    print(format_ds(ds))
+    print()
+    print(format_plan(plan))
+    files = elbo["files"] + ds["files"] + [str(p) for p in sorted((ev / "plan").rglob("*")) if p.is_file()]
+    (out / "demo.json").write_text(json.dumps({"elbo": elbo, "driver_sensor": ds, "plan_results": str(ev / "plan")},
+                                              indent=2, default=str))
+    print("\nfigures and tables:\n  " + "\n  ".join(files))
+    print(f"artifacts: {arts}\ndemo finished in {time.perf_counter() - t0:.0f} s; everything is under {out}")
     return 0

@@ -1,0 +1,52 @@
+"""An exported generator (BiVO or Trajectory CVAE artifact) as the replay's occlusion model.
+
+Loads `bivo export`'s artifact with torch alone, feeds it the frame's road raster and its
+conditioning map (M_ego for BiVO, M_obs for the Trajectory CVAE, as recorded in the
+artifact's `model.json`), draws `n_samples` trajectories per frame and drops those that
+start outside occluded space or break the vehicle limits (`bivo.data.trajectories.sample`).
+The planner then weighs each accepted sample pi_e / K.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from bivo.data.grid import GridSpec
+from bivo.data.trajectories import DynamicLimits, sample
+from bivo.plan.artifacts import load_artifact
+from bivo.plan.methods import OcclusionModel, generator_grids
+
+
+class GeneratorOcclusionModel(OcclusionModel):
+    """Samples of an exported generator artifact; `sample(frames_batch) -> (xy, mask)`."""
+
+    def __init__(self, artifact_dir: str | Path, grid: GridSpec, n_samples: int = 1000, seed: int = 0,
+                 device: str = "cpu") -> None:
+        self.artifact = load_artifact(artifact_dir, device=device)
+        meta = self.artifact.meta
+        self.conditioning = meta.get("conditioning", "fused")
+        self.needs_fused = self.conditioning == "fused"
+        self.name = {"fused": "BiVO", "obs": "Trajectory CVAE"}.get(self.conditioning, meta.get("kind", "generator"))
+        self.limits = DynamicLimits(**meta["class_limits"]["vehicle"]) if "class_limits" in meta else DynamicLimits()
+        self.cell_to_frame = torch.tensor(grid.cell_to_frame(), dtype=torch.float32)
+        self.n_samples = n_samples
+        self.generator = torch.Generator().manual_seed(seed)
+        self.acceptance: list[float] = []
+
+    def sample(self, frames_batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        g = generator_grids(frames_batch, self.conditioning)
+        mu, log_sigma, log_prior = self.artifact(g["road"], g["cond"])
+        traj, ok, _, rate = sample(mu, log_sigma, log_prior, g["obs"], self.cell_to_frame, self.n_samples,
+                                   self.limits, generator=self.generator)
+        self.acceptance.append(rate)
+        mask = ok[..., None].expand(*ok.shape, traj.shape[2])
+        return traj, mask
+
+    def describe(self) -> dict[str, Any]:
+        rate = sum(self.acceptance) / len(self.acceptance) if self.acceptance else None
+        return {"model": "GeneratorOcclusionModel", "conditioning": self.conditioning, "n_samples": self.n_samples,
+                "checkpoint": self.artifact.meta.get("checkpoint", {}).get("sha256"), "acceptance_rate": rate}
