@@ -275,7 +275,8 @@ def test_plan_is_standalone_without_lightning_or_models():
         loaded = [k for k in sys.modules if any(k == b or k.startswith(b + ".") for b in BLOCKED)]
         assert not loaded, loaded
         ours = sorted(k for k in sys.modules if k.startswith("bivo"))
-        allowed = {{"bivo", "bivo.plan", "bivo.errors", "bivo.data", "bivo.data.grid", "bivo.data.geometry"}}
+        allowed = {{"bivo", "bivo.plan", "bivo.errors", "bivo.data", "bivo.data.grid", "bivo.data.geometry",
+                   "bivo.data.trajectories"}}
         extra = [k for k in ours if k not in allowed and not k.startswith("bivo.plan.")]
         assert not extra, extra
         print("standalone", len(names), "modules")

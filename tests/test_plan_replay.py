@@ -40,6 +40,7 @@ from bivo.plan.replay import (
     collate,
     critical_scenes,
     evaluate,
+    fused_at_pose,
     relative_pose,
     resample_grid,
     run_closed_loop,
@@ -386,6 +387,19 @@ def test_frame_transforms_by_hand():
     out = resample_grid(g, np.array([1.0, 0.0, 0.0]), grid, 0)
     assert out[3, 14] == 7 and out.sum() == 7 and (out[:, -1] == 0).all()
     np.testing.assert_array_equal(resample_grid(g, np.zeros(3), grid, 0), g)
+    # M_ego at a new pose: observed cells carry the new observation, cells occluded from both
+    # poses the logged M_ego, cells the logged pose saw but the new one does not 0.5.
+    fused = np.full(grid.shape, 0.5, np.float32)
+    obs_log = np.full(grid.shape, 2, np.uint8)
+    obs_log[:, :5] = 0
+    fused[:, :5] = 0.0
+    fused[2, 8] = 0.9  # driver evidence in occluded space
+    obs_new = np.full(grid.shape, 2, np.uint8)
+    obs_new[:, 30:] = 1
+    m = fused_at_pose(fused, obs_log, obs_new, np.array([-1.0, 0.0, 0.0]), grid)
+    assert m[2, 9] == np.float32(0.9) and (m[:, 30:] == 1).all()
+    assert (m[:, :6] == 0.5).all() and m[3, 12] == 0.5
+    np.testing.assert_array_equal(fused_at_pose(fused, obs_log, obs_log, np.zeros(3), grid), fused)
     # Boxes: the ego (1.73 x 4.084) and cars beside / ahead / diagonal.
     ego = np.array([1.73, 4.084])
     cars = np.array([[0.0, 1.9], [0.0, 1.7], [4.5, 0.0], [4.0, 0.0], [3.5, 2.2]])
@@ -413,6 +427,8 @@ def test_closed_loop_mechanics(fused_cache, logged, open_loop):
         for i in range(n):
             fd = sub.frame_data(a + i, sub.ego_pose[a + i], sub.ego_now[a + i])
             np.testing.assert_array_equal(fd["obs_ogm"], sub.obs_ogm[a + i])
+            np.testing.assert_array_equal(fd["fused"], sub.fused[a + i])
+            np.testing.assert_array_equal(fd["road"], sub.road[a + i])
             np.testing.assert_array_equal(fd["agents_visible"], sub.a_visible[sub.agents(a + i)])
         # Collisions, recomputed through the world frame from the cache's rows.
         for res in (log, ora):

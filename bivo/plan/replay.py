@@ -36,10 +36,14 @@ ego pose:
   agents' footprints rasterized in the new ego grid, as preprocessing does), giving the new
   ``obs_ogm`` and which agents the non-oracle planners see; at the logged pose it reproduces
   the cache's ``obs_ogm`` and ``agents/visible`` exactly;
-- ``road`` and ``fused/ego_ogm`` (M_ego): resampled from the logged frame's grids into the new
-  grid (nearest cell centre); cells that the logged grid does not cover get 0 (road) and 0.5
-  (M_ego: ignorance). M_ego is not recomputed for the new pose (that needs the DriverSensor),
-  so its evidence is the logged one;
+- ``road``: resampled from the logged frame's grid into the new grid (nearest cell centre;
+  0 where the logged grid does not reach);
+- ``fused/ego_ogm`` (M_ego): not recomputed (that needs the DriverSensor); rebuilt the way
+  ``bivo fuse`` combines it (:func:`fused_at_pose`): the new observation where the new pose
+  sees a cell, the resampled logged M_ego (the drivers' evidence) where both poses see it as
+  occluded, 0.5 elsewhere. (Resampling M_ego alone would carry the logged observation of
+  visible agents, P = 1, into cells the new pose cannot see, and the DriverSensor heuristic
+  would place vehicles on visible agents.);
 - time: a step is ``dt_s`` = 0.5 s of the plan, while keyframes are ~0.5 s apart (nuScenes
   jitters by tens of ms); the agents are taken at the next keyframe as logged.
 
@@ -202,12 +206,33 @@ def resample_grid(values: np.ndarray, rel: np.ndarray, grid: GridSpec, fill: flo
     return out.reshape(values.shape).astype(values.dtype)
 
 
+def fused_at_pose(fused: np.ndarray, obs_logged: np.ndarray, obs_new: np.ndarray, rel: np.ndarray,
+                  grid: GridSpec) -> np.ndarray:
+    """M_ego for the ego at pose ``rel`` (in the logged frame), from the logged M_ego and both observations.
+
+    As ``bivo fuse`` builds M_ego: cells the new pose observes hold the observation (free 0,
+    occupied 1); cells it sees as occluded hold the logged M_ego where the logged pose saw them
+    as occluded too (the DriverSensor evidence, resampled), else 0.5 (ignorance: the logged
+    observation of that cell was made from another pose). At the logged pose this is the logged
+    M_ego itself.
+    """
+    m = resample_grid(np.asarray(fused, np.float32), rel, grid, 0.5)
+    was_occluded = resample_grid(np.asarray(obs_logged), rel, grid, 2) == 2
+    out = np.where(was_occluded, m, np.float32(0.5))
+    out = np.where(obs_new == 0, np.float32(0.0), np.where(obs_new == 1, np.float32(1.0), out))
+    return out.astype(np.float32)
+
+
 # --------------------------------------------------------------------------------------------
 # Reading the cache
 
 
 class LoggedScenes:
-    """The logged data of some scenes, read once (numpy): frames, agents, grids, current ego states."""
+    """The logged data of some scenes, read once (numpy): frames, agents, grids, current ego states.
+
+    Everything is held in memory: about 0.1 MB per frame with the default grids (road, obs,
+    M_ego), so the ~3000 frames of a nuScenes evaluation split take ~0.3 GB.
+    """
 
     def __init__(self, cache: Any, scenes: Sequence[int], read_fused: bool) -> None:
         from bivo.data.states import world_states
@@ -324,7 +349,7 @@ class LoggedScenes:
             obs, visible = line_of_sight(labels, self.grid, len(st))
             road = resample_grid(road, rel, self.grid, 0)
             if fused is not None:
-                fused = resample_grid(fused, rel, self.grid, 0.5)
+                fused = fused_at_pose(fused, self.obs_ogm[i], obs, rel, self.grid)
             ego = ego_state if ego_state is not None else np.zeros(7)
         xy = np.concatenate([st[:, None, :2], fut[..., :2]], 1)
         mask = np.concatenate([np.ones((len(st), 1), bool), fmask], 1)
