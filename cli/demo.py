@@ -129,17 +129,12 @@ def run(args) -> int:
     st.done(t)
 
     t = st.start(f"plan with every method in open and closed loop, {args.samples} samples per frame (Table II)")
-    from bivo.plan.generator_model import GeneratorOcclusionModel
-    from bivo.plan.methods import DriverSensorHeuristic, SampledMethod, estimate_pi_e
     from bivo.plan.replay import evaluate as evaluate_plan
     from bivo.plan.report import format_table as format_plan
 
-    grid = c.ego_grid
-    pi_e = estimate_pi_e(cache)
-    methods = [SampledMethod("BiVO", GeneratorOcclusionModel(arts / "generator", grid, args.samples), pi_e, grid=grid),
-               SampledMethod("Trajectory CVAE", GeneratorOcclusionModel(arts / "traj-cvae", grid, args.samples), pi_e,
-                             grid=grid),
-               SampledMethod("DriverSensor", DriverSensorHeuristic(grid), pi_e, grid=grid)]
+    from .evaluate import plan_methods
+
+    methods = plan_methods(cache, arts, args.samples)
     plan = evaluate_plan(cache, methods, ev / "plan", split="test")
     st.done(t)
 

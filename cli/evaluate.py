@@ -1,4 +1,4 @@
-"""`bivo evaluate driver-sensor | elbo`: evaluation tables and figures."""
+"""`bivo evaluate driver-sensor | elbo | plan`: evaluation tables and figures."""
 
 from __future__ import annotations
 
@@ -21,6 +21,13 @@ def add_parser(sub) -> None:
     el.add_argument("--split", default="test", choices=["val", "test"], help="split of the test column")
     el.add_argument("--quiet", action="store_true")
     el.set_defaults(run=run_elbo)
+    pl = ev.add_parser("plan", help="Table II: hindsight cost of the planners in open and closed loop")
+    pl.add_argument("--cache", required=True, help="the cache (with fused/ego_ogm for the DriverSensor baseline)")
+    pl.add_argument("--artifacts", required=True, help="folder with generator/ and traj-cvae/ from bivo export")
+    pl.add_argument("--out", default="runs/evaluate/plan", help="folder for plan_results.{json,csv} and figures")
+    pl.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
+    pl.add_argument("--samples", type=int, default=1000, help="generator samples per frame (paper: up to 1000)")
+    pl.set_defaults(run=run_plan)
 
 
 def run_driver_sensor(args) -> int:
@@ -39,4 +46,37 @@ def run_elbo(args) -> int:
                         progress=not args.quiet, eval_split=args.split)
     print(format_table(res))
     print("wrote " + ", ".join(res["files"]))
+    return 0
+
+
+def plan_methods(cache_path, artifacts, samples: int) -> list:
+    """Table II's learned methods from an artifacts folder (generator/, traj-cvae/) + the heuristic."""
+    from pathlib import Path
+
+    from bivo.data.cache import open_cache
+    from bivo.errors import BivoError
+    from bivo.plan.generator_model import GeneratorOcclusionModel
+    from bivo.plan.methods import DriverSensorHeuristic, SampledMethod, estimate_pi_e
+
+    c = open_cache(cache_path)
+    grid, pi_e, arts = c.ego_grid, estimate_pi_e(c), Path(artifacts)
+    methods = []
+    for sub, name in (("generator", "BiVO"), ("traj-cvae", "Trajectory CVAE")):
+        if (arts / sub / "model.json").is_file():
+            methods.append(SampledMethod(name, GeneratorOcclusionModel(arts / sub, grid, samples), pi_e, grid=grid))
+    if not methods:
+        raise BivoError(f"no generator artifacts in {arts} (expected {arts}/generator and {arts}/traj-cvae "
+                        "from bivo export)")
+    if c.fused is not None:
+        methods.append(SampledMethod("DriverSensor", DriverSensorHeuristic.from_cache(c), pi_e, grid=grid))
+    return methods
+
+
+def run_plan(args) -> int:
+    from bivo.plan.replay import evaluate
+    from bivo.plan.report import format_table
+
+    res = evaluate(args.cache, plan_methods(args.cache, args.artifacts, args.samples), args.out, split=args.split)
+    print(format_table(res))
+    print(f"wrote {args.out}/plan_results.json, plan_results.csv and figures/")
     return 0

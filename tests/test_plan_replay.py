@@ -507,3 +507,14 @@ def test_generator_grids_follow_the_datamodule_conventions():
     assert g["obs"][0, 0, :3].tolist() == [1.0, 0.5, 0.0] and g["road"].max() == 1.0
     assert g["cond"].shape == (1, 1, h, w) and float(g["cond"][0, 0, 5, 5]) == 0.25
     assert torch.equal(generator_grids(b.model_inputs(), "obs")["cond"][:, 0], g["obs"])
+
+
+def test_evaluate_plan_without_artifacts_is_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    from bivo.data.synth.dataset import SynthConfig  # noqa: F401  (the CLI must fail before any work)
+
+    r = subprocess.run([sys.executable, "-m", "bivo.cli.main", "evaluate", "plan", "--cache", str(tmp_path / "none"),
+                        "--artifacts", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
