@@ -275,7 +275,7 @@ def test_model_and_cache_must_agree():
 def test_registry_refuses_duplicates():
     with pytest.raises(ValueError, match="already registered"):
         E.register(E.ModelKind("driver-sensor", "x.Y", E._prepare_driver_sensor))
-    assert list(E.KINDS) == ["driver-sensor"]
+    assert list(E.KINDS) == ["driver-sensor", "generator", "traj-cvae", "simple-cvae"]
 
 
 def test_a_bivo_fit_checkpoint_with_its_cache(cache_path, tmp_path):

@@ -58,34 +58,15 @@ from bivo.data.blocks import (
     take,
 )
 from bivo.data.cache import Cache, open_cache
+from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
 
 SplitPolicy = Literal["official", "holdout"]
 Conditioning = Literal["fused", "obs", "none"]
 
-TRAIN_SPLITS = ("train", "mini_train")
-VAL_SPLITS = ("val", "mini_val")
-#: Held-out fraction of the "holdout" policy: every HOLDOUT_EVERY-th train scene.
-HOLDOUT_EVERY = 5
 
 #: `frames/obs_ogm` code -> occupancy probability: 0 free, 1 occupied, 2 occluded (0.5).
 OBS_PROBABILITY = np.array([0.0, 1.0, 0.5], np.float32)
-
-
-def split_scenes(scene_splits: Sequence[str] | np.ndarray, policy: str = "official") -> dict[str, np.ndarray]:
-    """Scene rows (int64, ascending) of `train`, `val` and `test` under `policy` (module doc)."""
-    splits = np.asarray(scene_splits, dtype=object)
-    train = np.flatnonzero(np.isin(splits, TRAIN_SPLITS)).astype(np.int64)
-    official_val = np.flatnonzero(np.isin(splits, VAL_SPLITS)).astype(np.int64)
-    if policy == "official" and len(official_val):
-        pool = official_val
-    elif policy in ("official", "holdout"):
-        held = np.zeros(len(train), bool)
-        held[HOLDOUT_EVERY - 1 :: HOLDOUT_EVERY] = True
-        pool, train = train[held], train[~held]
-    else:
-        raise BivoError(f"unknown split_policy {policy!r} (choose official or holdout)")
-    return {"train": train, "val": pool[0::2], "test": pool[1::2]}
 
 
 def scene_rows(cache: Cache, scenes: np.ndarray, interval: str) -> np.ndarray:

@@ -5,7 +5,7 @@ has the exported `GeneratorSampler` artifact), so it depends on torch alone.
 
 A generator gives, per context, every latent code's Gaussian over a trajectory
 (mu, log_sigma [B, K, 11, 2], metres, ego frame) and the prior over codes (log_prior [B, K]).
-`draw` picks codes from the prior and adds the Gaussian noise; `accept` keeps samples that
+`draw` picks codes from the prior (and optionally adds the Gaussian noise); `sample` keeps samples that
 start in an ego-occluded cell and respect the dynamic limits of the class. Each sample's
 probability is 1/K' among the K' accepted samples of its frame (draws are i.i.d. from the
 model, so accepted ones are equally likely).
@@ -91,14 +91,17 @@ def starts_occluded(traj: Tensor, obs: Tensor, cell_to_frame: Tensor) -> Tensor:
 
 
 def sample(mu: Tensor, log_sigma: Tensor, log_prior: Tensor, obs: Tensor, cell_to_frame: Tensor, n: int,
-           limits: DynamicLimits = VEHICLE_LIMITS, dt_s: float = 0.5, generator: torch.Generator | None = None
-           ) -> tuple[Tensor, Tensor, Tensor, float]:
+           limits: DynamicLimits = VEHICLE_LIMITS, dt_s: float = 0.5, generator: torch.Generator | None = None,
+           noise: bool = False) -> tuple[Tensor, Tensor, Tensor, float]:
     """n draws per context, filtered. Returns (traj [B, n, 11, 2], accepted [B, n], prob [B, n], rate).
+
+    By default a draw is its code's decoded mean (`noise=False`): the decoder's Gaussian is
+    independent per coordinate, so adding its noise gives jagged paths that no road user drives.
 
     `prob` is 1/(accepted count) for accepted samples and 0 otherwise; `rate` is the
     fraction of draws accepted over the batch.
     """
-    traj = draw(mu, log_sigma, log_prior, n, generator)
+    traj = draw(mu, log_sigma, log_prior, n, generator, noise=noise)
     ok = starts_occluded(traj, obs, cell_to_frame) & feasible(traj, limits, dt_s)
     cnt = ok.sum(1, keepdim=True).clamp_min(1)
     prob = ok.float() / cnt

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from bivo.data.cache import open_cache
-from bivo.data.datamodules import split_scenes
+from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
 from bivo.models import ogm_metrics as M
 from bivo.models.fusion import FusionConfig, driver_masses_in_ego

@@ -116,7 +116,9 @@ def format_table(results: dict) -> str:
              f"{'model':<18}{'train':>18}{'test':>18}"]
     for name, row in results["table"].items():
         tr, te = row["train"], row["test"]
-        lines.append(f"{MODELS[name][2]:<18}{tr['mean']:>10.2f} ± {tr['se']:<5.2f}{te['mean']:>10.2f} ± {te['se']:<5.2f}")
+        train = f"{tr['mean']:>10.2f} ± {tr['se']:<5.2f}"
+        test = f"{te['mean']:>10.2f} ± {te['se']:<5.2f}"
+        lines.append(f"{MODELS[name][2]:<18}{train}{test}")
     return "\n".join(lines)
 
 

@@ -22,8 +22,10 @@ and identical for the three models, is
     -ELBO(x) = -log N(x; mu(z_k*, c), sigma(z_k*, c)) - log p(k* | c)  >=  -log p(x | c).
 
 Sampling (`GeneratorSampler`, what `bivo export` writes) decodes every code once per context;
-samples draw codes from the prior, add the Gaussian noise, and are filtered by the planner
-side (start in an occluded cell, dynamic limits), see `bivo.plan.sampling`.
+samples draw codes from the prior and take the code's decoded mean trajectory (the
+per-coordinate Gaussian noise is independent across steps, so noisy draws would break every
+dynamic limit), then are filtered (start in an occluded cell, dynamic limits), see
+`bivo.data.trajectories`.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from torch.nn import functional as F
 TRAJ_STEPS = 11
 POS_SCALE = 20.0  # metres: network inputs and outputs are positions / POS_SCALE
 LOG_SIGMA_MIN, LOG_SIGMA_MAX = math.log(0.05), math.log(20.0)  # metres
+MAX_STEP_M = 7.0  # per axis per 0.5 s step: at most ~20 m/s along a diagonal
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
@@ -52,7 +55,7 @@ class ContextEncoder(nn.Module):
 
     def __init__(self, in_channels: int, feat: int = 256, grid_shape: tuple[int, int] = (80, 80)):
         super().__init__()
-        ch = [in_channels, 32, 64, 64, 64]
+        ch = [in_channels, 16, 32, 32, 64]  # light: the CNN is most of a training step on a CPU
         convs: list[nn.Module] = []
         for a, b in zip(ch[:-1], ch[1:]):
             convs += [nn.Conv2d(a, b, 3, stride=2, padding=1), nn.ReLU()]
@@ -83,9 +86,15 @@ class GeneratorNet(nn.Module):
         return self.context(x)
 
     def decode(self, z: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
-        """Gaussian mean and log-sigma [.., 11, 2] in metres for code vectors z and features c."""
+        """Gaussian mean and log-sigma [.., 11, 2] in metres for code vectors z and features c.
+
+        The mean is a start point plus accumulated steps, each step bounded per axis by
+        MAX_STEP_M (tanh), so decoded trajectories move like road users, not like noise.
+        """
         out = self.decoder(torch.cat([z, c], -1)).view(*z.shape[:-1], TRAJ_STEPS, 2, 2)
-        mu = out[..., 0] * POS_SCALE
+        start = out[..., :1, :, 0] * POS_SCALE
+        steps = torch.tanh(out[..., 1:, :, 0]) * MAX_STEP_M
+        mu = torch.cat([start, start + torch.cumsum(steps, dim=-2)], dim=-2)
         log_sigma = out[..., 1].clamp(LOG_SIGMA_MIN, LOG_SIGMA_MAX)
         return mu, log_sigma
 

@@ -39,42 +39,17 @@ import torch
 from torch import Tensor
 
 from bivo.data.grid import GridSpec
+from bivo.data.splits import split_scenes
 from bivo.plan.lanes import LaneRows, interpolate_rows, project_onto_rows
 
 #: ``frames/obs_ogm`` code of occluded space.
 OCCLUDED_CODE = 2
 
-#: Scene splits of the official policy (as ``bivo.data.datamodules``, which imports Lightning).
-TRAIN_SPLITS = ("train", "mini_train")
-VAL_SPLITS = ("val", "mini_val")
-HOLDOUT_EVERY = 5
-
-
 def split_scene_rows(scene_splits: Sequence[str] | np.ndarray, policy: str = "official") -> dict[str, np.ndarray]:
-    """Scene rows of ``train``, ``val``, ``test`` (and ``all``): ``bivo.data.datamodules.split_scenes``.
-
-    The same rule, restated here because ``bivo.plan`` must not import Lightning (a test checks
-    that both agree): train = split ``train``/``mini_train``; the official val scenes alternate
-    into val (even positions) and test (odd positions); without val scenes every 5th train
-    scene is held out and alternates likewise (``"holdout"``).
-    """
-    splits = np.asarray(scene_splits, dtype=object)
-    train = np.flatnonzero(np.isin(splits, TRAIN_SPLITS)).astype(np.int64)
-    official_val = np.flatnonzero(np.isin(splits, VAL_SPLITS)).astype(np.int64)
-    if policy == "official" and len(official_val):
-        pool = official_val
-    elif policy in ("official", "holdout"):
-        held = np.zeros(len(train), bool)
-        held[HOLDOUT_EVERY - 1 :: HOLDOUT_EVERY] = True
-        pool, train = train[held], train[~held]
-    else:
-        raise ValueError(f"unknown split policy {policy!r} (choose official or holdout)")
-    return {
-        "train": train,
-        "val": pool[0::2],
-        "test": pool[1::2],
-        "all": np.arange(len(splits), dtype=np.int64),
-    }
+    """Scene rows of ``train``, ``val``, ``test`` (``bivo.data.splits.split_scenes``) and ``all``."""
+    out = split_scenes(scene_splits, policy)
+    out["all"] = np.arange(len(scene_splits), dtype=np.int64)
+    return out
 
 
 def generator_categories(names: Sequence[str]) -> list[str]:

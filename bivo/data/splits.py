@@ -1,0 +1,37 @@
+"""Which scenes form the train, val and test sets (the split policy; no Lightning, no torch).
+
+nuScenes' own test split has no annotations, so val and test are made from the official val
+scenes: `"official"`: train = split train (or mini_train); the val (or mini_val) scenes, in
+cache order, alternate into val (even positions) and test (odd positions); a cache without
+val scenes falls back to `"holdout"`: every 5th train scene is held out and the held-out
+scenes alternate into val and test. Used by the DataModules and by the planner's replay.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from bivo.errors import BivoError
+
+TRAIN_SPLITS = ("train", "mini_train")
+VAL_SPLITS = ("val", "mini_val")
+#: Held-out fraction of the "holdout" policy: every HOLDOUT_EVERY-th train scene.
+HOLDOUT_EVERY = 5
+
+
+def split_scenes(scene_splits: Sequence[str] | np.ndarray, policy: str = "official") -> dict[str, np.ndarray]:
+    """Scene rows (int64, ascending) of `train`, `val` and `test` under `policy` (module doc)."""
+    splits = np.asarray(scene_splits, dtype=object)
+    train = np.flatnonzero(np.isin(splits, TRAIN_SPLITS)).astype(np.int64)
+    official_val = np.flatnonzero(np.isin(splits, VAL_SPLITS)).astype(np.int64)
+    if policy == "official" and len(official_val):
+        pool = official_val
+    elif policy in ("official", "holdout"):
+        held = np.zeros(len(train), bool)
+        held[HOLDOUT_EVERY - 1 :: HOLDOUT_EVERY] = True
+        pool, train = train[held], train[~held]
+    else:
+        raise BivoError(f"unknown split_policy {policy!r} (choose official or holdout)")
+    return {"train": train, "val": pool[0::2], "test": pool[1::2]}
