@@ -37,7 +37,10 @@ def test_neg_elbo_is_the_gaussian_nll_plus_the_code_prior():
         mu, log_sigma = net.decode(net.codebook[k:k + 1], c)
         sigma = log_sigma.exp()
         x = b["traj"][i:i + 1]
-        nll = (((x - mu) ** 2) / (2 * sigma**2) + torch.log(sigma * math.sqrt(2 * math.pi))).sum()
+        # Start point and displacements: x0, x1 - x0, ..., by hand.
+        dx = torch.cat([x[:, :1], x[:, 1:] - x[:, :-1]], 1)
+        dm = torch.cat([mu[:, :1], mu[:, 1:] - mu[:, :-1]], 1)
+        nll = (((dx - dm) ** 2) / (2 * sigma**2) + torch.log(sigma * math.sqrt(2 * math.pi))).sum()
         log_prior = torch.log_softmax(net.prior(c), -1)[0, k]
         assert got[i].item() == pytest.approx((nll - log_prior).item(), rel=1e-5)
 

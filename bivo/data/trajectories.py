@@ -52,9 +52,10 @@ def draw(mu: Tensor, log_sigma: Tensor, log_prior: Tensor, n: int, generator: to
     m = mu.gather(1, idx)
     if not noise:
         return m
+    # log_sigma scales the start point and each step's displacement (see GeneratorSampler).
     s = log_sigma.gather(1, idx).exp()
     eps = torch.randn(m.shape, generator=generator, dtype=m.dtype, device=m.device)
-    return m + s * eps
+    return m + torch.cumsum(s * eps, dim=-2)
 
 
 def feasible(traj: Tensor, limits: DynamicLimits, dt_s: float = 0.5) -> Tensor:

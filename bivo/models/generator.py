@@ -14,7 +14,8 @@ The model is a VQ-VAE (van den Oord et al., 2017) with a learned conditional pri
 - trajectory encoder q: four linear layers over [x, c] -> z_e; the posterior is the one-hot
   nearest codebook entry k* (straight-through gradients, codebook and commitment losses);
 - prior p(k | c): a categorical over the K codebook entries from c;
-- decoder p(x | z_k, c): four linear layers -> a diagonal Gaussian over the 22 coordinates.
+- decoder p(x | z_k, c): four linear layers -> a diagonal Gaussian over the start point and
+  the 10 per-step displacements (a density over the 22 coordinates: unit Jacobian).
 
 With a one-hot posterior, KL(q || p) = -log p(k* | c), so the bound, in nats per trajectory
 and identical for the three models, is
@@ -93,7 +94,8 @@ class GeneratorNet(nn.Module):
         """
         out = self.decoder(torch.cat([z, c], -1)).view(*z.shape[:-1], TRAJ_STEPS, 2, 2)
         start = out[..., :1, :, 0] * POS_SCALE
-        steps = torch.tanh(out[..., 1:, :, 0]) * MAX_STEP_M
+        # Small initial steps (x 0.1): an untrained decoder should stand still, not zig-zag.
+        steps = torch.tanh(0.1 * out[..., 1:, :, 0]) * MAX_STEP_M
         mu = torch.cat([start, start + torch.cumsum(steps, dim=-2)], dim=-2)
         log_sigma = out[..., 1].clamp(LOG_SIGMA_MIN, LOG_SIGMA_MAX)
         return mu, log_sigma
@@ -107,8 +109,9 @@ class GeneratorNet(nn.Module):
 class GeneratorSampler(nn.Module):
     """Export-friendly inference: every code decoded for each context (no randomness inside).
 
-    forward(road [B, C, H, W], cond [B, 1, H, W]) -> (mu [B, K, 11, 2], log_sigma [B, K, 11, 2],
-    log_prior [B, K]); metres in the ego frame. `cond` is ignored by the Simple CVAE.
+    forward(road [B, C, H, W], cond [B, 1, H, W]) -> (mu [B, K, 11, 2] positions, log_sigma
+    [B, K, 11, 2] of the start point and of each step's displacement, log_prior [B, K]); metres
+    in the ego frame. `cond` is ignored by the Simple CVAE.
     """
 
     def __init__(self, net: GeneratorNet):
@@ -124,9 +127,22 @@ class GeneratorSampler(nn.Module):
         return mu, log_sigma, F.log_softmax(self.net.prior(c), -1)
 
 
+def to_increments(x: Tensor) -> Tensor:
+    """[.., 11, 2] positions -> start point and the 10 per-step displacements (unit Jacobian)."""
+    return torch.cat([x[..., :1, :], torch.diff(x, dim=-2)], dim=-2)
+
+
 def gaussian_nll(x: Tensor, mu: Tensor, log_sigma: Tensor) -> Tensor:
-    """-log N(x; mu, sigma^2) summed over the last two dims (nats)."""
-    return (0.5 * ((x - mu) / log_sigma.exp()) ** 2 + log_sigma + 0.5 * math.log(2 * math.pi)).sum((-1, -2))
+    """-log N over a trajectory [.., 11, 2] (nats): independent Gaussians on the start point and
+    on each step's displacement, with `log_sigma` [.., 11, 2] their scales.
+
+    Positions and (start, displacements) are related by a linear map of determinant 1, so this
+    is a density over the positions themselves: the bound stays in nats per trajectory. It lets
+    the start point be uncertain by metres while the motion is precise to centimetres, which a
+    Gaussian on positions cannot (its large start variance starves the motion's gradient).
+    """
+    d = to_increments(x) - to_increments(mu)
+    return (0.5 * (d / log_sigma.exp()) ** 2 + log_sigma + 0.5 * math.log(2 * math.pi)).sum((-1, -2))
 
 
 class TrajectoryGenerator(L.LightningModule):
