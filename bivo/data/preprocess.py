@@ -16,7 +16,6 @@ ground-truth occupancy of the 20 x 30 grid ahead of it.
 from __future__ import annotations
 
 import gc
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from bivo.data.config import AGENT_PREFIXES, PreprocessConfig
 from bivo.data.geometry import rasterize_boxes, to_local, transform_states
 from bivo.data.nusc import SceneInput, load_map, load_nuscenes, scene_input, select_scenes, source_attrs
 from bivo.data.occlusion import OCCLUDED, line_of_sight
+from bivo.data.paths import check_parent_writable
 from bivo.data.states import dense_tracks, to_frame, windows, world_states
 from bivo.errors import BivoError
 
@@ -269,10 +269,4 @@ def _precheck(out: Path, overwrite: bool) -> None:
         raise BivoError(f"--out {out}: a cache is built on a local path (copy it to remote storage afterwards)")
     if out.exists() and not overwrite:
         raise BivoError(f"--out {out} exists; pass --overwrite to replace it")
-    probe = out.absolute().parent
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise BivoError(f"cannot create --out {out}: {probe} is not a folder")
-    if not os.access(probe, os.W_OK):
-        raise BivoError(f"cannot write to {probe} (permission denied)")
+    check_parent_writable(out)

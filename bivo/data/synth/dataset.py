@@ -28,6 +28,7 @@ from nuscenes.utils.splits import create_splits_scenes
 from tqdm import tqdm
 
 from bivo import __version__
+from bivo.data.paths import check_parent_writable
 from bivo.errors import BivoError
 
 from .agents import ATTRIBUTES, CATEGORIES, VISIBILITY
@@ -229,13 +230,7 @@ def _check_output(out: Path, overwrite: bool) -> None:
         raise BivoError(f"--out {out} exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise BivoError(f"--out {out} exists and is not empty; pass --overwrite to replace it")
-    probe = out.resolve().parent
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise BivoError(f"cannot create --out {out}: {probe} is not a folder")
-    if not os.access(probe, os.W_OK):
-        raise BivoError(f"cannot write to {probe} (permission denied)")
+    check_parent_writable(out)
 
 
 def synthesize(out: str | Path, cfg: SynthConfig, overwrite: bool = False, workers: int | None = None,
