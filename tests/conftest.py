@@ -16,6 +16,16 @@ def synth_root(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def nusc_maps(synth_root):
+    """The four synthetic maps, loaded by the devkit's NuScenesMap."""
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    from bivo.data.synth.mapjson import MAP_NAMES
+
+    return {name: NuScenesMap(dataroot=str(synth_root), map_name=name) for name in MAP_NAMES}
+
+
+@pytest.fixture(scope="session")
 def nusc(synth_root):
     from nuscenes.nuscenes import NuScenes
 

@@ -10,25 +10,10 @@ import pytest
 
 from bivo.data.geometry import to_local, transform_points, wrap_angle, yaw_from_quaternion
 from bivo.data.lanes import LaneGraph
-from bivo.data.synth.dataset import SynthConfig, synthesize
 from bivo.data.synth.mapjson import MAP_NAMES
 
 SPACING = 2.0
 N_POINTS = 40
-
-
-@pytest.fixture(scope="session")
-def lanes_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("lanes") / "nuscenes"
-    synthesize(root, SynthConfig(scenes=2, seed=0), workers=1, progress=False)
-    return root
-
-
-@pytest.fixture(scope="session")
-def nusc_maps(lanes_root):
-    from nuscenes.map_expansion.map_api import NuScenesMap
-
-    return {name: NuScenesMap(dataroot=str(lanes_root), map_name=name) for name in MAP_NAMES}
 
 
 @pytest.fixture(scope="session")
@@ -74,20 +59,20 @@ def dist_to_polyline(p: np.ndarray, line: np.ndarray) -> np.ndarray:
     return np.linalg.norm(a[None] + t[..., None] * v[None] - p[:, None], axis=-1).min(1)
 
 
-def all_poses(name, lanes_root, devkit_lanes, n=40, seed=0):
+def all_poses(name, synth_root, devkit_lanes, n=40, seed=0):
     poses = on_lane_poses(devkit_lanes[name], n, np.random.default_rng([seed, MAP_NAMES.index(name)]))
     if name == "boston-seaport":
-        poses = np.concatenate([poses, keyframe_poses(lanes_root)[::3]])
+        poses = np.concatenate([poses, keyframe_poses(synth_root)[::3]])
     return poses
 
 
-def test_first_row_is_the_devkit_closest_lane(lanes_root, nusc_maps, graphs, devkit_lanes):
+def test_first_row_is_the_devkit_closest_lane(synth_root, nusc_maps, graphs, devkit_lanes):
     """Where get_closest_lane's lane is closest by a clear margin (0.3 m; its vertices are 0.5 m
     apart), row 0 passes through it at the ego, and row 0's points near the ego lie on it."""
     checked = 0
     for name, nmap in nusc_maps.items():
         dk = devkit_lanes[name]
-        for pose in all_poses(name, lanes_root, devkit_lanes):
+        for pose in all_poses(name, synth_root, devkit_lanes):
             tok = nmap.get_closest_lane(pose[0], pose[1], radius=5)
             if not tok:
                 continue
@@ -112,10 +97,10 @@ def test_first_row_is_the_devkit_closest_lane(lanes_root, nusc_maps, graphs, dev
     assert checked >= 100
 
 
-def test_points_are_evenly_spaced_with_the_direction_of_travel(lanes_root, graphs, devkit_lanes):
+def test_points_are_evenly_spaced_with_the_direction_of_travel(synth_root, graphs, devkit_lanes):
     gaps, dyaw = [], []
     for name, graph in graphs.items():
-        for pose in all_poses(name, lanes_root, devkit_lanes, n=30, seed=1):
+        for pose in all_poses(name, synth_root, devkit_lanes, n=30, seed=1):
             lanes, mask = graph.nearby(pose, n_points=N_POINTS, spacing_m=SPACING)
             assert lanes.dtype == np.float32 and lanes.shape == (16, N_POINTS, 3) and mask.shape == (16, N_POINTS)
             for row, m in zip(lanes.astype(np.float64), mask):
@@ -215,12 +200,12 @@ def test_masks_when_few_lanes(nusc_maps, graphs, devkit_lanes):
     np.testing.assert_array_equal(three[0][m3[0]], lanes[0, :10][m3[0]])
 
 
-def test_points_reproduce_the_devkit_discretization(lanes_root, graphs, devkit_lanes):
+def test_points_reproduce_the_devkit_discretization(synth_root, graphs, devkit_lanes):
     """Back in the world, every point lies on the devkit's discretized polyline of a lane of its
     row, with the devkit's heading there."""
     for name, graph in graphs.items():
         dk = devkit_lanes[name]
-        for pose in all_poses(name, lanes_root, devkit_lanes, n=15, seed=2):
+        for pose in all_poses(name, synth_root, devkit_lanes, n=15, seed=2):
             lanes, mask = graph.nearby(pose)
             segs = graph.nearby_segments(pose)
             for r, (row, _, _) in enumerate(segs):
@@ -241,10 +226,10 @@ def test_points_reproduce_the_devkit_discretization(lanes_root, graphs, devkit_l
                 assert best_yaw_err.max() < 0.15  # 0.25 m of the tightest synthetic turn
 
 
-def test_order_determinism_and_pickle(lanes_root, nusc_maps, graphs, devkit_lanes):
+def test_order_determinism_and_pickle(synth_root, nusc_maps, graphs, devkit_lanes):
     name = "singapore-queenstown"
     graph = graphs[name]
-    poses = all_poses(name, lanes_root, devkit_lanes, n=20, seed=3)
+    poses = all_poses(name, synth_root, devkit_lanes, n=20, seed=3)
     again = pickle.loads(pickle.dumps(graph))
     fresh = LaneGraph.from_nusc_map(nusc_maps[name])
     many, many_mask = graph.nearby_many(poses)

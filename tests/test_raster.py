@@ -23,25 +23,10 @@ from bivo.data.raster import (
     devkit_patch,
     map_geometries,
 )
-from bivo.data.synth.dataset import SynthConfig, synthesize
-from bivo.data.synth.mapjson import MAP_NAMES, build_map
+from bivo.data.synth.mapjson import build_map
 
 EDGE_M = 1.5  # polygon-layer cells this close to an edge are not compared
 SEED = 0
-
-
-@pytest.fixture(scope="session")
-def raster_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("raster") / "nuscenes"
-    synthesize(root, SynthConfig(scenes=2, seed=SEED), workers=1, progress=False)
-    return root
-
-
-@pytest.fixture(scope="session")
-def nusc_maps(raster_root):
-    from nuscenes.map_expansion.map_api import NuScenesMap
-
-    return {name: NuScenesMap(dataroot=str(raster_root), map_name=name) for name in MAP_NAMES}
 
 
 @pytest.fixture(scope="session")
@@ -101,7 +86,7 @@ def near_edge(tree: shapely.STRtree, pose, grid: GridSpec) -> np.ndarray:
     return hit.reshape(grid.shape)
 
 
-def test_crop_agrees_with_devkit_get_map_mask(raster_root, nusc_maps, rasters):
+def test_crop_agrees_with_devkit_get_map_mask(synth_root, nusc_maps, rasters):
     """Ours vs get_map_mask (reoriented) for ego poses and random poses on all four maps.
 
     Polygon layers: >= 98% agreement on cells at least EDGE_M from any edge of that layer
@@ -111,7 +96,7 @@ def test_crop_agrees_with_devkit_get_map_mask(raster_root, nusc_maps, rasters):
     """
     grid = ego_grid()
     rng = np.random.default_rng(7)
-    boston_ego = ego_poses(raster_root)
+    boston_ego = ego_poses(synth_root)
     k = np.ones((3, 3), np.uint8)
     poly_agree = {layer: [0, 0] for layer in ROAD_LAYERS if layer not in LINE_LAYERS}
     line_stats = {layer: np.zeros(5) for layer in LINE_LAYERS}  # dk, dk near ours, ours, ours near dk, both
@@ -192,14 +177,14 @@ def test_hand_checked_straight_road(nusc_maps, rasters):
     assert walk.sum() >= 2 * math.floor(site.params.walkway_width) and (walk & across).sum() == 0
 
 
-def test_polygon_holes_are_empty(raster_root, tmp_path):
+def test_polygon_holes_are_empty(synth_root, tmp_path):
     """A hole cut into a drivable-area polygon of the map JSON: empty in ours, as in the devkit's."""
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     name = "singapore-onenorth"
     root = tmp_path / "holes"
     (root / "maps" / "expansion").mkdir(parents=True)
-    obj = json.loads((raster_root / "maps" / "expansion" / f"{name}.json").read_text())
+    obj = json.loads((synth_root / "maps" / "expansion" / f"{name}.json").read_text())
     nodes = {n["token"]: (n["x"], n["y"]) for n in obj["node"]}
     poly_rec = next(p for p in obj["polygon"] if p["token"] == obj["drivable_area"][0]["polygon_tokens"][0])
     exterior = Polygon([nodes[t] for t in poly_rec["exterior_node_tokens"]])
