@@ -86,7 +86,9 @@ def main() -> None:
         f"{torch.get_num_threads()} threads"
     )
     for sample in ("bilinear", "nearest"):
-        cfg = FusionConfig(sample=sample)
+        # The loops implement People as Sensors' rule, so "absolute" mode; "relative" mode only adds an
+        # elementwise transform of p and one prior term per covered cell.
+        cfg = FusionConfig(sample=sample, mode="absolute")
         inputs = (obs, probs, poses, frame, ego, drv, cfg)
         fast = fuse(*inputs)  # also warms up
         diff = max((fast - ref(*inputs)).abs().max().item() for ref in (per_driver_loop, combine_loop))

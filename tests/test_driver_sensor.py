@@ -150,6 +150,7 @@ def test_fuse_writes_resumes_and_guards(cache_path, checkpoint, tmp_path, monkey
     attrs = fused_cache.fuse_cache(work, checkpoint, progress=False)
     assert attrs["complete"] and attrs["checkpoint_sha256"] == fused_cache.file_sha256(checkpoint)
     c = open_cache(work)
+    _check_rates(c, checkpoint, attrs)
     fused = c.fused["ego_ogm"][:]
     obs = c.frames["obs_ogm"][:]
     assert fused.shape == obs.shape and np.all(fused[obs == 0] == 0) and np.all(fused[obs == 1] == 1)
@@ -176,6 +177,36 @@ def test_fuse_writes_resumes_and_guards(cache_path, checkpoint, tmp_path, monkey
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+def _check_rates(c, checkpoint, attrs) -> None:
+    """The fusion rates bivo fuse estimated, recomputed independently (per frame, dense masses)."""
+    from bivo.data.splits import split_scenes
+    from bivo.models.fused_cache import load_driver_sensor
+    from bivo.models.fusion import FusionConfig, driver_masses_in_ego
+
+    f = attrs["fusion"]
+    assert f["mode"] == "relative" and attrs["fusion_requested"]["driver_rate"] is None
+    train = split_scenes(c.scene_splits)["train"]
+    rows = np.flatnonzero(np.isin(c.frames["scene"][:][c.drivers["frame"][:]], train))
+    model = load_driver_sensor(checkpoint)
+    with torch.no_grad():
+        pred = model.predict_ogm(torch.from_numpy(c.drivers["past"][:][rows]),
+                                 torch.from_numpy(c.drivers["past_mask"][:][rows]))
+    assert f["driver_rate"] == pytest.approx(float(pred.double().mean()), rel=1e-6)
+    fs, fe = c.scenes["frame_start"][:], c.scenes["frame_stop"][:]
+    ds, de = c.frames["driver_start"][:], c.frames["driver_stop"][:]
+    occ = n = 0
+    for fr in (f for sc in train for f in range(fs[sc], fe[sc])):
+        if de[fr] == ds[fr]:
+            continue
+        poses = torch.from_numpy(c.drivers["pose_in_ego"][ds[fr]:de[fr]].astype(np.float64))
+        _, _, m_om = driver_masses_in_ego(torch.full((len(poses), 20, 30), 0.5, dtype=torch.float64), poses,
+                                          c.ego_grid, c.driver_grid, FusionConfig(mode="absolute"))
+        cells = (m_om < 1).any(0).numpy() & (c.frames["obs_ogm"][fr] == 2)
+        occ += int(c.frames["gt_ogm"][fr][cells].sum())
+        n += int(cells.sum())
+    assert n > 1000 and f["cell_rate"] == pytest.approx(occ / n, rel=1e-9)
+
+
 def test_evaluate_driver_sensor_writes_table_and_figure(cache_path, checkpoint, tmp_path):
     from bivo.models.fused_cache import fuse_cache
 
@@ -194,6 +225,10 @@ def test_evaluate_driver_sensor_writes_table_and_figure(cache_path, checkpoint, 
     rate = res["occupancy_rate"]["occluded"]
     b = res["base_rate"]
     assert m["occluded/base rate"]["mse"] == pytest.approx(rate * (1 - b) ** 2 + (1 - rate) * b ** 2, rel=1e-4)
+    # Near drivers, the base rate is that region's own training rate (the fusion's cell prior).
+    rate, b = res["occupancy_rate"]["near drivers"], res["base_rates"]["near drivers"]
+    assert b == pytest.approx(res["fusion"]["cell_rate"], rel=1e-9) and b > res["base_rate"]
+    assert m["near drivers/base rate"]["mse"] == pytest.approx(rate * (1 - b) ** 2 + (1 - rate) * b ** 2, rel=1e-4)
     assert (tmp_path / "ev" / "driver_sensor.png").stat().st_size > 10_000
     assert "fused" in r.stdout and math.isfinite(m["near drivers/fused"]["mse"])
 

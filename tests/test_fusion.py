@@ -10,7 +10,16 @@ import pytest
 import torch
 
 from bivo.data.grid import GridSpec, driver_grid, ego_grid
-from bivo.models.fusion import FusionConfig, combine, combine_all, driver_masses_in_ego, fuse
+from bivo.models.fusion import (
+    FusionConfig,
+    cell_prior_masses,
+    combine,
+    combine_all,
+    driver_coverage,
+    driver_masses_in_ego,
+    fuse,
+    relative_evidence,
+)
 
 EGO = ego_grid()  # 80 x 80, x in [-20, 60), y in [-40, 40)
 DRV = driver_grid()  # 20 x 30, x in [0, 30), y in [-10, 10)
@@ -20,6 +29,8 @@ OCC = 2
 # at the ego origin (x in [0, 30), y in [-10, 10)).
 CELL = (40, 25)
 ORIGIN = [0.0, 0.0, 0.0]
+#: People as Sensors' rule (p used as evidence as it is); "relative" mode is tested further down.
+PAS = FusionConfig(mode="absolute")
 
 
 def occluded(b: int | None = None) -> torch.Tensor:
@@ -42,10 +53,10 @@ def t(x) -> torch.Tensor:
 def test_one_driver_on_an_occluded_cell():
     # p = 0.8, e = 0.95: m(O) = 0.76, m(F) = 0.19, m(Omega) = 0.05; the ego's occluded cell is
     # vacuous, so P = m(O) + m(Omega)/2 = 0.76 + 0.025 = 0.785.
-    out = fuse(occluded(), const(0.8), [ORIGIN], None, EGO, DRV)
+    out = fuse(occluded(), const(0.8), [ORIGIN], None, EGO, DRV, PAS)
     assert out.dtype == torch.float32 and out.shape == EGO.shape
     assert out[CELL].item() == pytest.approx(0.785, abs=1e-6)
-    m_o, m_f, m_om = driver_masses_in_ego(const(0.8), [ORIGIN], EGO, DRV)
+    m_o, m_f, m_om = driver_masses_in_ego(const(0.8), [ORIGIN], EGO, DRV, PAS)
     assert (m_o[(0, *CELL)].item(), m_f[(0, *CELL)].item(), m_om[(0, *CELL)].item()) == pytest.approx(
         (0.76, 0.19, 0.05), abs=1e-6
     )
@@ -64,7 +75,7 @@ def test_two_agreeing_drivers():
     assert [g.item() for g in got] == pytest.approx(want, abs=1e-12)
     got_all = combine_all(t([0.76, 0.665]), t([0.19, 0.285]), t([0.05, 0.05]))
     assert [g.item() for g in got_all] == pytest.approx(want, abs=1e-12)
-    out = fuse(occluded(), const(0.8, 0.7), [ORIGIN, ORIGIN], None, EGO, DRV)
+    out = fuse(occluded(), const(0.8, 0.7), [ORIGIN, ORIGIN], None, EGO, DRV, PAS)
     assert out[CELL].item() == pytest.approx(0.5779 / 0.65705, abs=1e-6)
     assert out[CELL].item() > 0.785  # agreement sharpens the single-driver belief
 
@@ -85,7 +96,7 @@ def test_two_conflicting_drivers():
     # Normalised after conflict, the ignorance mass is larger than either driver's 0.05 share
     # would suggest after agreement: 0.0025 / 0.25995 = 0.0096.
     assert got[2].item() == pytest.approx(0.0096172, abs=1e-6)
-    out = fuse(occluded(), const(0.9, 0.1), [ORIGIN, ORIGIN], None, EGO, DRV)
+    out = fuse(occluded(), const(0.9, 0.1), [ORIGIN, ORIGIN], None, EGO, DRV, PAS)
     assert out[CELL].item() == pytest.approx(0.129975 / 0.25995, abs=1e-6)
 
 
@@ -94,14 +105,15 @@ def test_driver_partly_outside_the_ego_grid():
     # x = 60, so only ego columns 70..79 (centres 50.5..59.5) and rows 30..49 (centres 9.5..-9.5)
     # see it: 10 x 20 cells at 0.785 (p = 0.8, as in the first test); every other cell 0.5.
     for sample in ("bilinear", "nearest"):
-        out = fuse(occluded(), const(0.8), [[50.0, 0.0, 0.0]], None, EGO, DRV, FusionConfig(sample=sample))
+        cfg = FusionConfig(sample=sample, mode="absolute")
+        out = fuse(occluded(), const(0.8), [[50.0, 0.0, 0.0]], None, EGO, DRV, cfg)
         want = torch.full(EGO.shape, 0.5)
         want[30:50, 70:80] = 0.785
         torch.testing.assert_close(out, want, atol=1e-6, rtol=0)
         assert out[40, 69].item() == 0.5  # x = 49.5: just behind the driver's bumper, not covered
         assert out[29, 75].item() == 0.5  # y = 10.5: beside the driver grid
     # Entirely outside: nothing changes.
-    out = fuse(occluded(), const(0.8), [[100.0, 0.0, 0.0]], None, EGO, DRV)
+    out = fuse(occluded(), const(0.8), [[100.0, 0.0, 0.0]], None, EGO, DRV, PAS)
     assert bool((out == 0.5).all())
 
 
@@ -112,7 +124,7 @@ def test_ego_seen_cells_are_never_changed():
     probs = torch.as_tensor(rng.choice([0.0, 1.0, 0.3], size=(d, *DRV.shape)), dtype=torch.float32)
     poses = torch.as_tensor(np.c_[rng.uniform(-20, 40, d), rng.uniform(-20, 20, d), rng.uniform(-3, 3, d)])
     frame = torch.as_tensor(rng.integers(0, 3, d))
-    out = fuse(obs, probs, poses, frame, EGO, DRV, FusionConfig(evidence=1.0))
+    out = fuse(obs, probs, poses, frame, EGO, DRV, FusionConfig(evidence=1.0, mode="absolute"))
     assert bool((out[obs == 0] == 0.0).all()) and bool((out[obs == 1] == 1.0).all())
     assert bool(((out[obs == 2] >= 0) & (out[obs == 2] <= 1)).all())
 
@@ -121,11 +133,11 @@ def test_frames_without_drivers_are_exactly_ego():
     obs = torch.as_tensor(np.random.default_rng(2).integers(0, 3, size=(2, *EGO.shape)), dtype=torch.uint8)
     want = torch.tensor([0.0, 1.0, 0.5])[obs.long()]
     empty = torch.zeros((0, *DRV.shape))
-    assert torch.equal(fuse(obs, empty, torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), EGO, DRV), want)
+    assert torch.equal(fuse(obs, empty, torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), EGO, DRV, PAS), want)
     # A batch where only frame 1 has a driver: frame 0 stays exactly {0, 1, 0.5}.
-    out = fuse(obs, const(0.8), [ORIGIN], [1], EGO, DRV)
+    out = fuse(obs, const(0.8), [ORIGIN], [1], EGO, DRV, PAS)
     assert torch.equal(out[0], want[0])
-    assert torch.equal(fuse(obs[0].numpy(), empty, np.zeros((0, 3)), None, EGO, DRV), want[0])
+    assert torch.equal(fuse(obs[0].numpy(), empty, np.zeros((0, 3)), None, EGO, DRV, PAS), want[0])
 
 
 # --- geometry ------------------------------------------------------------------------------------
@@ -139,7 +151,7 @@ def test_pose_transform_lights_up_the_expected_ego_cell():
     probs = torch.zeros((1, *DRV.shape))
     probs[0, 4, 7] = 1.0
     pose = [[10.0, 5.0, math.pi / 2]]
-    out = fuse(occluded(), probs, pose, None, EGO, DRV, FusionConfig(sample="nearest"))
+    out = fuse(occluded(), probs, pose, None, EGO, DRV, FusionConfig(sample="nearest", mode="absolute"))
     # Hot cell: 0.95 + 0.05/2 = 0.975; covered cold cells: 0 + 0.025; uncovered: 0.5.
     assert out[27, 24].item() == pytest.approx(0.975, abs=1e-6)
     assert [tuple(rc) for rc in (out > 0.5).nonzero().tolist()] == [(27, 24)]
@@ -184,7 +196,7 @@ def test_sampling_matches_a_numpy_reference_at_random_poses(mode):
     poses = np.c_[rng.uniform(-20, 50, d), rng.uniform(-30, 30, d), rng.uniform(-math.pi, math.pi, d)]
     e = 0.9
     m_o, m_f, m_om = driver_masses_in_ego(
-        torch.as_tensor(probs), torch.as_tensor(poses), EGO, DRV, FusionConfig(evidence=e, sample=mode)
+        torch.as_tensor(probs), torch.as_tensor(poses), EGO, DRV, FusionConfig(evidence=e, sample=mode, mode="absolute")
     )
     assert m_o.dtype == torch.float64
     for i in range(d):
@@ -202,7 +214,7 @@ def test_bilinear_interpolates_between_driver_cell_centres():
     # sample is (p[k-1] + p[k]) / 2 = (k - 0.5) / 29. At x_d = 0 (ego x = 0.5, on the bumper line,
     # inside) the outer half cell clamps to column 0; x_d = 30 (ego x = 30.5) is outside.
     probs = (torch.arange(30, dtype=torch.float64) / 29).expand(1, 20, 30)
-    m_o, _, m_om = driver_masses_in_ego(probs, [[0.5, 0.0, 0.0]], EGO, DRV, FusionConfig(evidence=1.0))
+    m_o, _, m_om = driver_masses_in_ego(probs, [[0.5, 0.0, 0.0]], EGO, DRV, FusionConfig(evidence=1.0, mode="absolute"))
     row = m_o[0, 40]  # y = -0.5
     col_of = {x: int(x + 20 - 0.5) for x in (0.5, 10.5, 29.5, 30.5)}
     assert row[col_of[0.5]].item() == 0.0
@@ -249,9 +261,9 @@ def test_total_conflict_gives_no_nan():
     # undefined; the documented rule returns the vacuous mass (0, 0, 1), so P = 0.5.
     got = combine(t(1.0), t(0.0), t(0.0), t(0.0), t(1.0), t(0.0))
     assert [g.item() for g in got] == [0.0, 0.0, 1.0]
-    cfg = FusionConfig(evidence=1.0)
+    cfg = FusionConfig(evidence=1.0, mode="absolute")
     for sample in ("nearest", "bilinear"):
-        out = fuse(occluded(), const(1.0, 0.0), [ORIGIN, ORIGIN], None, EGO, DRV, FusionConfig(1.0, sample))
+        out = fuse(occluded(), const(1.0, 0.0), [ORIGIN, ORIGIN], None, EGO, DRV, FusionConfig(1.0, sample, "absolute"))
         assert not bool(out.isnan().any()) and out[CELL].item() == 0.5
     # The rule applies to the joint combination: a third driver does not break the tie (any order).
     out = fuse(occluded(), const(1.0, 0.8, 0.0), [ORIGIN] * 3, None, EGO, DRV, cfg)
@@ -299,7 +311,7 @@ def _sequential_reference(obs, probs, poses, frame, cfg: FusionConfig) -> torch.
 @pytest.mark.parametrize("sample", ["bilinear", "nearest"])
 def test_vectorised_equals_the_sequential_reference(sample):
     obs, probs, poses, frame = _random_batch(5, b=4, d=14, dtype=torch.float64)
-    cfg = FusionConfig(evidence=0.95, sample=sample)
+    cfg = FusionConfig(evidence=0.95, sample=sample, mode="absolute")
     want = _sequential_reference(obs, probs, poses, frame, cfg)
     got = fuse(obs, probs, poses, frame, EGO, DRV, cfg)
     assert ((want - 0.5).abs() > 0.2).sum() > 100  # the drivers really do move many cells
@@ -310,12 +322,12 @@ def test_vectorised_equals_the_sequential_reference(sample):
 
 def test_order_independence_and_batched_equals_per_frame():
     obs, probs, poses, frame = _random_batch(6, b=5, d=20)
-    out = fuse(obs, probs, poses, frame, EGO, DRV)
+    out = fuse(obs, probs, poses, frame, EGO, DRV, PAS)
     perm = torch.randperm(len(frame), generator=torch.Generator().manual_seed(0))
-    torch.testing.assert_close(fuse(obs, probs[perm], poses[perm], frame[perm], EGO, DRV), out, atol=1e-6, rtol=0)
+    torch.testing.assert_close(fuse(obs, probs[perm], poses[perm], frame[perm], EGO, DRV, PAS), out, atol=1e-6, rtol=0)
     for k in range(obs.shape[0]):
         sel = frame == k
-        single = fuse(obs[k], probs[sel], poses[sel], None, EGO, DRV)
+        single = fuse(obs[k], probs[sel], poses[sel], None, EGO, DRV, PAS)
         torch.testing.assert_close(single, out[k], atol=1e-6, rtol=0)
     assert torch.equal(out[-1], torch.tensor([0.0, 1.0, 0.5])[obs[-1].long()])
 
@@ -326,21 +338,120 @@ def test_bad_inputs_are_refused():
     with pytest.raises(ValueError, match="sample"):
         FusionConfig(sample="cubic")
     with pytest.raises(ValueError, match="driver_probs"):
-        fuse(occluded(), torch.zeros(1, 30, 20), [ORIGIN], None, EGO, DRV)
+        fuse(occluded(), torch.zeros(1, 30, 20), [ORIGIN], None, EGO, DRV, PAS)
     with pytest.raises(ValueError, match="in \\[0, 1\\]"):
-        fuse(occluded(), const(1.5), [ORIGIN], None, EGO, DRV)
+        fuse(occluded(), const(1.5), [ORIGIN], None, EGO, DRV, PAS)
     with pytest.raises(ValueError, match="codes"):
-        fuse(torch.full(EGO.shape, 3, dtype=torch.uint8), const(0.5), [ORIGIN], None, EGO, DRV)
+        fuse(torch.full(EGO.shape, 3, dtype=torch.uint8), const(0.5), [ORIGIN], None, EGO, DRV, PAS)
     with pytest.raises(ValueError, match="frame_index is required"):
-        fuse(occluded(2), const(0.5), [ORIGIN], None, EGO, DRV)
+        fuse(occluded(2), const(0.5), [ORIGIN], None, EGO, DRV, PAS)
     with pytest.raises(ValueError, match="frame_index must be in"):
-        fuse(occluded(2), const(0.5), [ORIGIN], [2], EGO, DRV)
+        fuse(occluded(2), const(0.5), [ORIGIN], [2], EGO, DRV, PAS)
+
+
+# --- "relative" mode: likelihoods over the driver rate, the cell prior once -------------------------
+
+
+def test_relative_one_driver_by_hand():
+    # r = pi = 0.5, p = 0.8, e = 0.95: l = 0.8 (odds 4 / 1), driver m = (0.76, 0.19, 0.05), prior (0.5, 0.5, 0).
+    # K      = m1F m2O + m1O m2F = 0.19*0.5 + 0.76*0.5 = 0.475;   1 - K = 0.525
+    # num O  = 0.76*0 + 0.05*0.5 + 0.76*0.5 = 0.405;   num F = 0.19*0 + 0.05*0.5 + 0.19*0.5 = 0.12;   num Om = 0
+    # P      = 0.405 / 0.525 = 0.771429 (no ignorance left: m(Omega) = 0)
+    cfg = FusionConfig(driver_rate=0.5, cell_rate=0.5)
+    got = combine(t(0.76), t(0.19), t(0.05), t(0.5), t(0.5), t(0.0))
+    assert [g.item() for g in got] == pytest.approx((0.405 / 0.525, 0.12 / 0.525, 0.0), abs=1e-12)
+    out = fuse(occluded(), const(0.8), [ORIGIN], None, EGO, DRV, cfg)
+    assert out[CELL].item() == pytest.approx(0.405 / 0.525, abs=1e-6)
+    # r = 0.2, p = 0.5: odds(l) = 1 / 0.25 = 4, so l = 0.8 again and so is every mass.
+    out = fuse(occluded(), const(0.5), [ORIGIN], None, EGO, DRV, FusionConfig(driver_rate=0.2, cell_rate=0.5))
+    assert out[CELL].item() == pytest.approx(0.405 / 0.525, abs=1e-6)
+    assert relative_evidence(t(0.5), 0.2).item() == pytest.approx(0.8, abs=1e-12)
+    # Uncovered cells stay exactly 0.5: the prior only comes with a driver.
+    assert out[0, 0].item() == 0.5 and int((out == 0.5).sum()) == EGO.shape[0] * EGO.shape[1] - 600
+
+
+def test_relative_with_full_evidence_is_bayes_rule():
+    # e = 1: P = sigmoid(logit pi + sum_i (logit p_i - logit r)). One driver with r = pi gives p back.
+    logit = lambda x: math.log(x / (1 - x))  # noqa: E731
+    cfg = FusionConfig(evidence=1.0, driver_rate=0.1, cell_rate=0.1)
+    out = fuse(occluded(), const(0.3), [ORIGIN], None, EGO, DRV, cfg)
+    assert out[CELL].item() == pytest.approx(0.3, abs=1e-6)
+    cfg = FusionConfig(evidence=1.0, driver_rate=0.06, cell_rate=0.04)
+    out = fuse(occluded(), const(0.3, 0.02, 0.5), [ORIGIN] * 3, None, EGO, DRV, cfg)
+    z = logit(0.04) + sum(logit(p) - logit(0.06) for p in (0.3, 0.02, 0.5))
+    assert out[CELL].item() == pytest.approx(1 / (1 + math.exp(-z)), abs=1e-6)
+
+
+def test_uninformative_drivers_leave_the_prior_where_absolute_mode_overcounts():
+    # Four drivers predicting the average p = r = 0.06. Absolute mode: each q(O) = 1 - 0.95*0.94 = 0.107,
+    # q(F) = 1 - 0.95*0.06 = 0.943, q(Om) = 0.05; Q_O = 0.107^4 = 1.3108e-4, Q_F = 0.943^4 = 0.790757,
+    # Q_Om = 6.25e-6, Z = 0.790882, P = (Q_O - Q_Om + Q_Om/2) / Z = 1.2796e-4 / 0.790882 = 1.618e-4.
+    out = fuse(occluded(), const(*[0.06] * 4), [ORIGIN] * 4, None, EGO, DRV, PAS)
+    assert out[CELL].item() == pytest.approx(1.618e-4, rel=1e-3)
+    # Relative mode: l = 1/2, factor q(O)/q(F) = 1 per driver, so P = pi however many drivers.
+    for n in (1, 4):
+        cfg = FusionConfig(driver_rate=0.06, cell_rate=0.043)
+        out = fuse(occluded(), const(*[0.06] * n), [ORIGIN] * n, None, EGO, DRV, cfg)
+        assert out[CELL].item() == pytest.approx(0.043, abs=1e-6)
+
+
+@pytest.mark.parametrize("sample", ["bilinear", "nearest"])
+def test_relative_equals_pairwise_dempster_with_the_prior(sample):
+    obs, probs, poses, frame = _random_batch(8, b=4, d=14, dtype=torch.float64)
+    cfg = FusionConfig(evidence=0.9, sample=sample, driver_rate=0.07, cell_rate=0.05)
+    m = driver_masses_in_ego(probs, poses, EGO, DRV, cfg)
+    # The likelihood masses, built from the sampled p (absolute masses at e = 1 are p where covered):
+    # p is interpolated first, then turned into l = relative_evidence(p).
+    p_s, _, om_s = driver_masses_in_ego(probs, poses, EGO, DRV, FusionConfig(1.0, sample, "absolute"))
+    inside = om_s == 0
+    ell = relative_evidence(p_s, 0.07)
+    ref = (torch.where(inside, 0.9 * ell, 0.0), torch.where(inside, 0.9 * (1 - ell), 0.0),
+           torch.where(inside, 0.1, 1.0).double())
+    for a, b in zip(m, ref):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    want = []
+    for k in range(obs.shape[0]):
+        acc = (torch.zeros(EGO.shape, dtype=torch.float64),) * 2 + (torch.ones(EGO.shape, dtype=torch.float64),)
+        ids = (frame == k).nonzero().flatten().tolist()
+        for i in ids:
+            acc = combine(*acc, m[0][i], m[1][i], m[2][i])
+        covered = (m[2][ids] < 1).any(0) if ids else torch.zeros(EGO.shape, dtype=torch.bool)
+        acc = combine(*acc, *cell_prior_masses(covered, 0.05))
+        p = acc[0] + 0.5 * acc[2]
+        want.append(torch.where(obs[k] == 2, p, (obs[k] == 1).to(p.dtype)))
+    want = torch.stack(want)
+    got = fuse(obs, probs, poses, frame, EGO, DRV, cfg)
+    torch.testing.assert_close(got, want.float(), atol=1e-6, rtol=0)
+    occl = obs == 2
+    assert bool(((got[occl] > 0) & (got[occl] < 1)).all())  # occluded never becomes "seen"
+    assert torch.equal(got[-1], torch.tensor([0.0, 1.0, 0.5])[obs[-1].long()])  # no drivers: the ego alone
+
+
+def test_driver_coverage_matches_the_dense_masses():
+    _, probs, poses, frame = _random_batch(9, b=3, d=10)
+    cov = driver_coverage(poses, frame, 3, EGO, DRV)
+    _, _, m_om = driver_masses_in_ego(probs, poses, EGO, DRV, FusionConfig(sample="nearest", mode="absolute"))
+    want = torch.stack([(m_om[frame == k] < 1).any(0) for k in range(3)])
+    assert torch.equal(cov, want) and int(cov.sum()) > 600
+
+
+def test_relative_mode_needs_its_rates():
+    with pytest.raises(ValueError, match="driver_rate must be set"):
+        fuse(occluded(), const(0.5), [ORIGIN], None, EGO, DRV, FusionConfig(cell_rate=0.1))
+    with pytest.raises(ValueError, match="cell_rate must be set"):
+        fuse(occluded(), const(0.5), [ORIGIN], None, EGO, DRV, FusionConfig(driver_rate=0.1))
+    for bad in (0.0, 1.0, -0.1):
+        with pytest.raises(ValueError, match="in \\(0, 1\\)"):
+            FusionConfig(driver_rate=bad)
+    with pytest.raises(ValueError, match="mode"):
+        FusionConfig(mode="bayes")
+    assert not FusionConfig().resolved and FusionConfig(mode="absolute").resolved
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_matches_cpu():
     obs, probs, poses, frame = _random_batch(7, b=3, d=12)
-    cpu = fuse(obs, probs, poses, frame, EGO, DRV)
-    gpu = fuse(obs.cuda(), probs.cuda(), poses.cuda(), frame.cuda(), EGO, DRV)
+    cpu = fuse(obs, probs, poses, frame, EGO, DRV, PAS)
+    gpu = fuse(obs.cuda(), probs.cuda(), poses.cuda(), frame.cuda(), EGO, DRV, PAS)
     assert gpu.device.type == "cuda"
     torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-5, rtol=0)

@@ -4,8 +4,9 @@ On the frames of the test split (the DataModules' split policy), only on cells t
 as occluded, three maps are compared with `gt_ogm`:
 
 - **fused**: `fused/ego_ogm` from `bivo fuse` (DriverSensor + Dempster-Shafer fusion);
-- **base rate**: a constant map equal to the occupancy rate of ego-occluded cells in the
-  training frames;
+- **base rate**: a constant map equal to the occupancy rate of the region's cells in the
+  training frames (of all ego-occluded cells, `base_rate`; of those near drivers,
+  `base_rates["near drivers"]`, which is higher: drivers are where traffic is);
 - **raw observation**: 0.5 everywhere occluded (what the ego knows without drivers).
 
 Two cell sets: all ego-occluded cells, and those "near visible drivers" (inside at least
@@ -28,7 +29,7 @@ from bivo.data.cache import open_cache
 from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
 from bivo.models import ogm_metrics as M
-from bivo.models.fusion import FusionConfig, driver_masses_in_ego
+from bivo.models.fusion import driver_coverage
 
 METHODS = ("fused", "base rate", "raw observation")
 
@@ -38,20 +39,37 @@ def _frames_of(cache, scenes: np.ndarray) -> np.ndarray:
     return np.concatenate([np.arange(fs[s], fe[s]) for s in scenes]) if len(scenes) else np.zeros(0, int)
 
 
-def _coverage(cache, frames: np.ndarray) -> np.ndarray:
-    """bool [F, H, W]: ego cells inside at least one driver grid of the frame."""
-    H, W = cache.ego_grid.shape
-    h, w = cache.driver_grid.shape
-    ds, de = cache.frames["driver_start"][:], cache.frames["driver_stop"][:]
-    poses = cache.drivers["pose_in_ego"]
-    out = np.zeros((len(frames), H, W), bool)
-    for i, f in enumerate(frames):
-        if de[f] > ds[f]:
-            p = torch.from_numpy(poses[ds[f]:de[f]].astype(np.float32))
-            _, _, m_om = driver_masses_in_ego(torch.full((len(p), h, w), 0.5), p, cache.ego_grid, cache.driver_grid,
-                                              FusionConfig(sample="nearest"))
-            out[i] = (m_om < 1.0).any(0).numpy()
+def _coverage(cache, frames: np.ndarray, block: int = 256) -> np.ndarray:
+    """bool [F, H, W]: ego cells inside at least one driver grid of the frame (`driver_coverage`).
+
+    `frames` ascending (frame rows); the drivers of each block of `block` frames are read at once.
+    """
+    out = np.zeros((len(frames), *cache.ego_grid.shape), bool)
+    for s in range(0, len(frames), block):
+        fr = frames[s:s + block]
+        r0 = int(cache.frames["driver_start"][int(fr[0])])
+        r1 = int(cache.frames["driver_stop"][int(fr[-1])])
+        dframe = cache.drivers["frame"][r0:r1].astype(np.int64)
+        pos = np.searchsorted(fr, dframe)
+        keep = (pos < len(fr)) & (fr[np.minimum(pos, len(fr) - 1)] == dframe)
+        poses = torch.from_numpy(cache.drivers["pose_in_ego"][r0:r1][keep].astype(np.float32))
+        out[s:s + len(fr)] = driver_coverage(poses, torch.from_numpy(pos[keep]), len(fr), cache.ego_grid,
+                                             cache.driver_grid).numpy()
     return out
+
+
+def _region_rates(cache, frames: np.ndarray, block: int = 256) -> dict[str, float]:
+    """Occupancy rates of ego-occluded cells, all and near drivers, over `frames` (in blocks)."""
+    n = {"occluded": 0, "near drivers": 0}
+    occ = dict(n)
+    for s in range(0, len(frames), block):
+        fr = frames[s:s + block]
+        o = cache.frames["obs_ogm"].get_orthogonal_selection((fr,)) == 2
+        g = cache.frames["gt_ogm"].get_orthogonal_selection((fr,)).astype(bool)
+        for region, m in (("occluded", o), ("near drivers", o & _coverage(cache, fr))):
+            n[region] += int(m.sum())
+            occ[region] += int(g[m].sum())
+    return {k: occ[k] / max(n[k], 1) for k in n}
 
 
 def evaluate_driver_sensor(cache_path: str | Path, out_dir: str | Path, split: str = "test",
@@ -67,29 +85,24 @@ def evaluate_driver_sensor(cache_path: str | Path, out_dir: str | Path, split: s
         raise BivoError(f"no {split} frames in {cache_path} under split policy {split_policy!r}")
     obs_all = c.frames["obs_ogm"]
     gt_all = c.frames["gt_ogm"]
-    # Base rate from training frames (in blocks, to bound memory).
-    occ_n = occ_sum = 0
-    for s in range(0, len(train_frames), 512):
-        fr = train_frames[s:s + 512]
-        o, g = obs_all[fr[0]:fr[-1] + 1], gt_all[fr[0]:fr[-1] + 1]
-        sel = np.isin(np.arange(fr[0], fr[-1] + 1), fr)
-        m = o[sel] == 2
-        occ_n += int(m.sum())
-        occ_sum += int(g[sel][m].sum())
-    base = occ_sum / max(occ_n, 1)
+    base_rates = _region_rates(c, train_frames)
+    base = base_rates["occluded"]
     obs = obs_all.get_orthogonal_selection((frames,))
     gt = gt_all.get_orthogonal_selection((frames,)).astype(np.float32)
     fused = c.fused["ego_ogm"].get_orthogonal_selection((frames,))
     occluded = obs == 2
     near = occluded & _coverage(c, frames)
-    maps = {"fused": fused, "base rate": np.full_like(fused, base), "raw observation": np.full_like(fused, 0.5)}
     res = c.ego_grid.resolution_m
     results: dict = {"split": split, "split_policy": split_policy, "frames": int(len(frames)), "base_rate": base,
+                     "base_rates": base_rates,
                      "cells": {"occluded": int(occluded.sum()), "near drivers": int(near.sum())},
                      "occupancy_rate": {"occluded": float(gt[occluded].mean()) if occluded.any() else None,
                                         "near drivers": float(gt[near].mean()) if near.any() else None},
-                     "checkpoint": c.fused.attrs.get("checkpoint_name"), "metrics": {}}
+                     "checkpoint": c.fused.attrs.get("checkpoint_name"), "fusion": c.fused.attrs.get("fusion"),
+                     "metrics": {}}
     for region, mask in (("occluded", occluded), ("near drivers", near)):
+        maps = {"fused": fused, "base rate": np.full_like(fused, base_rates[region]),
+                "raw observation": np.full_like(fused, 0.5)}
         for name, p in maps.items():
             psi = [M.image_similarity(p[i], gt[i], mask[i], res) for i in range(len(frames)) if mask[i].any()]
             results["metrics"][f"{region}/{name}"] = {
@@ -110,8 +123,9 @@ def evaluate_driver_sensor(cache_path: str | Path, out_dir: str | Path, split: s
 
 
 def format_table(results: dict) -> str:
-    lines = [f"DriverSensor on {results['frames']} {results['split']} frames "
-             f"(base rate {results['base_rate']:.3f}; checkpoint {results['checkpoint']})",
+    rates = results.get("base_rates", {"occluded": results["base_rate"]})
+    lines = [f"DriverSensor on {results['frames']} {results['split']} frames (base rates "
+             + ", ".join(f"{k} {v:.3f}" for k, v in rates.items()) + f"; checkpoint {results['checkpoint']})",
              f"{'cells':<14}{'method':<18}{'accuracy':>10}{'MSE':>9}{'psi (m)':>10}"]
     for key, m in results["metrics"].items():
         region, name = key.split("/")

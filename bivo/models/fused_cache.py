@@ -1,7 +1,7 @@
 """`bivo fuse`: write M_ego (`fused/ego_ogm`) into a cache from a DriverSensor checkpoint.
 
-For every frame, each visible driver's predicted 20 x 30 grid (the prior's most likely
-class) is fused into the ego grid with Dempster-Shafer (`bivo.models.fusion.fuse`); driver
+For every frame, each visible driver's predicted 20 x 30 grid (`DriverSensor.predict_ogm`)
+is fused into the ego grid with Dempster-Shafer (`bivo.models.fusion.fuse`); driver
 evidence only fills cells the ego sees as occluded. Frames are processed in blocks aligned
 with the `fused/ego_ogm` chunks, so a block is written whole or not at all:
 
@@ -12,8 +12,16 @@ with the `fused/ego_ogm` chunks, so a block is written whole or not at all:
   (after moving an old `fused/` aside, which needs `--overwrite` if it came from another
   checkpoint), and the cache's consolidated metadata is rewritten.
 
+In "relative" fusion mode (the default) the two rates the FusionConfig leaves None are
+estimated first from the cache's training split (`estimate_rates`): `driver_rate`, the
+checkpoint's mean prediction over the training drivers' grid cells (no labels), and
+`cell_rate`, the occupancy rate of ego-occluded cells inside driver grids in the training
+frames.
+
 Attributes of `fused`: `checkpoint_sha256` (first 16 hex of the file's sha256),
-`checkpoint_name`, `fusion` (the FusionConfig), `model_hparams`, `complete`.
+`checkpoint_name`, `fusion` (the FusionConfig used, rates filled in), `fusion_requested` (as
+asked for; with the checkpoint hash it identifies the output, and is what a re-run is compared
+against), `rates_split_policy`, `model_hparams`, `complete`.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ import hashlib
 import json
 import shutil
 import warnings
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +40,9 @@ from tqdm import tqdm
 from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
 from bivo.data.cache import open_cache
+from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
-from bivo.models.fusion import FusionConfig, fuse
+from bivo.models.fusion import FusionConfig, driver_coverage, fuse
 
 BLOCK_FRAMES = 64
 
@@ -60,6 +69,67 @@ def load_driver_sensor(checkpoint: str | Path):
     return model.eval()
 
 
+#: Rates are kept this far inside (0, 1), so that their logits stay finite.
+_RATE_EPS = 1e-4
+
+
+def estimate_rates(c, model, cfg: FusionConfig, split_policy: str = "official", batch_drivers: int = 4096,
+                   block_frames: int = BLOCK_FRAMES) -> FusionConfig:
+    """`cfg` with its None rates estimated from the training split of the open cache `c`.
+
+    driver_rate: mean of `model.predict_ogm` over every grid cell of the training drivers;
+    cell_rate: occupied fraction of the ego-occluded cells of the training frames whose centre is
+    inside at least one driver grid (`driver_coverage`). Absolute mode, or rates already set:
+    `cfg` unchanged.
+    """
+    if cfg.mode == "absolute" or cfg.resolved:
+        return cfg
+    train = split_scenes(c.scene_splits, split_policy)["train"]
+    fs, fe = c.scenes["frame_start"][:], c.scenes["frame_stop"][:]
+    runs = [(int(fs[s]), int(fe[s])) for s in train if fe[s] > fs[s]]
+    if not runs:
+        raise BivoError("the cache has no training frames to estimate the fusion rates from")
+    d_start, d_stop = c.frames["driver_start"][:], c.frames["driver_stop"][:]
+    n_cells = int(np.prod(c.driver_grid.shape))
+    pred_sum, pred_n, occ_sum, occ_n = 0.0, 0, 0, 0
+    with torch.no_grad():
+        for f0, f1 in runs:
+            for b0 in range(f0, f1, block_frames):
+                b1 = min(f1, b0 + block_frames)
+                r0, r1 = int(d_start[b0]), int(d_stop[b1 - 1])
+                if r1 <= r0:
+                    continue
+                if cfg.driver_rate is None:
+                    for s in range(r0, r1, batch_drivers):
+                        e = min(r1, s + batch_drivers)
+                        p = model.predict_ogm(torch.from_numpy(c.drivers["past"][s:e]),
+                                              torch.from_numpy(c.drivers["past_mask"][s:e]))
+                        pred_sum += float(p.double().sum())
+                        pred_n += (e - s) * n_cells
+                if cfg.cell_rate is None:
+                    poses = torch.from_numpy(c.drivers["pose_in_ego"][r0:r1].astype(np.float32))
+                    fidx = torch.from_numpy(c.drivers["frame"][r0:r1].astype(np.int64) - b0)
+                    cov = driver_coverage(poses, fidx, b1 - b0, c.ego_grid, c.driver_grid).numpy()
+                    sel = cov & (c.frames["obs_ogm"][b0:b1] == 2)
+                    occ_sum += int(c.frames["gt_ogm"][b0:b1][sel].sum())
+                    occ_n += int(sel.sum())
+    rates = {}
+    if cfg.driver_rate is None:
+        rates["driver_rate"] = pred_sum / max(pred_n, 1)
+    if cfg.cell_rate is None:
+        if occ_n == 0:
+            raise BivoError("no ego-occluded cell inside a driver grid in the training frames: "
+                            "cannot estimate the fusion cell_rate")
+        rates["cell_rate"] = occ_sum / occ_n
+    return replace(cfg, **{k: float(min(max(v, _RATE_EPS), 1 - _RATE_EPS)) for k, v in rates.items()})
+
+
+def _same_request(attrs: dict, want: dict) -> bool:
+    """Same fusion request (config as asked for, and the split its rates come from)."""
+    return attrs.get("fusion_requested") == want["fusion_requested"] and \
+        attrs.get("rates_split_policy") == want["rates_split_policy"]
+
+
 def _create(root: zarr.Group, name: str, n: int, shape: tuple[int, int], attrs: dict) -> zarr.Group:
     g = root.create_group(name, overwrite=True, attributes=attrs)
     g.create_array("ego_ogm", shape=(n, *shape), chunks=(BLOCK_FRAMES, *shape), dtype="float32",
@@ -73,8 +143,11 @@ def _create(root: zarr.Group, name: str, n: int, shape: tuple[int, int], attrs: 
 
 
 def fuse_cache(cache: str | Path, checkpoint: str | Path, cfg: FusionConfig | None = None, overwrite: bool = False,
-               batch_drivers: int = 4096, progress: bool = True) -> dict:
-    """Writes `fused/ego_ogm` [N, H, W] float32 (P(occupied)) into a local cache. Returns the attrs."""
+               batch_drivers: int = 4096, progress: bool = True, split_policy: str = "official") -> dict:
+    """Writes `fused/ego_ogm` [N, H, W] float32 (P(occupied)) into a local cache. Returns the attrs.
+
+    `split_policy` picks the training split the fusion rates are estimated from (`estimate_rates`).
+    """
     cfg = cfg or FusionConfig()
     path = Path(cache)
     if "://" in str(cache):
@@ -84,11 +157,12 @@ def fuse_cache(cache: str | Path, checkpoint: str | Path, cfg: FusionConfig | No
     model = load_driver_sensor(checkpoint)
     hparams = {"inference": "mixture", **json.loads(json.dumps(dict(model.hparams), default=str))}
     want = {"checkpoint_sha256": ck_hash, "checkpoint_name": Path(checkpoint).name, "fusion": asdict(cfg),
-            "model_hparams": hparams, "complete": False}
+            "fusion_requested": asdict(cfg), "rates_split_policy": split_policy, "model_hparams": hparams,
+            "complete": False}
     root = zarr.open_group(str(path), mode="r+")
     if c.fused is not None and (path / "fused").is_dir():
         old = dict(c.fused.attrs)
-        same = old.get("checkpoint_sha256") == ck_hash and old.get("fusion") == want["fusion"] and \
+        same = old.get("checkpoint_sha256") == ck_hash and _same_request(old, want) and \
             old.get("model_hparams", {}).get("inference") == hparams["inference"]
         if same and old.get("complete"):
             return old
@@ -100,10 +174,12 @@ def fuse_cache(cache: str | Path, checkpoint: str | Path, cfg: FusionConfig | No
     if (path / "fused_partial").is_dir():
         g = zarr.open_group(str(path / "fused_partial"), mode="r+")
         a = dict(g.attrs)
-        if a.get("checkpoint_sha256") == ck_hash and a.get("fusion") == want["fusion"] \
-                and g["ego_ogm"].shape[0] == N:
-            part = g  # resume
+        if a.get("checkpoint_sha256") == ck_hash and _same_request(a, want) and g["ego_ogm"].shape[0] == N:
+            part = g  # resume, with the rates the interrupted run estimated
+            cfg = FusionConfig(**a["fusion"])
     if part is None:
+        cfg = estimate_rates(c, model, cfg, split_policy, batch_drivers)
+        want["fusion"] = asdict(cfg)
         part = _create(root, "fused_partial", N, (H, W), want)
     done = part["block_done"][:]
     d_start, d_stop = c.frames["driver_start"][:], c.frames["driver_stop"][:]
