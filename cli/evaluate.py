@@ -27,6 +27,11 @@ def add_parser(sub) -> None:
     pl.add_argument("--out", default="runs/evaluate/plan", help="folder for plan_results.{json,csv} and figures")
     pl.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
     pl.add_argument("--samples", type=int, default=1000, help="generator samples per frame (paper: up to 1000)")
+    pl.add_argument("--pi-e", default=None, choices=["count", "generator", "any"],
+                    help="how pi_e (the weight the samples share) is estimated on the training split "
+                    "(default count: expected occluded vehicles per frame; see bivo.plan.methods.estimate_pi_e)")
+    pl.add_argument("--no-upper-bound", action="store_true",
+                    help="leave out the extra row planning with the true occluded vehicles as samples")
     pl.set_defaults(run=run_plan)
 
 
@@ -49,26 +54,49 @@ def run_elbo(args) -> int:
     return 0
 
 
-def plan_methods(cache_path, artifacts, samples: int) -> list:
-    """Table II's learned methods from an artifacts folder (generator/, traj-cvae/) + the heuristic."""
+#: Name of the extra Table II row whose samples are the true occluded vehicles (not a paper method).
+UPPER_BOUND = "Upper bound (true occluded vehicles)"
+
+
+def plan_methods(cache_path, artifacts, samples: int, pi_e_definition: str | None = None,
+                 upper_bound: bool = True) -> list:
+    """Table II's learned methods from an artifacts folder (generator/, traj-cvae/), the heuristic, the bound.
+
+    Every sampled method weights its K samples ``pi_e / K`` with ``pi_e`` estimated on the
+    training split (``bivo.plan.methods.estimate_pi_e``, ``pi_e_definition``; None: its
+    default). ``upper_bound`` adds a row whose "samples" are the frame's true occluded
+    vehicles (``ReplayOcclusionModel.generator_subject``: the generator's categories, full
+    futures, start filter, same ``pi_e / K``): what a perfect generator would score.
+    """
     from pathlib import Path
 
     from bivo.data.cache import open_cache
     from bivo.errors import BivoError
     from bivo.plan.generator_model import GeneratorOcclusionModel
-    from bivo.plan.methods import DriverSensorHeuristic, SampledMethod, estimate_pi_e
+    from bivo.plan.methods import (
+        DEFAULT_PI_E_DEFINITION,
+        DriverSensorHeuristic,
+        ReplayOcclusionModel,
+        SampledMethod,
+        estimate_pi_e,
+    )
 
     c = open_cache(cache_path)
-    grid, pi_e, arts = c.ego_grid, estimate_pi_e(c), Path(artifacts)
+    definition = pi_e_definition or DEFAULT_PI_E_DEFINITION
+    grid, pi_e, arts = c.ego_grid, estimate_pi_e(c, definition=definition), Path(artifacts)
+    kw = {"grid": grid, "pi_e_definition": definition}
     methods = []
     for sub, name in (("generator", "BiVO"), ("traj-cvae", "Trajectory CVAE")):
         if (arts / sub / "model.json").is_file():
-            methods.append(SampledMethod(name, GeneratorOcclusionModel(arts / sub, grid, samples), pi_e, grid=grid))
+            methods.append(SampledMethod(name, GeneratorOcclusionModel(arts / sub, grid, samples), pi_e, **kw))
     if not methods:
         raise BivoError(f"no generator artifacts in {arts} (expected {arts}/generator and {arts}/traj-cvae "
                         "from bivo export)")
     if c.fused is not None:
-        methods.append(SampledMethod("DriverSensor", DriverSensorHeuristic.from_cache(c), pi_e, grid=grid))
+        methods.append(SampledMethod("DriverSensor", DriverSensorHeuristic.from_cache(c), pi_e, **kw))
+    if upper_bound:
+        bound = ReplayOcclusionModel.generator_subject(list(c.attrs["category_names"]))
+        methods.append(SampledMethod(UPPER_BOUND, bound, pi_e, **kw))
     return methods
 
 
@@ -76,7 +104,8 @@ def run_plan(args) -> int:
     from bivo.plan.replay import evaluate
     from bivo.plan.report import format_table
 
-    res = evaluate(args.cache, plan_methods(args.cache, args.artifacts, args.samples), args.out, split=args.split)
+    methods = plan_methods(args.cache, args.artifacts, args.samples, args.pi_e, not args.no_upper_bound)
+    res = evaluate(args.cache, methods, args.out, split=args.split)
     print(format_table(res))
     print(f"wrote {args.out}/plan_results.json, plan_results.csv and figures/")
     return 0

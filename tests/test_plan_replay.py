@@ -27,9 +27,11 @@ from bivo.plan.methods import (
     Oracle,
     ReplayOcclusionModel,
     SampledMethod,
+    estimate_heuristic_threshold,
     estimate_pi_e,
     estimate_typical_speed,
     generator_grids,
+    lift_threshold,
     pi_e_statistics,
     split_scene_rows,
 )
@@ -124,18 +126,21 @@ def test_pi_e_and_typical_speed_by_hand(fused_cache):
     train = split_scene_rows(c.scene_splits)["train"]
     ego_full = c.frames["ego_future_mask"][:].all(1)
     frames = [f for s in train for f in c.scene_frames(int(s)) if ego_full[f]]
-    with_subject = with_any = 0
+    with_subject = with_any = n_subject = 0
     speeds = []
     for f in frames:
         occ = c.occluded_trajectories([f])
         keep = np.isin(occ["category"], list(subject))
         with_any += len(occ["agent"]) > 0
         with_subject += bool((keep & occ["future_mask"].all(1)).any())
+        n_subject += int((keep & occ["future_mask"].all(1)).sum())
     for s in train:
         occ = c.occluded_trajectories(c.scene_frames(int(s)))
         keep = np.isin(occ["category"], list(subject))
         speeds += list(np.hypot(occ["state"][keep, 3], occ["state"][keep, 4]))
-    assert estimate_pi_e(c, "train") == pytest.approx(with_subject / len(frames))
+    assert estimate_pi_e(c, "train", "generator") == pytest.approx(with_subject / len(frames))
+    assert estimate_pi_e(c, "train") == estimate_pi_e(c, "train", "count") == pytest.approx(n_subject / len(frames))
+    assert n_subject > with_subject  # frames hide several vehicles: the count exceeds the probability
     assert estimate_pi_e(c, "train", "any") == pytest.approx(with_any / len(frames))
     st = pi_e_statistics(c, "train")
     assert st["frames"] == len(frames) and 0 < st["generator"] <= st["any"] <= 1
@@ -237,6 +242,67 @@ def test_driver_sensor_heuristic_by_hand():
         model.sample(b.model_inputs())
 
 
+def test_driver_sensor_heuristic_needs_evidence_and_fires_below_one_half():
+    """Cells at 0.5 (no driver sees them) never get a vehicle; driver evidence below 0.5 does."""
+    grid = _grid()
+    h, w = grid.shape
+    obs = np.full((h, w), 2, np.uint8)
+    fused = np.full((h, w), 0.5, np.float32)  # ignorance everywhere ...
+    r, c, _ = grid.points_to_cells(np.array([15.5, 0.5]))
+    fused[int(r), int(c)] = 0.2  # ... but one cell a driver rates 0.2
+    r2, c2, _ = grid.points_to_cells(np.array([5.5, -5.5]))
+    fused[int(r2), int(c2)] = 0.05  # and one below the threshold
+    batch = _hand_batch(grid, fused, obs)
+    model = DriverSensorHeuristic(grid, speed_mps=0.0, max_agents=3, threshold=0.1)
+    xy, mask = model.sample(batch.model_inputs())
+    assert mask[0].all(-1).tolist() == [True, False, False]
+    np.testing.assert_allclose(xy[0, 0, 0].numpy(), [15.5, 0.5])
+    # Threshold 0: the 0.05 cell fires too, the 0.5 cells still do not (no evidence).
+    xy, mask = DriverSensorHeuristic(grid, speed_mps=0.0, max_agents=3, threshold=0.0).sample(batch.model_inputs())
+    assert mask[0].all(-1).tolist() == [True, True, False]
+    np.testing.assert_allclose(xy[0, 1, 0].numpy(), [5.5, -5.5])
+    assert DriverSensorHeuristic(grid, speed_mps=1.0).config.threshold == 0.6  # built directly: the fixed level
+
+
+def test_lift_threshold_by_hand():
+    values = np.array([0.9, 0.8, 0.8, 0.5, 0.3, 0.1])
+    occupied = np.array([1, 0, 1, 0, 1, 0], bool)
+    # Top sets (ties kept): {0.9} 1/1, {.., 0.8, 0.8} 2/3, {.., 0.5} 2/4, {.., 0.3} 3/5, all 3/6.
+    assert lift_threshold(values, occupied, 0.6) == (0.3, pytest.approx(0.6), 5)
+    assert lift_threshold(values, occupied, 0.65) == (0.8, pytest.approx(2 / 3), 3)
+    assert lift_threshold(values, occupied, 0.5)[0] == 0.1
+    thr, rate, n = lift_threshold(values, occupied, 1.5)
+    assert thr == math.inf and n == 0 and math.isnan(rate)
+
+
+def test_heuristic_threshold_from_the_training_split(fused_cache):
+    """Against a direct computation over every candidate threshold on the split's frames."""
+    c = fused_cache
+    st = estimate_heuristic_threshold(c, "train", lift=2.0, max_frames=10_000)
+    train = split_scene_rows(c.scene_splits)["train"]
+    frames = np.concatenate([c.scene_frames(int(s)) for s in train])
+    obs = c.frames["obs_ogm"][:][frames]
+    gt = c.frames["gt_ogm"][:][frames] > 0
+    m = c.fused["ego_ogm"][:][frames]
+    occ = obs == 2
+    base = gt[occ].mean()
+    ev = occ & (np.abs(m - 0.5) > 1e-3)
+    v, g = m[ev].astype(np.float64), gt[ev]
+    assert st["frames"] == len(frames) and st["base_rate"] == pytest.approx(base)
+    order = np.argsort(v, kind="stable")
+    vs, gs = v[order], g[order]
+    u = np.unique(vs)
+    first = np.searchsorted(vs, u, "left")  # cells >= u[i] are vs[first[i]:]
+    occ_above = np.r_[np.cumsum(gs[::-1])[::-1], 0][first]
+    rate = occ_above / (len(vs) - first)
+    ok = u[rate >= 2.0 * base]
+    assert len(ok) and st["threshold"] == pytest.approx(ok.min())
+    assert st["precision_at_threshold"] >= 2.0 * base
+    model = DriverSensorHeuristic.from_cache(c, lift=2.0)
+    assert model.config.threshold == pytest.approx(estimate_heuristic_threshold(c, "train", lift=2.0)["threshold"])
+    assert model.describe()["statistics"]["threshold"]["lift"] == 2.0
+
+
 class _Fixed(OcclusionModel):
     def __init__(self, xy, mask, mass=None):
         self.xy, self.mask, self.mass = xy, mask, mass
@@ -303,6 +369,28 @@ def test_replay_double_reproduces_the_oracle(open_loop, fused_cache, logged):
         a = planner.plan(batch.ego_state, batch.goal, batch.lanes, batch.lanes_mask, uni.xy, uni.mask, uni.weight)
         b = planner.plan(batch.ego_state, batch.goal, batch.lanes, batch.lanes_mask, ora.xy, ora.mask, ora.weight)
         assert (a.slot[one] == b.slot[one]).all()
+
+
+def test_replay_generator_subject_keeps_hidden_vehicles_with_full_futures(fused_cache, logged):
+    names = list(fused_cache.attrs["category_names"])
+    local = np.arange(len(logged.frame_rows))[logged.ego_future_mask.all(1)][:16]
+    batch = collate([logged.frame_data(int(i)) for i in local], torch.float64, "cpu")
+    model = ReplayOcclusionModel.generator_subject(names)
+    xy, mask = model.sample(batch.model_inputs())
+    veh = np.array([n.startswith("vehicle.") and n != "vehicle.bicycle" for n in names])
+    cat = batch.agents_category.numpy()
+    want = batch.hidden.numpy() & veh[cat] & batch.agents_mask.all(-1).numpy()
+    assert want.any() and (~want & batch.hidden.numpy()).any()  # some hidden agents are left out
+    np.testing.assert_array_equal(mask.any(-1).numpy(), want)
+    np.testing.assert_array_equal(mask.numpy(), want[..., None] & batch.agents_mask.numpy())
+    assert torch.equal(xy, batch.agents_xy)
+    # Uniform mass: with pi_e = 2 the kept ones share 2 (those that start in occluded cells).
+    aset = SampledMethod("b", model, 2.0, grid=fused_cache.ego_grid).agent_set(batch)
+    w = aset.weight[:, batch.agents_xy.shape[1]:].numpy()
+    has = (w > 0).any(1)
+    np.testing.assert_allclose(w[has].sum(1), 2.0)
+    assert set(np.flatnonzero((w > 0).ravel())) <= set(np.flatnonzero(want.ravel()))
+    assert model.describe()["full_future"] and len(model.describe()["categories"]) == int(veh.sum())
 
 
 def test_agnostic_equals_oracle_without_hidden_agents(logged):
@@ -472,7 +560,8 @@ def test_evaluate_writes_table_json_csv_and_figures(fused_cache, tmp_path):
     for r in js["table"]:
         assert r["open_loop_all"] >= oracle["open_loop_all"] - TOL
         assert math.isfinite(r["closed_loop_all"])
-    assert js["training_split"]["pi_e"]["generator"] == pytest.approx(estimate_pi_e(fused_cache))
+    assert js["training_split"]["pi_e"]["count"] == pytest.approx(estimate_pi_e(fused_cache))
+    assert js["training_split"]["pi_e"]["default_definition"] == "count"
     with (out / "plan_results.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [r["method"] for r in rows] == names
@@ -483,6 +572,10 @@ def test_evaluate_writes_table_json_csv_and_figures(fused_cache, tmp_path):
     assert len(pngs) == js["counts"]["critical_scenes"] == len(js["figures"]) > 0
     assert all(p.stat().st_size > 10_000 for p in pngs)
     assert "Oracle" in res["text"] and "(+" in res["text"]
+    assert "Replay: not a method of the paper" in res["text"]  # the replay row is labelled in the table
+    assert "DriverSensor heuristic" not in [
+        line.split(":")[0] for line in res["text"].splitlines() if "not a method" in line
+    ]
     assert (out / "plan_text.txt").read_text().startswith("Average hindsight cost")
 
 

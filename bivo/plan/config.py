@@ -65,8 +65,9 @@ class PlannerConfig:
     # (DiffStack's reported hindsight-cost metric).
     step_reduction: Literal["sum", "mean"] = "sum"
 
-    # Prior that any occluded agent exists; each of K samples gets pi_e / K (ours: the paper
-    # gives no value).
+    # Weight the K samples share, pi_e / K each (ours: the paper gives no value); used by
+    # benchmarks/planner.py. The replay's methods (SampledMethod) carry their own, estimated on
+    # the training split (bivo.plan.methods.estimate_pi_e: expected occluded vehicles per frame).
     pi_e: float = 1.0
 
     # Drop invalid candidates before costing (same argmin, less work).

@@ -19,9 +19,10 @@ starting with ``truth_`` hold the hidden agents too; only test doubles may read 
 :func:`generator_grids` converts the grids to the float layout of ``GeneratorDataModule``
 batches (``road``, ``obs``, ``cond``), for wrapping an exported generator.
 
-Also here: :func:`estimate_pi_e` (the prior that any occluded agent exists) and
-:func:`estimate_typical_speed` (the DriverSensor heuristic's speed), both from the training
-split of a cache. This module imports torch, numpy and ``bivo.plan``; the cache reader is
+Also here: :func:`estimate_pi_e` (the weight the K samples share: by default the expected
+number of occluded vehicles per frame), :func:`estimate_typical_speed` (the DriverSensor
+heuristic's speed) and :func:`estimate_heuristic_threshold` (its M_ego threshold), all from
+the training split of a cache. This module imports torch, numpy and ``bivo.plan``; the cache reader is
 imported inside the functions that read a cache (``bivo.plan`` must stay importable without
 it, see ``tests/test_plan_planner.py``).
 """
@@ -134,6 +135,7 @@ class FrameBatch:
             "truth_mask": self.agents_mask,
             "truth_visible": self.agents_visible,
             "truth_valid": self.agents_valid,
+            "truth_category": self.agents_category,
         }
         if self.fused is not None:
             out["fused"] = self.fused
@@ -262,7 +264,8 @@ class SampledMethod(Method):
     unless the model returns its own. With ``start_filter`` (the paper: "generated trajectories
     that ... begin on a non-occluded area are filtered out") samples whose position at t is not
     in an occluded cell of ``obs_ogm`` are dropped before K_b is counted; it needs ``grid``.
-    ``max_samples`` keeps the first that many samples (None: all).
+    ``max_samples`` keeps the first that many samples (None: all). ``pi_e_definition``: how
+    ``pi_e`` was estimated (:func:`estimate_pi_e`), only recorded.
     """
 
     stochastic = True
@@ -275,6 +278,7 @@ class SampledMethod(Method):
         start_filter: bool = True,
         grid: GridSpec | None = None,
         max_samples: int | None = None,
+        pi_e_definition: str | None = None,
     ) -> None:
         if not (pi_e >= 0 and math.isfinite(pi_e)):
             raise ValueError(f"pi_e must be a finite number >= 0, got {pi_e}")
@@ -286,6 +290,7 @@ class SampledMethod(Method):
         self.start_filter = start_filter
         self.grid = grid
         self.max_samples = max_samples
+        self.pi_e_definition = pi_e_definition
         self.needs_fused = bool(getattr(model, "needs_fused", False))
 
     def samples(self, batch: FrameBatch) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -336,6 +341,7 @@ class SampledMethod(Method):
             "name": self.name,
             "kind": type(self).__name__,
             "pi_e": self.pi_e,
+            "pi_e_definition": self.pi_e_definition,
             "start_filter": self.start_filter,
             "max_samples": self.max_samples,
             "model": self.model.describe(),
@@ -347,77 +353,137 @@ class SampledMethod(Method):
 
 
 class ReplayOcclusionModel(OcclusionModel):
-    """Test double: the "samples" are the true futures of the hidden agents (``truth_*`` inputs).
+    """Test double and upper bound: the "samples" are the true futures of the hidden agents (``truth_*`` inputs).
 
     With ``mass="agent"`` (default) each sample carries mass 1, so ``SampledMethod(..., pi_e=1,
     start_filter=False)`` costs exactly the Oracle's agent set (visible + hidden, weight 1) and
     picks its plans. ``mass="uniform"`` gives the paper's ``pi_e / K`` instead (equal to the
-    Oracle where a frame hides one agent).
+    Oracle where a frame hides one agent): what a perfect generator's K samples would cost,
+    since drawing them from the true distribution of "an occluded agent's trajectory" in the
+    frame gives each hidden agent a share ``1 / K_b`` of the samples.
+
+    ``categories`` (category codes; None: all) and ``full_future`` (only agents whose 11
+    states are all known) restrict the samples to what a generator is trained on
+    (:func:`generator_categories`, full 5 s futures): :meth:`generator_subject` builds that
+    model for a cache's category names. With ``SampledMethod``'s start filter the samples
+    are also limited to agents that start in an occluded cell, as generated samples are.
     """
 
     name = "replay"
 
-    def __init__(self, mass: str = "agent") -> None:
+    def __init__(self, mass: str = "agent", categories: Sequence[int] | None = None, full_future: bool = False) -> None:
         if mass not in ("agent", "uniform"):
             raise ValueError(f"mass must be 'agent' or 'uniform', got {mass!r}")
         self.mass = mass
+        self.categories = None if categories is None else tuple(int(c) for c in categories)
+        self.full_future = bool(full_future)
+
+    @classmethod
+    def generator_subject(cls, category_names: Sequence[str], mass: str = "uniform") -> ReplayOcclusionModel:
+        """Only hidden agents of the generator's categories with a full future (a perfect generator's samples)."""
+        names = list(category_names)
+        codes = [names.index(n) for n in generator_categories(names)]
+        return cls(mass=mass, categories=codes, full_future=True)
 
     def sample(self, frames_batch: dict[str, Tensor]):
         hidden = frames_batch["truth_valid"] & ~frames_batch["truth_visible"]
         xy = frames_batch["truth_xy"]
+        if self.categories is not None:
+            cat = frames_batch["truth_category"]
+            codes = torch.as_tensor(self.categories, dtype=cat.dtype, device=cat.device)
+            hidden = hidden & (cat[..., None] == codes).any(-1)
+        if self.full_future:
+            hidden = hidden & frames_batch["truth_mask"].all(-1)
         mask = frames_batch["truth_mask"] & hidden[..., None]
         if self.mass == "uniform":
             return xy, mask
         return xy, mask, hidden.to(xy.dtype)
 
     def describe(self) -> dict[str, Any]:
-        return {"model": type(self).__name__, "mass": self.mass}
+        return {
+            "model": type(self).__name__,
+            "mass": self.mass,
+            "categories": None if self.categories is None else list(self.categories),
+            "full_future": self.full_future,
+        }
 
 
 @dataclass(frozen=True)
 class HeuristicConfig:
-    """Settings of :class:`DriverSensorHeuristic` (metres, seconds, m/s)."""
+    """Settings of :class:`DriverSensorHeuristic` (metres, seconds, m/s, probabilities).
+
+    ``threshold``: the M_ego value a cell needs to get a vehicle. :meth:`DriverSensorHeuristic.from_cache`
+    (what ``bivo evaluate plan`` uses) estimates it on the training split
+    (:func:`estimate_heuristic_threshold`) unless one is given; the default here, 0.6, is
+    People as Sensors' "occupied" level, used only by heuristics built directly. It never
+    fires on the synthetic caches: their fused M_ego stays below 0.5 in every occluded cell
+    (the DriverSensor predicts p < 0.5 everywhere, and one driver's p gives 0.95 p + 0.025).
+    ``lift``: the estimated threshold is the lowest M_ego whose cells (and all higher ones)
+    are occupied at least ``lift`` times as often as an average occluded cell of the split.
+    ``evidence_tol``: cells with ``|M_ego - 0.5| <= evidence_tol`` carry no DriverSensor
+    evidence (no driver sees them: the fusion's ignorance value) and never get a vehicle.
+    """
 
     speed_mps: float = 5.0
-    max_agents: int = 5  # top-n cells
-    threshold: float = 0.6  # P(occupied) >= this counts as occupied (People as Sensors' metric)
+    max_agents: int = 5  # top-n local maxima (greedy non-maximum suppression)
+    threshold: float = 0.6
+    lift: float = 5.0
+    evidence_tol: float = 1e-3
     car_size_m: tuple[float, float] = (1.95, 4.6)  # width, length of the placed vehicle (a car)
     lane_snap_m: float = 5.0  # farther than this from every lane: the vehicle stands still
     dt_s: float = 0.5
     steps: int = 11  # states t .. t+T
 
+    def __post_init__(self) -> None:
+        if self.max_agents < 1 or self.lift <= 0 or self.evidence_tol < 0:
+            raise ValueError("max_agents must be >= 1, lift > 0 and evidence_tol >= 0")
+
 
 class DriverSensorHeuristic(OcclusionModel):
     """The paper's DriverSensor baseline: vehicles at the most likely occupied occluded cells of M_ego.
 
-    Per frame: among cells that the ego sees as occluded (``obs_ogm == 2``) with
-    ``M_ego >= threshold``, the highest cell is taken, a car footprint (``car_size_m``, along the
-    nearest lane's heading there) around it is suppressed, and so on, ``max_agents`` times
-    (greedy non-maximum suppression). Each placed vehicle drives along its nearest lane row
-    (the cache's ``lanes``, nearest by distance to the polyline) at ``speed_mps`` for the
+    Per frame, the candidate cells are those the ego sees as occluded (``obs_ogm == 2``) that
+    carry DriverSensor evidence (``|M_ego - 0.5| > evidence_tol``) with ``M_ego >= threshold``.
+    The highest is taken, a car footprint (``car_size_m``, along the nearest lane's heading
+    there) around it is suppressed, and so on, ``max_agents`` times (greedy non-maximum
+    suppression: the top-n local maxima). Each placed vehicle drives along its nearest lane
+    row (the cache's ``lanes``, nearest by distance to the polyline) at ``speed_mps`` for the
     horizon, keeping its offset from the lane's centre line: ``p(t) = c + lane(s0 + v t) -
     lane(s0)`` with ``s0`` the cell's foot point (past the row's end the last segment is
     extended). A cell farther than ``lane_snap_m`` from every lane (car parks, kerbs) gets a
     vehicle standing still. The planner weights the placed vehicles ``pi_e / K``.
+    :meth:`from_cache` sets ``speed_mps`` (:func:`estimate_typical_speed`) and ``threshold``
+    (:func:`estimate_heuristic_threshold`) from the training split and keeps their statistics
+    in :attr:`statistics` (recorded by :meth:`describe`).
     """
 
     name = "driver-sensor heuristic"
     needs_fused = True
 
     def __init__(self, grid: GridSpec, config: HeuristicConfig | None = None, **kw: Any) -> None:
-        self.grid = grid
-        self.config = config or HeuristicConfig(**kw)
         if config is not None and kw:
             raise ValueError("pass either config or keyword settings, not both")
+        self.grid = grid
+        self.config = config or HeuristicConfig(**kw)
         centres = grid.cell_centers().reshape(-1, 2)
         self._centres = torch.as_tensor(centres)
+        self.statistics: dict[str, Any] = {}
 
     @classmethod
-    def from_cache(cls, cache: Any, split: str = "train", **kw: Any) -> DriverSensorHeuristic:
-        """With ``speed_mps`` = :func:`estimate_typical_speed` of ``cache``'s ``split`` (unless given)."""
-        if "speed_mps" not in kw and "config" not in kw:
-            kw["speed_mps"] = estimate_typical_speed(cache, split)["speed_mps"]
+    def from_cache(cls, cache: Any, split: str = "train", policy: str = "official", **kw: Any) -> DriverSensorHeuristic:
+        """With ``speed_mps`` and ``threshold`` estimated on ``split`` of ``cache`` (unless given; HeuristicConfig)."""
+        stats: dict[str, Any] = {}
+        if "config" not in kw:
+            if "speed_mps" not in kw:
+                stats["typical_speed"] = estimate_typical_speed(cache, split, policy=policy)
+                kw["speed_mps"] = stats["typical_speed"]["speed_mps"]
+            if "threshold" not in kw:
+                lift = kw.get("lift", HeuristicConfig.lift)
+                tol = kw.get("evidence_tol", HeuristicConfig.evidence_tol)
+                stats["threshold"] = estimate_heuristic_threshold(cache, split, lift, tol, policy=policy)
+                kw["threshold"] = stats["threshold"]["threshold"]
         model = cls(cache.ego_grid, **kw)
+        model.statistics = stats
         return model
 
     def describe(self) -> dict[str, Any]:
@@ -427,8 +493,11 @@ class DriverSensorHeuristic(OcclusionModel):
             "speed_mps": c.speed_mps,
             "max_agents": c.max_agents,
             "threshold": c.threshold,
+            "lift": c.lift,
+            "evidence_tol": c.evidence_tol,
             "car_size_m": list(c.car_size_m),
             "lane_snap_m": c.lane_snap_m,
+            "statistics": self.statistics,
         }
 
     def _nearest_row(self, rows: LaneRows, xy: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -450,14 +519,16 @@ class DriverSensorHeuristic(OcclusionModel):
         b, h, w = fused.shape
         centres = self._centres.to(device=dev, dtype=dtype)  # [HW, 2]
         p = fused.to(device=dev, dtype=dtype).reshape(b, h * w)
-        score = torch.where((obs.to(dev).reshape(b, h * w) == OCCLUDED_CODE) & (p >= cfg.threshold), p, -1.0)
+        evidence = (p - 0.5).abs() > cfg.evidence_tol
+        cand = (obs.to(dev).reshape(b, h * w) == OCCLUDED_CODE) & evidence & (p >= cfg.threshold)
+        score = torch.where(cand, p, -1.0)
         rows = LaneRows.build(lanes.to(dtype), frames_batch["lanes_mask"].to(dev).bool())
         has_lane = rows.row_valid.any(1)  # [B]
         hw_, hl_ = 0.5 * cfg.car_size_m[0], 0.5 * cfg.car_size_m[1]
         picks, oks, rows_i, s0s, movings = [], [], [], [], []
         for _ in range(cfg.max_agents):
             best, idx = score.max(1)
-            ok = best >= cfg.threshold
+            ok = best >= 0  # a candidate cell is left (suppressed and other cells score -1)
             xy = centres[idx]  # [B, 2]
             if rows.shape[1]:
                 row, s0, dist, yaw = self._nearest_row(rows, xy[:, None])
@@ -525,11 +596,16 @@ def split_frame_rows(cache: Any, split: str, policy: str = "official") -> np.nda
     return np.concatenate(rows) if rows else np.zeros(0, np.int64)
 
 
-PI_E_DEFINITIONS = ("generator", "any")
+PI_E_DEFINITIONS = ("count", "generator", "any")
+#: The definition :func:`estimate_pi_e` uses unless told (and ``bivo evaluate plan``).
+DEFAULT_PI_E_DEFINITION = "count"
 
 
 def pi_e_statistics(cache_or_path: Any, split: str = "train", policy: str = "official") -> dict[str, Any]:
-    """The counts behind :func:`estimate_pi_e`, for every definition (recorded in the results)."""
+    """The counts behind :func:`estimate_pi_e`, for every definition (recorded in the results).
+
+    ``count_given_any`` is the mean number of generator subjects in the frames that have one.
+    """
     cache = _cache(cache_or_path)
     frames = split_frame_rows(cache, split, policy)
     full_ego = cache.frames["ego_future_mask"][:][frames].all(1)
@@ -545,31 +621,50 @@ def pi_e_statistics(cache_or_path: Any, split: str = "train", policy: str = "off
     n = max(len(frames), 1)
     has_gen = np.isin(frames, occ_frame[subject])
     has_any = np.isin(frames, occ_frame)
+    per_frame = np.bincount(occ_frame[subject], minlength=len(start))[frames]
     return {
         "split": split,
         "frames": int(len(frames)),
         "frames_with_generator_subject": int(has_gen.sum()),
         "frames_with_any_occluded": int(has_any.sum()),
+        "generator_subjects": int(per_frame.sum()),
         "generator": float(has_gen.sum() / n),
         "any": float(has_any.sum() / n),
+        "count": float(per_frame.sum() / n),
+        "count_given_any": float(per_frame.sum() / max(int(has_gen.sum()), 1)),
         "generator_categories": generator_categories(names),
     }
 
 
 def estimate_pi_e(
-    cache_or_path: Any, split: str = "train", definition: str = "generator", policy: str = "official"
+    cache_or_path: Any,
+    split: str = "train",
+    definition: str | None = None,
+    policy: str = "official",
 ) -> float:
-    """The prior that any occluded agent exists, ``pi_e``, from the ``split`` scenes of a cache.
+    """The weight ``pi_e`` that K samples of an occlusion model share (``pi_k = pi_e / K``), from a cache's split.
 
-    Definition ``"generator"`` (default): the fraction of the split's frames with a full ego
-    future (the frames a planner is evaluated on) that hold at least one occluded-start agent
-    (a row of the cache's ``occluded`` group: centre in an occluded cell, not in line of sight)
-    of the generator's categories (``vehicle.*`` but bicycles) with a full 5 s future. Why:
-    the paper's pi_e is "the prior for the existence of any occluded agent", and pi_e / K
-    weights each of K samples of the generator, which is trained on exactly these agents, so
-    pi_e is the probability that what the samples describe exists in a frame at all.
-    ``"any"``: at least one occluded-start agent of any category, any future.
+    Counted on the ``split`` scenes' frames with a full ego future (the frames a planner is
+    evaluated on), over *generator subjects*: occluded-start agents (rows of the cache's
+    ``occluded`` group: centre in an occluded cell, not in line of sight) of the generator's
+    categories (``vehicle.*`` but bicycles) with a full 5 s future. Definitions:
+
+    - ``"count"`` (default, :data:`DEFAULT_PI_E_DEFINITION`): the mean number of generator
+      subjects per frame. Why: the generator is trained on one subject per example, so its K
+      samples are draws of "an occluded agent's trajectory", and the expected collision cost
+      of the frame's hidden agents is ``E[N] * E[phi(one agent)]``; ``sum_k (pi_e / K) phi_k``
+      estimates exactly that when ``pi_e = E[N]``. With the true hidden vehicles as samples
+      (:class:`ReplayOcclusionModel`, uniform mass) this weighting closes 2.0 of the 7.6
+      points between Occlusion agnostic and the Oracle in critical scenes on a 100-scene
+      synthetic cache, the existence probability only 0.8 (``docs/planner.md``).
+    - ``"generator"``: the fraction of those frames that hold at least one generator subject:
+      the paper's wording, "the prior for the existence of any occluded agent", read as a
+      probability. It under-weights the samples by ``E[N | N >= 1]`` (about 4.5 on the
+      synthetic data, where 93% of frames hide a vehicle).
+    - ``"any"``: the fraction of frames with at least one occluded-start agent of any
+      category, any future.
     """
+    definition = DEFAULT_PI_E_DEFINITION if definition is None else definition
     if definition not in PI_E_DEFINITIONS:
         raise ValueError(f"unknown pi_e definition {definition!r} (choose {', '.join(PI_E_DEFINITIONS)})")
     return float(pi_e_statistics(cache_or_path, split, policy)[definition])
@@ -607,4 +702,86 @@ def estimate_typical_speed(
         "min_speed_mps": float(min_speed_mps),
         "median_all_mps": float(np.median(speed)) if len(speed) else 0.0,
         "median_moving_mps": med_moving,
+    }
+
+
+def lift_threshold(values: np.ndarray, occupied: np.ndarray, target: float) -> tuple[float, float, int]:
+    """The lowest value ``t`` such that the cells with ``values >= t`` are occupied at rate >= ``target``.
+
+    ``values`` [M] scores, ``occupied`` [M] bool truth. Cells are ranked by value (ties kept
+    together); the cumulative occupancy rate of the top ranks is computed and the largest top
+    set whose rate is still >= ``target`` gives ``t`` (its lowest value). Returns (``t``, the
+    rate of that set, its size); (inf, nan, 0) when no top set reaches ``target``.
+    """
+    v = np.asarray(values, np.float64).ravel()
+    g = np.asarray(occupied, bool).ravel()
+    if len(v) == 0:
+        return math.inf, math.nan, 0
+    order = np.argsort(-v, kind="stable")
+    v, g = v[order], g[order]
+    # Only positions where the value changes (or the end) are admissible cut points: ties stay together.
+    last = np.r_[v[1:] != v[:-1], True]
+    n = np.arange(1, len(v) + 1)
+    rate = np.cumsum(g) / n
+    ok = last & (rate >= target)
+    if not ok.any():
+        return math.inf, math.nan, 0
+    i = int(np.flatnonzero(ok)[-1])
+    return float(v[i]), float(rate[i]), int(i + 1)
+
+
+def estimate_heuristic_threshold(
+    cache_or_path: Any,
+    split: str = "train",
+    lift: float = 5.0,
+    evidence_tol: float = 1e-3,
+    max_frames: int = 2000,
+    policy: str = "official",
+) -> dict[str, Any]:
+    """The DriverSensor heuristic's M_ego threshold from the ``split`` scenes of a fused cache.
+
+    On up to ``max_frames`` frames of the split (every n-th frame, in order): ``base_rate`` is
+    the fraction of occluded cells (``obs_ogm == 2``) that are occupied in ``gt_ogm``; among
+    occluded cells with DriverSensor evidence (``|M_ego - 0.5| > evidence_tol``) the threshold
+    is the lowest M_ego whose cells at or above it are occupied at rate ``>= lift * base_rate``
+    (:func:`lift_threshold`). Returns ``threshold`` and the statistics behind it (recorded in
+    the results). A ``threshold`` of inf means no M_ego value reaches the lift (the heuristic
+    then places nothing, like the Occlusion agnostic planner).
+    """
+    cache = _cache(cache_or_path)
+    if cache.fused is None or "ego_ogm" not in cache.fused:
+        raise ValueError(f"{getattr(cache, 'location', cache)}: the heuristic's threshold needs fused/ego_ogm")
+    frames = split_frame_rows(cache, split, policy)
+    stride = max(1, math.ceil(len(frames) / max(1, max_frames)))
+    frames = frames[::stride]
+    occupied, values, n_occ, n_occ_hit = [], [], 0, 0
+    obs_a, gt_a, m_a = cache.frames["obs_ogm"], cache.frames["gt_ogm"], cache.fused["ego_ogm"]
+    # Read contiguous runs of frame rows (one per scene) and keep every stride-th row.
+    for run in np.split(frames, np.flatnonzero(np.diff(frames) != stride) + 1) if len(frames) else []:
+        a, b = int(run[0]), int(run[-1]) + 1
+        obs, gt, m = obs_a[a:b:stride], gt_a[a:b:stride], m_a[a:b:stride]
+        occ = obs == OCCLUDED_CODE
+        n_occ += int(occ.sum())
+        n_occ_hit += int((occ & (gt > 0)).sum())
+        ev = occ & (np.abs(m - 0.5) > evidence_tol)
+        values.append(m[ev].astype(np.float64))
+        occupied.append(gt[ev] > 0)
+    v = np.concatenate(values) if values else np.zeros(0)
+    g = np.concatenate(occupied) if occupied else np.zeros(0, bool)
+    base = n_occ_hit / n_occ if n_occ else math.nan
+    thr, rate, count = lift_threshold(v, g, lift * base) if n_occ else (math.inf, math.nan, 0)
+    return {
+        "threshold": thr,
+        "split": split,
+        "frames": int(len(frames)),
+        "frame_stride": int(stride),
+        "lift": float(lift),
+        "evidence_tol": float(evidence_tol),
+        "base_rate": float(base),
+        "occluded_cells": int(n_occ),
+        "evidence_cells": int(len(v)),
+        "evidence_rate": float(g.mean()) if len(g) else math.nan,
+        "cells_at_threshold": int(count),
+        "precision_at_threshold": rate,
+        "max_evidence_value": float(v.max()) if len(v) else math.nan,
     }

@@ -82,6 +82,7 @@ from bivo.data.grid import GridSpec
 from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import TERMS
 from bivo.plan.methods import (
+    DEFAULT_PI_E_DEFINITION,
     FrameBatch,
     Method,
     OcclusionAgnostic,
@@ -939,6 +940,7 @@ def evaluate(
     train_stats: dict[str, Any] = {}
     try:
         train_stats["pi_e"] = pi_e_statistics(cache, "train", config.split_policy)
+        train_stats["pi_e"]["default_definition"] = DEFAULT_PI_E_DEFINITION
         train_stats["typical_speed"] = estimate_typical_speed(cache, "train", policy=config.split_policy)
     except (ValueError, KeyError) as err:  # e.g. a cache without train scenes
         train_stats["error"] = str(err)
@@ -965,7 +967,8 @@ def evaluate(
             f"{config.closed_loop_keyframes} keyframes",
             "collisions": "distinct (scene, agent) pairs whose box overlaps the ego's box at an executed keyframe",
             "min_distance_m": "mean over scenes of the minimum ego-agent centre distance at executed keyframes",
-            "pi_e": "see bivo.plan.methods.estimate_pi_e",
+            "pi_e": "the weight K samples share (pi_k = pi_e / K); the value each method used and how it was "
+            "estimated are in methods[].pi_e / pi_e_definition; see bivo.plan.methods.estimate_pi_e",
             "closed_loop_logged_ego": "the logged ego motion replayed and costed the same way (a reference for the "
             "mechanics; its collisions are overlaps present in the log itself)",
         },

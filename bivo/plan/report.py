@@ -90,6 +90,10 @@ def format_table(results: dict[str, Any]) -> str:
             f"logged ego (reference, closed-loop mechanics): closed loop {_num(ref_log.get('closed_loop_all'))}, "
             f"collisions {ref_log.get('collisions')}, min dist {_num(ref_log.get('min_distance_m'), '{:.2f}')} m"
         )
+    for m in results.get("methods", []):
+        if isinstance(m, dict) and (m.get("model") or {}).get("model") == "ReplayOcclusionModel":
+            out.append(f"{m['name']}: not a method of the paper; its samples are the true hidden agents "
+                       f"(pi_e {m.get('pi_e', float('nan')):.3f} / K, as a generator's): what a perfect model scores")
     ident = counts.get("scenes_identical_fraction")
     if ident is not None:
         out.append(f"scenes where Oracle and Occlusion agnostic plans cost the same in every frame: {100 * ident:.1f}%")
