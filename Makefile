@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench clean readme-figures
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,6 +17,13 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/bivo demo
+
+# The README's "What you get" section and docs/demo-results.md, from a demo run (finished
+# stages are reused; DEMO_OUT=/some/run points at another run's folder).
+DEMO_OUT ?= runs/demo
+readme-figures: $(STAMP)
+	$(BIN)/bivo demo --out $(DEMO_OUT)
+	$(BIN)/python scripts/update_readme.py --demo $(DEMO_OUT)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -2,9 +2,10 @@
 
 synthesize -> preprocess -> fit the DriverSensor -> fuse -> fit the generator and its two
 baselines over seeds (Table I) -> export -> evaluate the DriverSensor and the planners
-(Table II). Every stage writes under `--out` and is skipped on a re-run when its output
-exists (`--fresh` redoes everything). The defaults fit in about ten minutes on two cores;
-`--scenes` and `--epochs` trade time for quality.
+(Table II) -> render one critical frame (`bivo render`; a frame with hidden agents when no
+frame is critical) to `figures/render_frame.png`. Every stage writes under `--out` and is
+skipped on a re-run when its output exists (`--fresh` redoes everything). The defaults fit
+in about ten minutes on two cores; `--scenes` and `--epochs` trade time for quality.
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     dataroot, cache = out / "nuscenes", out / "cache" / "synth.zarr"
     ev = out / "evaluate"
-    st = _Stages(8)
+    st = _Stages(9)
     t0 = time.perf_counter()
 
     t = st.start(f"synthesize {args.scenes} scenes in the nuScenes format -> {dataroot}")
@@ -138,6 +139,19 @@ def run(args) -> int:
     plan = evaluate_plan(cache, methods, ev / "plan", split="test")
     st.done(t)
 
+    t = st.start("render a critical frame with every method's plan (bivo render)")
+    from bivo.plan.render import pick_frame
+
+    from .render import render
+
+    frame, why = pick_frame(ev / "plan" / "plan_frames.csv")
+    fig = render(cache, out / "figures" / "render_frame.png", frame=frame, artifacts=arts, samples=args.samples,
+                 seed=args.seed)
+    render_info = {"path": fig["path"], "frame": frame, "why": why,
+                   "command": f"bivo render --cache {cache} --frame {frame} --artifacts {arts} "
+                              f"--samples {args.samples} --seed {args.seed} --out {fig['path']}"}
+    st.done(t, f"{fig['path']} (frame {frame}, {why})")
+
     print("\n" + "=" * 78)
     print(format_elbo(elbo))
     print()
@@ -145,8 +159,9 @@ def run(args) -> int:
     print()
     print(format_plan(plan))
     files = elbo["files"] + ds["files"] + [str(p) for p in sorted((ev / "plan").rglob("*")) if p.is_file()]
-    (out / "demo.json").write_text(json.dumps({"elbo": elbo, "driver_sensor": ds, "plan_results": str(ev / "plan")},
-                                              indent=2, default=str))
+    files.append(fig["path"])
+    (out / "demo.json").write_text(json.dumps({"elbo": elbo, "driver_sensor": ds, "plan_results": str(ev / "plan"),
+                                               "render": render_info}, indent=2, default=str))
     print("\nfigures and tables:\n  " + "\n  ".join(files))
     print(f"artifacts: {arts}\ndemo finished in {time.perf_counter() - t0:.0f} s; everything is under {out}")
     return 0

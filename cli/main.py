@@ -14,11 +14,12 @@ from . import evaluate as evaluate_cmd
 from . import export as export_cmd
 from . import fuse as fuse_cmd
 from . import preprocess as preprocess_cmd
+from . import render as render_cmd
 from . import synth as synth_cmd
 from . import train as train_cmd
 
 # Each subcommand module exposes `add_parser(subparsers)` and `run(args) -> int`.
-_COMMANDS = [synth_cmd, preprocess_cmd, cache_cmd, fuse_cmd, export_cmd, evaluate_cmd, demo_cmd]
+_COMMANDS = [synth_cmd, preprocess_cmd, cache_cmd, fuse_cmd, export_cmd, evaluate_cmd, render_cmd, demo_cmd]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,189 @@
+"""Rewrite the README's demo results from a `bivo demo` run: one command, no hand editing.
+
+    python scripts/update_readme.py --demo runs/demo
+
+Reads what the demo wrote (`demo.json`: Table I and the DriverSensor table, the rendered
+frame; `evaluate/plan/plan_results.json`: Table II), copies the rendered figure to
+`docs/figures/demo-frame.png`, writes `docs/demo-results.md` (the tables as the demo prints
+them, the figure, and where they came from) and replaces the part of `README.md` between
+`<!-- demo-results:start -->` and `<!-- demo-results:end -->` with the same figure and
+tables. `make readme-figures` runs the demo (reusing its finished stages) and then this.
+Exit status 2 with one line on stderr when an input is missing; nothing is written then.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+START, END = "<!-- demo-results:start -->", "<!-- demo-results:end -->"
+MAX_FIGURE_BYTES = 300 * 1024
+
+
+class InputError(Exception):
+    """A missing or unreadable input: reported as one line, exit status 2."""
+
+
+def _load(path: Path) -> dict:
+    if not path.is_file():
+        raise InputError(f"{path}: not found (run bivo demo --out {path.parent} first)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise InputError(f"{path}: not valid JSON ({err})") from None
+
+
+def _git_commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + (" (with uncommitted changes)" if dirty else "")
+
+
+def _why(demo: Path, summary: dict, frame: int | None) -> str:
+    """Why the demo would pick ``frame`` (bivo.plan.render.pick_frame), if it would."""
+    from bivo.plan.render import pick_frame
+
+    csv_path = Path(summary.get("plan_results", demo / "evaluate" / "plan")) / "plan_frames.csv"
+    if frame is not None and csv_path.is_file():
+        picked, why = pick_frame(csv_path)
+        if picked == frame:
+            return why
+    return "chosen with --figure"
+
+
+def tables(demo: Path) -> tuple[str, str, str, dict, dict]:
+    """(Table I, DriverSensor table, Table II) as the demo prints them, the demo JSON and Table II's JSON."""
+    from bivo.models.eval_driver_sensor import format_table as format_ds
+    from bivo.models.eval_elbo import format_table as format_elbo
+    from bivo.plan.report import format_table as format_plan
+
+    summary = _load(demo / "demo.json")
+    for key in ("elbo", "driver_sensor"):
+        if key not in summary:
+            raise InputError(f"{demo / 'demo.json'}: no {key!r} (an older or unfinished demo run)")
+    plan_dir = Path(summary.get("plan_results", demo / "evaluate" / "plan"))
+    plan = _load(plan_dir / "plan_results.json")
+    return format_elbo(summary["elbo"]), format_ds(summary["driver_sensor"]), format_plan(plan), summary, plan
+
+
+def block(figure_rel: str, caption: str, t1: str, ds: str, t2: str, more: str) -> str:
+    """The markdown of the figure and the three tables."""
+    return "\n".join([
+        f"![a critical frame of the demo, rendered by bivo render]({figure_rel})",
+        "",
+        f"*{caption}*",
+        "",
+        "Table I, the generators' bound on held-out occluded trajectories:",
+        "",
+        "```text", t1, "```",
+        "",
+        "The DriverSensor's fused map M_ego against the base rate and the raw observation:",
+        "",
+        "```text", ds, "```",
+        "",
+        "Table II, the planners' hindsight cost:",
+        "",
+        "```text", t2, "```",
+        "",
+        more,
+    ])
+
+
+def _write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--demo", type=Path, default=ROOT / "runs" / "demo", help="the bivo demo --out folder")
+    p.add_argument("--figure", type=Path, help="figure to use instead of the demo's rendered frame")
+    p.add_argument("--figure-frame", type=int, help="with --figure: the frame row it shows")
+    p.add_argument("--figure-command", help="with --figure: the command that made it (recorded)")
+    p.add_argument("--readme", type=Path, default=ROOT / "README.md")
+    p.add_argument("--results", type=Path, default=ROOT / "docs" / "demo-results.md")
+    p.add_argument("--figure-out", type=Path, default=ROOT / "docs" / "figures" / "demo-frame.png")
+    args = p.parse_args(argv)
+    try:
+        t1, ds, t2, summary, plan = tables(args.demo)
+        render = summary.get("render") or {}
+        if args.figure is not None:
+            render = {"path": str(args.figure), "frame": args.figure_frame, "command": args.figure_command,
+                      "why": _why(args.demo, summary, args.figure_frame)}
+        figure = args.figure or (Path(render["path"]) if "path" in render else None)
+        if figure is None or not figure.is_file():
+            raise InputError(f"no rendered frame ({figure or args.demo / 'demo.json: render.path'}); rerun bivo demo "
+                             "or pass --figure")
+        if figure.stat().st_size > MAX_FIGURE_BYTES:
+            raise InputError(f"{figure}: {figure.stat().st_size / 1024:.0f} KiB, over the README's "
+                             f"{MAX_FIGURE_BYTES // 1024} KiB budget (render it with a lower --dpi)")
+        readme = args.readme.read_text() if args.readme.is_file() else ""
+        if readme.count(START) != 1 or readme.count(END) != 1 or readme.index(START) > readme.index(END):
+            raise InputError(f"{args.readme}: needs one {START} ... {END} section")
+    except InputError as err:
+        print(f"update_readme: error: {err}", file=sys.stderr)
+        return 2
+    args.figure_out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(figure, args.figure_out)
+    counts = plan.get("counts", {})
+    why = render.get("why") or "chosen with --figure"
+    caption = (f"Frame {render.get('frame', '?')} of the demo's test split ({why}), in the ego frame at t: the "
+               "space hidden from the ego shaded, M_ego over it, hidden agents (truth) dashed red; the legend names "
+               "the samples and plans drawn, with each plan's hindsight cost.")
+    when = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    run_time = dt.datetime.fromtimestamp((args.demo / "demo.json").stat().st_mtime, dt.timezone.utc).strftime(
+        "%Y-%m-%d %H:%M UTC")
+    elbo = summary["elbo"]
+    provenance = "\n".join([
+        f"- the demo run in `{args.demo}` (its demo.json written {run_time}); this page written {when} at bivo "
+        f"commit {_git_commit()} by `python scripts/update_readme.py --demo {args.demo}"
+        + (f" --figure {args.figure}" if args.figure else "") + "` (`make readme-figures` runs the demo, then this);",
+        f"- cache {plan.get('cache')} (config hash {plan.get('config_hash')}); Table I over seeds "
+        f"{elbo.get('seeds')}, {elbo.get('max_epochs')} epochs each; Table II on split {plan.get('split')}: "
+        f"{counts.get('scenes')} scenes, {counts.get('open_loop_frames')} open-loop frames;",
+        f"- the figure: `{render.get('command') or 'bivo render ...'}`;",
+        "- a synthetic dataset of a few dozen scenes and models trained for minutes on a CPU: these numbers show "
+        "that the pipeline runs end to end, not how the method does on nuScenes.",
+    ])
+    fig_rel_readme = os.path.relpath(args.figure_out, args.readme.parent)
+    fig_rel_docs = os.path.relpath(args.figure_out, args.results.parent)
+    res_rel = os.path.relpath(args.results, args.readme.parent)
+    readme_block = block(fig_rel_readme, caption, t1, ds, t2,
+                         f"Where these numbers come from, and the other figures: [{res_rel}]({res_rel}).")
+    others = [str(f) for f in summary.get("elbo", {}).get("files", []) + summary.get("driver_sensor", {}).get(
+        "files", []) if str(f).endswith(".png")] + list(plan.get("figures", []))
+    docs = "\n".join([
+        "# Demo results",
+        "",
+        "Generated by `make readme-figures` (`scripts/update_readme.py`); do not edit by hand.",
+        "",
+        provenance,
+        "",
+        block(fig_rel_docs, caption, t1, ds, t2, "Other figures of the run (under its --out folder): "
+              + ", ".join(f"`{f}`" for f in others) + "." if others else ""),
+        "",
+    ])
+    _write(args.results, docs)
+    head, rest = readme.split(START)
+    _, tail = rest.split(END)
+    _write(args.readme, f"{head}{START}\n{readme_block}\n{END}{tail}")
+    print(f"wrote {args.figure_out} ({args.figure_out.stat().st_size / 1024:.0f} KiB), {args.results}, and the "
+          f"demo results section of {args.readme}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,338 @@
+"""`bivo render` and bivo.plan.render: file sizes, frame counts, errors, and where things are drawn.
+
+Runs on the session's 6-scene synthetic cache (``cache_path`` in conftest); the M_ego layer
+and the BiVO artifact use a stand-in ``fused/ego_ogm`` (derived from ``gt_ogm``, as in
+``tests/test_plan_replay.py``) and an untrained, exported generator: the tests check the
+drawing and the command, not the models.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bivo.cli.main import main
+from PIL import Image
+
+from bivo.data.cache import open_cache
+from bivo.plan import render as R
+
+
+@pytest.fixture(scope="module")
+def fused_cache(cache_path, tmp_path_factory) -> Path:
+    """A copy of the session cache with a stand-in fused/ego_ogm (tests only)."""
+    import zarr
+
+    dst = tmp_path_factory.mktemp("render") / "fused.zarr"
+    shutil.copytree(cache_path, dst)
+    root = zarr.open_group(str(dst), mode="r+")
+    obs, gt = root["frames/obs_ogm"][:], root["frames/gt_ogm"][:]
+    rng = np.random.default_rng(0)
+    p = np.where(obs == 1, 1.0, np.where(obs == 0, 0.0, 0.5 + 0.35 * gt + rng.normal(0, 0.05, obs.shape)))
+    g = root.create_group("fused")
+    arr = g.create_array("ego_ogm", shape=obs.shape, chunks=(64, *obs.shape[1:]), dtype="float32",
+                         dimension_names=("frame", "row", "col"))
+    arr[:] = np.clip(p, 0, 1).astype(np.float32)
+    g.attrs.update({"stand_in": "tests only", "complete": True})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        zarr.consolidate_metadata(str(dst))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def artifacts(fused_cache, tmp_path_factory) -> Path:
+    """An artifacts folder with generator/: an untrained BiVO generator, exported (bivo export)."""
+    import lightning as L
+
+    from bivo.models.export import export_checkpoint
+    from bivo.models.generator import BiVOGenerator
+
+    tmp = tmp_path_factory.mktemp("render-art")
+    L.seed_everything(0, verbose=False)
+    model = BiVOGenerator()
+    model.hparams["_class_path"] = "bivo.models.generator.BiVOGenerator"
+    trainer = L.Trainer(max_steps=0, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False)
+    trainer.strategy.connect(model)
+    trainer.save_checkpoint(str(tmp / "generator.ckpt"))
+    export_checkpoint(tmp / "generator.ckpt", tmp / "arts" / "generator", cache=fused_cache)
+    return tmp / "arts"
+
+
+def _bivo(capsys, *args: str) -> tuple[int, str, str]:
+    rc = main(["render", *args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _occluded_frame(cache) -> tuple[int, int]:
+    """(frame row, agent index within the frame) of an occluded agent well inside the map, away from its corners."""
+    g = cache.ego_grid
+    start, stop = cache.frames["agent_start"][:], cache.frames["agent_stop"][:]
+    occ, st = cache.agents["occluded"][:], cache.agents["state"][:]
+    for f in range(cache.n_frames):
+        for k, a in enumerate(range(start[f], stop[f])):
+            x, y = st[a, :2]
+            if occ[a] and g.x_min + 15 < x < g.x_max - 5 and g.y_min + 15 < y < g.y_max - 5:
+                return f, k
+    raise AssertionError("no occluded agent inside the map")
+
+
+# --------------------------------------------------------------------------------------------
+# The command: sizes, frame counts
+
+
+def test_frame_png_has_the_figure_size(fused_cache, artifacts, tmp_path, capsys):
+    c = open_cache(fused_cache)
+    frame, _ = _occluded_frame(c)
+    out = tmp_path / "figs" / "frame.png"
+    rc, stdout, err = _bivo(capsys, "--cache", str(fused_cache), "--frame", str(frame), "--artifacts",
+                            str(artifacts), "--samples", "50", "--dpi", "50", "--out", str(out))
+    assert rc == 0, err
+    with Image.open(out) as im:
+        assert im.format == "PNG" and im.size == (570, 400) == R.frame_size_px(50)
+    assert "BiVO" in stdout and "DriverSensor" in stdout and "Oracle" in stdout
+    assert [p.name for p in out.parent.iterdir()] == ["frame.png"]  # no temporary file left
+
+
+def test_scene_gif_has_one_image_per_keyframe(cache_path, tmp_path, capsys):
+    c = open_cache(cache_path)
+    scene = str(c.scene_names[1])
+    span = c.scene_frames(1)
+    out = tmp_path / "anim.gif"
+    rc, stdout, err = _bivo(capsys, "--cache", str(cache_path), "--scene", scene, "--every", "10", "--dpi", "30",
+                            "--out", str(out))
+    assert rc == 0, err
+    with Image.open(out) as im:
+        assert im.format == "GIF" and im.is_animated
+        assert im.n_frames == len(range(span.start, span.stop, 10)) == 4
+        assert im.size == R.frame_size_px(30) and im.info["loop"] == 0 and im.info["duration"] == 500
+    assert f"4 frames ({span.start}..{span.start + 30})" in stdout
+
+
+def test_scene_strip_and_frame_in_scene(cache_path, tmp_path, capsys):
+    c = open_cache(cache_path)
+    scene, span = str(c.scene_names[0]), c.scene_frames(0)
+    strip = tmp_path / "strip.png"
+    rc, _, err = _bivo(capsys, "--cache", str(cache_path), "--scene", scene, "--panels", "3", "--dpi", "30",
+                       "--out", str(strip))
+    assert rc == 0, err
+    with Image.open(strip) as im:
+        assert im.size == R.strip_size_px(3, 30)
+    rows = R.strip_frames(c, 0, 3)
+    full = c.frames["ego_future_mask"][span.start : span.stop].all(1)
+    assert rows[0] == span.start and len(rows) == 3 and all(full[r - span.start] for r in rows)
+    one = tmp_path / "k.png"
+    rc, stdout, err = _bivo(capsys, "--cache", str(cache_path), "--scene", scene, "--frame-in-scene", "7", "--dpi",
+                            "30", "--out", str(one))
+    assert rc == 0, err
+    assert f"frame {span.start + 7}," in stdout
+    with Image.open(one) as im:
+        assert im.size == R.frame_size_px(30)
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input: one line, exit 2, nothing written
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["missing cache", "frame out of range", "unknown scene", "frame in scene out of range", "out under a file",
+     "bad extension", "gif of one frame", "artifacts missing", "artifacts without a model",
+     "artifacts on a cache without M_ego"],
+)
+def test_bad_input_is_one_line_exit_2_nothing_written(case, cache_path, fused_cache, artifacts, tmp_path, capsys):
+    c = open_cache(cache_path)
+    (tmp_path / "empty-arts").mkdir()
+    (tmp_path / "arts-ds" / "driver-sensor").mkdir(parents=True)
+    (tmp_path / "a-file").write_text("x")
+    out = tmp_path / "new" / "fig.png"
+    args = {
+        "missing cache": ["--cache", str(tmp_path / "nope.zarr"), "--frame", "0"],
+        "frame out of range": ["--cache", str(cache_path), "--frame", str(c.n_frames)],
+        "unknown scene": ["--cache", str(cache_path), "--scene", "scene-9999"],
+        "frame in scene out of range": ["--cache", str(cache_path), "--scene", str(c.scene_names[0]),
+                                        "--frame-in-scene", "40"],
+        "out under a file": ["--cache", str(cache_path), "--frame", "0", "--out", str(tmp_path / "a-file" / "f.png")],
+        "bad extension": ["--cache", str(cache_path), "--frame", "0", "--out", str(tmp_path / "new" / "fig.jpg")],
+        "gif of one frame": ["--cache", str(cache_path), "--frame", "0", "--out", str(tmp_path / "new" / "f.gif")],
+        "artifacts missing": ["--cache", str(fused_cache), "--frame", "0", "--artifacts", str(tmp_path / "none")],
+        "artifacts without a model": ["--cache", str(fused_cache), "--frame", "0", "--artifacts",
+                                      str(tmp_path / "arts-ds")],
+        "artifacts on a cache without M_ego": ["--cache", str(cache_path), "--frame", "0", "--artifacts",
+                                               str(artifacts)],
+    }[case]
+    if "--out" not in args:
+        args += ["--out", str(out)]
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    rc, stdout, err = _bivo(capsys, *args)
+    assert rc == 2, (case, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("bivo render: error: "), err
+    assert "Traceback" not in err and stdout == ""
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # nothing written
+
+
+def test_a_failed_render_keeps_the_previous_file(cache_path, tmp_path, capsys):
+    out = tmp_path / "fig.png"
+    out.write_bytes(b"previous")
+    rc, _, _ = _bivo(capsys, "--cache", str(cache_path), "--frame", "-1", "--out", str(out))
+    assert rc == 2 and out.read_bytes() == b"previous"
+
+
+def test_artifact_error_names_the_missing_model(fused_cache, tmp_path, capsys):
+    (tmp_path / "arts").mkdir()
+    rc, _, err = _bivo(capsys, "--cache", str(fused_cache), "--frame", "0", "--artifacts", str(tmp_path / "arts"),
+                       "--out", str(tmp_path / "f.png"))
+    assert rc == 2 and "no BiVO model" in err and str(tmp_path / "arts" / "generator") in err
+
+
+# --------------------------------------------------------------------------------------------
+# Where things are drawn
+
+
+def _pixels(fig) -> np.ndarray:
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].astype(np.int16).copy()
+
+
+def _to_pixel(ax, xy: np.ndarray, height: int) -> np.ndarray:
+    """Ego-frame metres [N, 2] -> (column, row) of the figure image [N, 2], through matplotlib's transData."""
+    d = ax.transData.transform(np.asarray(xy, np.float64).reshape(-1, 2))
+    return np.stack([d[:, 0], height - d[:, 1]], -1)
+
+
+def test_an_occluded_agent_is_drawn_at_its_ego_frame_position(fused_cache, tmp_path):
+    """Removing one hidden agent changes exactly the pixels of its box, at transData(its position)."""
+    import matplotlib.pyplot as plt
+
+    from bivo.data.geometry import box_corners
+
+    c = open_cache(fused_cache)
+    frame, k = _occluded_frame(c)
+    (view,) = R.frame_views(c, [frame])
+    assert not view.agents_visible[k]
+    mask = view.agents_mask.copy()
+    mask[k, 1:] = False  # the box alone (its true future line would change pixels elsewhere)
+    with_agent = dataclasses.replace(view, agents_mask=mask)
+    keep = np.arange(len(view.agents_state)) != k
+    without = dataclasses.replace(view, **{f: getattr(view, f)[keep] for f in
+                                           ("agents_state", "agents_size", "agents_visible", "agents_xy",
+                                            "agents_mask")})
+    dpi = 100
+    fig_a, ax_a, _ = R.frame_figure(with_agent, c.ego_grid, dpi)
+    path = tmp_path / "a.png"
+    fig_a.savefig(path, format="png", dpi=dpi)
+    with Image.open(path) as im:
+        img_a = np.asarray(im.convert("RGB")).astype(np.int16)
+    fig_b, _, _ = R.frame_figure(without, c.ego_grid, dpi)
+    img_b = _pixels(fig_b)
+    assert img_a.shape == img_b.shape == (*R.frame_size_px(dpi)[::-1], 3)
+    changed = np.abs(img_a - img_b).max(-1) > 8
+    rows, cols = np.nonzero(changed)
+    st, size = view.agents_state[k], view.agents_size[k]
+    centre = _to_pixel(ax_a, st[:2], img_a.shape[0])[0]
+    corners = _to_pixel(ax_a, box_corners(st[:2], st[2], size[0], size[1]), img_a.shape[0])
+    assert len(rows) > 20
+    assert np.hypot(cols.mean() - centre[0], rows.mean() - centre[1]) < 1.5
+    lo, hi = corners.min(0) - 3, corners.max(0) + 3
+    assert (cols >= lo[0]).all() and (cols <= hi[0]).all() and (rows >= lo[1]).all() and (rows <= hi[1]).all()
+    # The changed area spans the box (to within its outline's width).
+    assert cols.min() <= corners[:, 0].min() + 2 and cols.max() >= corners[:, 0].max() - 2
+    assert rows.min() <= corners[:, 1].min() + 2 and rows.max() >= corners[:, 1].max() - 2
+    plt.close(fig_a)
+    plt.close(fig_b)
+
+
+def test_shaded_cells_are_the_occluded_cells_and_m_ego_only_colours_them(fused_cache):
+    """At every cell centre (through transData) the shade is present iff obs_ogm == 2; M_ego adds only there."""
+    import matplotlib.pyplot as plt
+
+    c = open_cache(fused_cache)
+    frame, _ = _occluded_frame(c)
+    (view,) = R.frame_views(c, [frame])
+    empty = {"agents_state": np.zeros((0, 7)), "agents_size": np.zeros((0, 2)), "agents_visible": np.zeros(0, bool),
+             "agents_xy": np.zeros((0, 11, 2)), "agents_mask": np.zeros((0, 11), bool), "plans": {},
+             "hindsight": {}, "samples": {}, "goal": None}
+    bare = dataclasses.replace(view, fused=None, **empty)
+    obs = view.obs_ogm
+    assert (obs == 2).sum() > 100 and (obs != 2).sum() > 100
+    grid = c.ego_grid
+    imgs, axes, figs = {}, {}, []
+    for name, v in {"shade": bare, "none": dataclasses.replace(bare, obs_ogm=np.where(obs == 2, 0, obs)),
+                    "fused": dataclasses.replace(bare, fused=view.fused)}.items():
+        fig, ax, info = R.frame_figure(v, grid, 100)
+        imgs[name], axes[name] = _pixels(fig), ax
+        figs.append(fig)
+        if name == "shade":
+            bar = info["scale_bar"].get_window_extent(fig.canvas.get_renderer())
+    h = imgs["shade"].shape[0]
+    centres = grid.cell_centers().reshape(-1, 2)
+    px = np.floor(_to_pixel(axes["shade"], centres, h)).astype(int)
+    # Cells under the scale bar show the bar in every image: leave them out.
+    disp = axes["shade"].transData.transform(centres)
+    free = ~((disp[:, 0] >= bar.x0 - 2) & (disp[:, 0] <= bar.x1 + 2) & (disp[:, 1] >= bar.y0 - 2)
+             & (disp[:, 1] <= bar.y1 + 2))
+    assert free.mean() > 0.95
+
+    def at(img):
+        return img[px[:, 1], px[:, 0]]
+
+    hidden = (obs == 2).reshape(-1)
+    shaded = np.abs(at(imgs["shade"]) - at(imgs["none"])).max(-1) > 8
+    np.testing.assert_array_equal(shaded[free], hidden[free])
+    # The shade darkens: every shaded cell centre is darker than without it.
+    assert (at(imgs["shade"]).sum(-1) < at(imgs["none"]).sum(-1))[hidden & free].all()
+    # M_ego changes hidden cells only, and every hidden cell whose P(occupied) is clearly above 0.
+    tinted = np.abs(at(imgs["fused"]) - at(imgs["shade"])).max(-1) > 8
+    p = view.fused.reshape(-1)
+    d = np.abs(at(imgs["fused"]) - at(imgs["shade"])).max(-1)
+    assert not tinted[free & ~hidden].any()
+    high, mid = free & hidden & (p > 0.7), free & hidden & (p > 0.4) & (p < 0.6)
+    assert high.sum() > 10 and mid.sum() > 10
+    assert tinted[high].all() and d[high].mean() > d[mid].mean() + 10  # the stronger P(occupied), the darker
+    for fig in figs:
+        plt.close(fig)
+
+
+def test_bivo_samples_start_in_hidden_space(fused_cache, artifacts):
+    """The samples drawn are the planner's (after its start filter): each starts in an obs_ogm == 2 cell."""
+    from bivo.cli.render import render_methods
+
+    c = open_cache(fused_cache)
+    frame, _ = _occluded_frame(c)
+    (view,) = R.frame_views(c, [frame], render_methods(c, artifacts, 200), max_plot_samples=30)
+    assert list(view.plans) == ["Oracle", "Occlusion agnostic", "BiVO", "DriverSensor"]
+    xy, mask = view.samples["BiVO"]
+    assert 0 < len(xy) <= 30 and len(xy) <= view.samples_total["BiVO"] <= 200
+    r, col, inside = c.ego_grid.points_to_cells(xy[:, 0])
+    assert inside.all() and (view.obs_ogm[r, col] == 2).all() and mask[:, 0].all()
+    for p in view.plans.values():
+        assert p.shape == (11, 7) and np.isfinite(p).all()
+
+
+def test_frames_without_a_goal_have_no_plans(cache_path):
+    c = open_cache(cache_path)
+    span = c.scene_frames(0)
+    last = span.stop - 1
+    v_last, v_first = R.frame_views(c, [last, span.start])
+    assert v_last.goal is None and v_last.plans == {} and v_last.frame_in_scene == len(span) - 1
+    assert v_first.goal is not None and list(v_first.plans) == ["Oracle", "Occlusion agnostic"]
+    assert v_first.hindsight["Oracle"] <= v_first.hindsight["Occlusion agnostic"] + 1e-9
+
+
+def test_pick_frame_prefers_critical_then_hidden(tmp_path):
+    head = "scene,scene_name,frame,method,n_hidden,agnostic_minus_oracle\n"
+    p = tmp_path / "a.csv"
+    p.write_text(head + "0,s,10,Oracle,1,0.0\n0,s,11,Oracle,4,0.5\n1,t,50,Oracle,2,2.5\n1,t,51,Oracle,0,1e-9\n")
+    assert R.pick_frame(p)[0] == 50
+    p.write_text(head + "0,s,10,Oracle,1,0.0\n0,s,11,Oracle,4,0.0\n1,t,50,Oracle,2,1e-9\n")
+    frame, why = R.pick_frame(p)
+    assert frame == 11 and "hidden" in why
+    p.write_text(head + "0,s,12,Oracle,0,0.0\n0,s,11,Oracle,0,0.0\n")
+    assert R.pick_frame(p)[0] == 11
