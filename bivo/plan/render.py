@@ -437,7 +437,8 @@ def draw_view(ax: Any, view: FrameView, grid: GridSpec, ego_size_m: tuple[float,
             "scale_bar": bar}
 
 
-def _fused_colourbar(fig: Any, cax: Any) -> None:
+def _fused_colourbar(fig: Any, cax: Any,
+                     label: str = "M_ego P(occupied), hidden cells\n(0: cleared by drivers, 0.5: no evidence)") -> None:
     """A colour bar of :func:`fused_rgba`'s colours and opacities (over white)."""
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import ListedColormap, Normalize
@@ -445,7 +446,7 @@ def _fused_colourbar(fig: Any, cax: Any) -> None:
     p = np.linspace(0, 1, 256)
     cmap = ListedColormap(fused_rgba(p[None], np.full((1, 256), 2))[0])
     cb = fig.colorbar(ScalarMappable(Normalize(0, 1), cmap), cax=cax)
-    cb.set_label("M_ego P(occupied), hidden cells\n(0: cleared by drivers, 0.5: no evidence)", fontsize=7)
+    cb.set_label(label, fontsize=7)
     cb.ax.tick_params(labelsize=7)
 
 
@@ -519,6 +520,7 @@ def write_strip_png(path: str | Path, views: Sequence[FrameView], grid: GridSpec
     fig = plt.figure(figsize=(w_in, STRIP_HEIGHT_IN), dpi=dpi)
     side = min(STRIP_PANEL_IN - 0.55, STRIP_HEIGHT_IN - 1.15)
     handles: dict[str, Any] = {}
+    plan_handles: dict[str, Any] = {}
     fused = False
     for k, v in enumerate(views):
         ax = fig.add_axes(((0.5 + k * STRIP_PANEL_IN) / w_in, 0.55 / STRIP_HEIGHT_IN, side / w_in,
@@ -528,17 +530,21 @@ def write_strip_png(path: str | Path, views: Sequence[FrameView], grid: GridSpec
                                                                                    SAMPLE_METHOD))
         ax.set_title(f"frame {v.frame} ({v.time_s:.1f} s)\n" + (f"hindsight {costs}" if costs else "no plans"),
                      fontsize=7)
-        for h in info["handles"] + info["plan_handles"]:
+        for h in info["handles"]:
             handles.setdefault(h.get_label(), h)
+        for h in info["plan_handles"]:
+            plan_handles.setdefault(h.get_label(), h)
         fused |= info["fused_image"] is not None
     fig.suptitle(f"{views[0].scene_name}: {n} keyframes", fontsize=10)
     x0 = (0.5 + n * STRIP_PANEL_IN - 0.2) / w_in
     top = 0.93
     if fused:
-        _fused_colourbar(fig, fig.add_axes((x0 + 0.01, top - 0.2, 0.15 / w_in, 0.2)))
+        _fused_colourbar(fig, fig.add_axes((x0 + 0.01, top - 0.2, 0.15 / w_in, 0.2)), "M_ego\nP(occupied)")
         top -= 0.25
-    fig.legend(handles=list(handles.values()), loc="upper left", bbox_to_anchor=(x0, top), fontsize=6.5,
-               frameon=False, borderaxespad=0.0)
+    road = [h for lab, h in handles.items() if lab in {v[1] for v in ROAD_STYLE.values()}]
+    rest = [h for lab, h in handles.items() if lab not in {v[1] for v in ROAD_STYLE.values()}]
+    fig.legend(handles=road + rest + list(plan_handles.values()), loc="upper left", bbox_to_anchor=(x0, top),
+               fontsize=6.5, frameon=False, borderaxespad=0.0)
     try:
         return _atomic_save(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
     finally:
