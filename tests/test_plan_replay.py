@@ -303,6 +303,39 @@ def test_heuristic_threshold_from_the_training_split(fused_cache):
     assert model.describe()["statistics"]["threshold"]["lift"] == 2.0
 
 
+def test_sample_quality_by_hand():
+    grid = _grid()
+    h, w = grid.shape
+    obs = np.zeros((h, w), np.uint8)
+    obs[:, 20:] = 2  # occluded for x >= 10 m
+    batch = _hand_batch(grid, np.full((h, w), 0.5, np.float32), obs)
+    t = torch.arange(11, dtype=torch.float64) * 0.5
+    n = 4  # A: hidden car in occluded space; B: hidden car in free space; C: hidden pedestrian; D: visible car
+    xy = torch.zeros(1, n, 11, 2, dtype=torch.float64)
+    for i, (x0, y0) in enumerate(((15.0, 0.0), (5.0, 3.0), (20.0, -3.0), (25.0, 5.0))):
+        xy[0, i, :, 0] = x0 + 2.0 * t
+        xy[0, i, :, 1] = y0
+    batch.agents_xy, batch.agents_mask = xy, torch.ones(1, n, 11, dtype=torch.bool)
+    batch.agents_category = torch.tensor([[0, 0, 1, 0]])
+    batch.agents_valid = torch.ones(1, n, dtype=torch.bool)
+    batch.agents_visible = torch.tensor([[False, False, False, True]])
+    # Samples: A shifted 1 m sideways (ADE 1), one 10 m off every start, one of weight 0 on A.
+    sx = torch.stack([xy[0, 0] + torch.tensor([0.0, 1.0], dtype=torch.float64), xy[0, 0] + 10.0, xy[0, 0]])[None]
+    sm = torch.ones(1, 3, 11, dtype=torch.bool)
+    sw = torch.tensor([[0.3, 0.1, 0.0]], dtype=torch.float64)
+    from bivo.plan.methods import sample_quality
+
+    q = sample_quality(batch, sx, sm, sw, grid, category_codes=[0], radius_m=2.0)
+    assert q["truth_vehicles"].tolist() == [1.0]  # only A: B starts in free space, C is not a vehicle, D is seen
+    assert q["start_precision"].item() == pytest.approx(0.75)  # 0.3 of 0.4 within 2 m of A
+    assert q["start_recall"].item() == 1.0 and q["min_ade_m"].item() == pytest.approx(1.0)
+    q = sample_quality(batch, sx[:, 1:2], sm[:, 1:2], sw[:, 1:2], grid, category_codes=[0], radius_m=2.0)
+    assert q["start_precision"].item() == 0.0 and q["start_recall"].item() == 0.0
+    assert q["min_ade_m"].item() == pytest.approx(float(np.hypot(10.0, 10.0)))
+    q = sample_quality(batch, sx[:, :0], sm[:, :0], sw[:, :0], grid, category_codes=[0])
+    assert all(math.isnan(q[k].item()) for k in ("start_precision", "start_recall", "min_ade_m"))
+
+
 class _Fixed(OcclusionModel):
     def __init__(self, xy, mask, mass=None):
         self.xy, self.mask, self.mass = xy, mask, mass
@@ -573,6 +606,12 @@ def test_evaluate_writes_table_json_csv_and_figures(fused_cache, tmp_path):
     assert all(p.stat().st_size > 10_000 for p in pngs)
     assert "Oracle" in res["text"] and "(+" in res["text"]
     assert "Replay: not a method of the paper" in res["text"]  # the replay row is labelled in the table
+    rep = next(r for r in js["table"] if r["method"] == "Replay")
+    # Its samples are every hidden agent: each true occluded vehicle is one (recall 1, minADE 0), but
+    # pedestrians and agents starting outside occluded space are samples too (precision < 1).
+    assert rep["sample_start_recall"] == 1.0 and rep["sample_min_ade_m"] == pytest.approx(0.0, abs=1e-9)
+    assert 0.0 < rep["sample_start_precision"] < 1.0
+    assert "sample_start_recall" not in js["table"][0] and "samples against the true occluded" in res["text"]
     assert "DriverSensor heuristic" not in [
         line.split(":")[0] for line in res["text"].splitlines() if "not a method" in line
     ]

@@ -83,12 +83,15 @@ from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import TERMS
 from bivo.plan.methods import (
     DEFAULT_PI_E_DEFINITION,
+    SAMPLE_QUALITY,
     FrameBatch,
     Method,
     OcclusionAgnostic,
     Oracle,
     estimate_typical_speed,
+    generator_categories,
     pi_e_statistics,
+    sample_quality,
     split_scene_rows,
 )
 from bivo.plan.planner import Planner
@@ -112,6 +115,7 @@ class ReplayConfig:
     seed: int = 0
     split_policy: str = "official"
     max_scenes: int | None = None  # first this many scenes of the split (None: all)
+    sample_radius_m: float = 2.0  # a sample "finds" a true occluded vehicle starting this close (sample_quality)
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -450,6 +454,8 @@ class OpenLoopResult:
     fallback: dict[str, np.ndarray]
     traj: dict[str, np.ndarray]  # [F, K, 7] chosen plans
     figure_frames: dict[int, dict] = field(default_factory=dict)  # scene -> data of its figure frame
+    # Sampled methods: per frame, bivo.plan.methods.sample_quality's statistics [F] by name.
+    sample_quality: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
 def ordered_methods(methods: Sequence[Method]) -> list[Method]:
@@ -511,6 +517,9 @@ def run_open_loop(
                                        for m in methods}
     local_all, n_agents, n_vis, n_hid = [], [], [], []
     figure_frames: dict[int, dict] = {}
+    names_all = list(logged.cache.attrs["category_names"])
+    subject_codes = [names_all.index(n) for n in generator_categories(names_all)]
+    quality: dict[str, dict[str, list]] = {}
     batches = _scene_batches(logged, frames_of, config.batch_size)
     t0 = time.perf_counter()
     for bi, scenes in enumerate(batches):
@@ -533,6 +542,13 @@ def run_open_loop(
             r["slot"].append(res.slot.cpu().numpy())
             r["fb"].append(res.fallback.cpu().numpy())
             r["traj"].append(res.traj.double().cpu().numpy())
+            if aset.samples_xy is not None:
+                sw = aset.weight[:, aset.weight.shape[1] - aset.samples_xy.shape[1]:]
+                q = sample_quality(batch, aset.samples_xy, aset.samples_mask, sw, logged.grid, subject_codes,
+                                   config.sample_radius_m)
+                qm = quality.setdefault(m.name, {k: [] for k in SAMPLE_QUALITY})
+                for k in SAMPLE_QUALITY:
+                    qm[k].append(q[k].cpu().numpy())
         local_all.append(local)
         n_agents.append(batch.agents_valid.sum(1).cpu().numpy())
         n_vis.append((batch.agents_valid & batch.agents_visible).sum(1).cpu().numpy())
@@ -593,6 +609,7 @@ def run_open_loop(
         fallback={n: cat(n, "fb").astype(bool) for n in names},
         traj={n: cat(n, "traj").reshape(-1, planner.config.steps, 7) for n in names},
         figure_frames=figure_frames,
+        sample_quality={n: {k: np.concatenate(v) for k, v in q.items()} for n, q in quality.items()},
     )
 
 
@@ -824,6 +841,11 @@ def summarize(
         same = open_loop.slot[m] == open_loop.slot[methods[0]]
         row["same_plan_as_oracle"] = float(np.mean(same)) if len(hs) else math.nan
         row["fallback_frames"] = int(open_loop.fallback[m].sum())
+        q = open_loop.sample_quality.get(m)
+        if q is not None:
+            for k in SAMPLE_QUALITY[1:]:
+                v = q[k][np.isfinite(q[k])]
+                row[f"sample_{k}"] = float(v.mean()) if len(v) else math.nan
         t = open_loop.hindsight_terms[m]
         terms[m] = {"open_loop_all": {n: _mean(t[:, i]) for i, n in enumerate(TERMS)},
                     "open_loop_critical": {n: _mean(t[in_crit, i]) for i, n in enumerate(TERMS)}}
@@ -854,6 +876,11 @@ def summarize(
             "mean_agents": _mean(open_loop.n_agents),
             "mean_visible": _mean(open_loop.n_visible),
             "mean_hidden": _mean(open_loop.n_hidden),
+            **(
+                {"mean_truth_vehicles": _mean(next(iter(open_loop.sample_quality.values()))["truth_vehicles"])}
+                if open_loop.sample_quality
+                else {}
+            ),
             **(
                 {
                     "closed_loop_scenes": int(len(next(iter(closed.values())).scenes)),
@@ -967,6 +994,10 @@ def evaluate(
             f"{config.closed_loop_keyframes} keyframes",
             "collisions": "distinct (scene, agent) pairs whose box overlaps the ego's box at an executed keyframe",
             "min_distance_m": "mean over scenes of the minimum ego-agent centre distance at executed keyframes",
+            "sample_quality": "sampled methods, mean over frames where defined: start_precision = share of sample "
+            "weight starting within sample_radius_m of a true occluded vehicle (generator categories, full future, "
+            "occluded start), start_recall = share of those vehicles with such a sample, min_ade_m = mean over them "
+            "of the smallest average displacement of any sample (bivo.plan.methods.sample_quality)",
             "pi_e": "the weight K samples share (pi_k = pi_e / K); the value each method used and how it was "
             "estimated are in methods[].pi_e / pi_e_definition; see bivo.plan.methods.estimate_pi_e",
             "closed_loop_logged_ego": "the logged ego motion replayed and costed the same way (a reference for the "

@@ -35,6 +35,9 @@ TABLE_COLUMNS = (
     "min_distance_min_m",
     "same_plan_as_oracle",
     "fallback_frames",
+    "sample_start_precision",
+    "sample_start_recall",
+    "sample_min_ade_m",
 )
 
 
@@ -90,6 +93,15 @@ def format_table(results: dict[str, Any]) -> str:
             f"logged ego (reference, closed-loop mechanics): closed loop {_num(ref_log.get('closed_loop_all'))}, "
             f"collisions {ref_log.get('collisions')}, min dist {_num(ref_log.get('min_distance_m'), '{:.2f}')} m"
         )
+    sampled = [r for r in rows if r.get("sample_start_precision") is not None or r.get("sample_min_ade_m") is not None]
+    if sampled:
+        radius = (results.get("replay") or {}).get("sample_radius_m", 2.0)
+        out.append(f"samples against the true occluded vehicles (start within {radius:g} m; mean over frames; "
+                   f"{_num(counts.get('mean_truth_vehicles'), '{:.2f}')} such vehicles per frame):")
+        for r in sampled:
+            prec, rec = _num(r.get("sample_start_precision"), "{:.3f}"), _num(r.get("sample_start_recall"), "{:.3f}")
+            out.append(f"  {r['method']}: precision {prec}, recall {rec}, "
+                       f"minADE {_num(r.get('sample_min_ade_m'), '{:.2f}')} m")
     for m in results.get("methods", []):
         if isinstance(m, dict) and (m.get("model") or {}).get("model") == "ReplayOcclusionModel":
             out.append(f"{m['name']}: not a method of the paper; its samples are the true hidden agents "
