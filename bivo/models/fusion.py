@@ -17,7 +17,7 @@ People as Sensors feed each driver's P(occupied) p in as evidence as it is ("abs
 DriverSensor's p is a posterior that already holds the base rate of its training grids; used as
 a body of evidence, every driver then re-asserts that prior, so n drivers that have nothing to say
 (p = the average prediction r) push a cell to near-certain "free" (4 drivers at p = 0.06 give
-P = 0.0003), while a single one leaves P = e p + (1 - e) / 2 (0.08 for p = 0.06). On the
+P = 0.0002), while a single one leaves P = e p + (1 - e) / 2 (0.08 for p = 0.06). On the
 synthetic data this miscalibration cancelled what the drivers know (docs/models.md). "relative"
 mode keeps Dempster's rule and changes only what goes in:
 
