@@ -1,4 +1,4 @@
-"""Sampling 1000 occluded trajectories for one frame: generator forward + draws + filters, on CPU.
+"""Sampling 1000 occluded trajectories for one frame: generator sampler + filters, on CPU.
 
     python benchmarks/sampling.py [--artifact artifacts/generator] [--samples 1000] [--repeats 50]
 
@@ -16,7 +16,7 @@ import time
 import torch
 
 from bivo.data.grid import ego_grid
-from bivo.data.trajectories import sample
+from bivo.data.trajectories import accept, sample, uniforms
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -45,27 +45,31 @@ def main() -> None:
 
         run = load_artifact(args.artifact)
     else:
-        ex = (torch.zeros(2, 8, 80, 80), torch.zeros(2, 1, 80, 80))
-        batch = torch.export.Dim("batch", min=1)
-        run = torch.export.export(eager, ex, dynamic_shapes=({0: batch}, {0: batch}), strict=False).module()
+        ex = (torch.zeros(2, 8, 80, 80), torch.zeros(2, 1, 80, 80), torch.rand(2, 3, 4))
+        batch, n = torch.export.Dim("batch", min=1), torch.export.Dim("samples", min=1)
+        run = torch.export.export(eager, ex, dynamic_shapes=({0: batch}, {0: batch}, {0: batch, 1: n}),
+                                  strict=False).module()
     g = torch.Generator().manual_seed(0)
     road = (torch.rand(1, 8, 80, 80, generator=g) < 0.3).float()
     obs = torch.randint(0, 3, (1, 80, 80), generator=g)
     cond = torch.where(obs == 2, 0.5, obs.float())[:, None]
     c2f = torch.tensor(ego_grid().cell_to_frame(), dtype=torch.float32)
     with torch.no_grad():
-        out = run(road, cond)
-        t_net = _median_ms(lambda: run(road, cond), args.repeats)
-        t_draw = _median_ms(lambda: sample(*out, obs, c2f, args.samples, generator=g), args.repeats)
-        t_all = _median_ms(lambda: sample(*run(road, cond), obs, c2f, args.samples, generator=g), args.repeats)
-        t_eager = _median_ms(lambda: sample(*eager(road, cond), obs, c2f, args.samples, generator=g), args.repeats)
-        rate = sample(*out, obs, c2f, args.samples, generator=g)[3]
+        u = uniforms(1, args.samples, g)
+        t_net = _median_ms(lambda: run(road, cond, u), args.repeats)
+        traj, _ = run(road, cond, u)
+        t_filter = _median_ms(lambda: accept(traj, obs, c2f), args.repeats)
+        t_all = _median_ms(lambda: sample(run, road, cond, obs, c2f, args.samples, generator=g), args.repeats)
+        t_eager = _median_ms(lambda: sample(eager, road, cond, obs, c2f, args.samples, generator=g), args.repeats)
+        rate = accept(traj, obs, c2f)[2]
     print(f"sampling {args.samples} trajectories for one frame, CPU, {args.threads} thread(s), median of "
           f"{args.repeats}")
-    print(f"  generator forward (all codes)   {t_net:8.2f} ms")
-    print(f"  draw + filters                  {t_draw:8.2f} ms   (acceptance {rate:.0%} on random inputs)")
-    print(f"  total (artifact)                {t_all:8.2f} ms")
-    print(f"  total (eager LightningModule)   {t_eager:8.2f} ms   ratio artifact/eager {t_all / t_eager:.2f}")
+    print(f"  generator sampler (context, starts, codes, decoding) {t_net:8.2f} ms")
+    print(f"  filters (occluded start, dynamic limits)             {t_filter:8.2f} ms   "
+          f"(acceptance {rate:.0%}: untrained weights, random inputs)")
+    print(f"  total (artifact)                                     {t_all:8.2f} ms")
+    print(f"  total (eager LightningModule)                        {t_eager:8.2f} ms   "
+          f"ratio artifact/eager {t_all / t_eager:.2f}")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,9 @@ def add_parser(sub) -> None:
     el.add_argument("--out", default="runs/evaluate", help="folder for elbo.{json,csv,png} and the checkpoints")
     el.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     el.add_argument("--epochs", type=int, default=5, help="training epochs per model and seed (paper: 5)")
+    el.add_argument("--lr", type=float, default=None,
+                    help="Adam learning rate (default 1e-3, bivo.models.eval_elbo.DEFAULT_LR; the paper's 3e-4 "
+                    "needs about 3x the epochs)")
     el.add_argument("--split", default="test", choices=["val", "test"], help="split of the test column")
     el.add_argument("--quiet", action="store_true")
     el.set_defaults(run=run_elbo)
@@ -45,10 +48,11 @@ def run_driver_sensor(args) -> int:
 
 
 def run_elbo(args) -> int:
-    from bivo.models.eval_elbo import evaluate_elbo, format_table
+    from bivo.models.eval_elbo import DEFAULT_LR, evaluate_elbo, format_table
 
     res = evaluate_elbo(args.cache, args.out, seeds=tuple(args.seeds), max_epochs=args.epochs,
-                        progress=not args.quiet, eval_split=args.split)
+                        progress=not args.quiet, eval_split=args.split,
+                        lr=DEFAULT_LR if args.lr is None else args.lr)
     print(format_table(res))
     print("wrote " + ", ".join(res["files"]))
     return 0

@@ -24,25 +24,72 @@ def _batch(b=5, seed=0):
             "cond": torch.rand(b, 1, 80, 80, generator=g)}
 
 
-def test_neg_elbo_is_the_gaussian_nll_plus_the_code_prior():
+def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior():
     torch.manual_seed(0)
     m = BiVOGenerator(codes=8, code_dim=4, hidden=32, feat=32).eval()
+    net = m.net
+    with torch.no_grad():  # the start head starts uniform (zeros): give it weights to check
+        for conv in (net.context.start_local, *net.context.start_maps):
+            conv.weight.normal_(0.0, 0.05)
+            conv.bias.normal_(0.0, 0.05)
     b = _batch()
     got = m.neg_elbo(b)
-    net = m.net
+    g = ego_grid()
+    x_all = b["traj"]
     for i in range(len(got)):
-        c = net.features(b["road"][i:i + 1], b["cond"][i:i + 1])
-        z_e = net.encoder(torch.cat([b["traj"][i:i + 1].flatten(1) / 20.0, c], 1))
+        road, cond = b["road"][i:i + 1], b["cond"][i:i + 1]
+        unknown = ((cond > 0) & (cond < 1)).float()
+        inp = torch.cat([road, cond, unknown], 1)
+        f1 = torch.relu(net.context.down[0](inp))
+        f2 = torch.relu(net.context.down[1](f1))
+        c, _, _ = net.context(inp)
+        x = x_all[i]
+        # The start cell by hand: row from the top (y_max), column from the left (x_min), 1 m cells.
+        row, col = int((g.y_max - x[0, 1].item()) // 1.0), int((x[0, 0].item() - g.x_min) // 1.0)
+        logit_map = (net.context.start_local(inp)[0, 0]
+                     + net.context.start_maps[0](f1)[0, 0].repeat_interleave(2, 0).repeat_interleave(2, 1)
+                     + net.context.start_maps[1](f2)[0, 0].repeat_interleave(4, 0).repeat_interleave(4, 1))
+        log_cell = torch.log_softmax(30.0 * logit_map.flatten(), 0)[row * 80 + col]
+        hs = torch.cat([f1[0, :, row // 2, col // 2], f2[0, :, row // 4, col // 4]])
+        local = torch.cat([hs, x[0] / 20.0])
+        # First layers over the plain concatenation [local parts, c].
+        z_e = net.encoder.rest(torch.relu(torch.cat([x.flatten() / 20.0, hs]) @ net.encoder.local.weight.T
+                                          + net.encoder.local.bias + c[0] @ net.encoder.context.weight.T))
         k = int(((z_e - net.codebook) ** 2).sum(1).argmin())
-        mu, log_sigma = net.decode(net.codebook[k:k + 1], c)
-        sigma = log_sigma.exp()
-        x = b["traj"][i:i + 1]
-        # Start point and displacements: x0, x1 - x0, ..., by hand.
-        dx = torch.cat([x[:, :1], x[:, 1:] - x[:, :-1]], 1)
-        dm = torch.cat([mu[:, :1], mu[:, 1:] - mu[:, :-1]], 1)
-        nll = (((dx - dm) ** 2) / (2 * sigma**2) + torch.log(sigma * math.sqrt(2 * math.pi))).sum()
-        log_prior = torch.log_softmax(net.prior(c), -1)[0, k]
-        assert got[i].item() == pytest.approx((nll - log_prior).item(), rel=1e-5)
+        out = net.decoder.rest(torch.relu(torch.cat([net.codebook[k], local]) @ net.decoder.local.weight.T
+                                          + net.decoder.local.bias + c[0] @ net.decoder.context.weight.T))
+        out = out.view(10, 2, 2)
+        steps = torch.tanh(0.1 * out[..., 0]) * 7.0
+        sigma = out[..., 1].clamp(math.log(0.05), math.log(20.0)).exp()
+        dx = x[1:] - x[:-1]
+        nll = (((dx - steps) ** 2) / (2 * sigma**2) + torch.log(sigma * math.sqrt(2 * math.pi))).sum()
+        logits = net.prior.rest(torch.relu(local @ net.prior.local.weight.T + net.prior.local.bias
+                                           + c[0] @ net.prior.context.weight.T))
+        log_prior = torch.log_softmax(logits, -1)[k]
+        assert got[i].item() == pytest.approx((-log_cell + nll - log_prior).item(), rel=1e-5)
+
+
+def test_sampler_draws_start_cells_from_the_start_distribution():
+    torch.manual_seed(0)
+    m = TrajectoryCVAE(codes=4, hidden=16, feat=16).eval()
+    with torch.no_grad():
+        for conv in (m.net.context.start_local, *m.net.context.start_maps):
+            conv.weight.zero_()
+            conv.bias.zero_()
+    b = _batch(1)
+    g = ego_grid()
+    # Zero weights: uniform over the 6400 cells. u_0 = (j + 0.5) / 6400 must pick cell j, at offset u_1, u_2.
+    j = torch.tensor([0, 81, 6399])
+    u = torch.stack([(j + 0.5) / 6400, torch.tensor([0.5, 0.25, 0.0]), torch.tensor([0.5, 0.75, 0.0]),
+                     torch.full((3,), 0.3)], -1)[None]
+    with torch.no_grad():
+        traj, log_prob = m.sampler()(b["road"], b["cond"], u)
+    rows, cols = j // 80, j % 80
+    want_x = g.x_min + (cols + u[0, :, 1]) * g.resolution_m
+    want_y = g.y_max - (rows + u[0, :, 2]) * g.resolution_m
+    torch.testing.assert_close(traj[0, :, 0, 0], want_x.float())
+    torch.testing.assert_close(traj[0, :, 0, 1], want_y.float())
+    assert (log_prob[0] <= -math.log(6400) + 1e-4).all()
 
 
 def test_simple_cvae_ignores_the_map_and_the_others_do_not():
@@ -59,6 +106,11 @@ def test_training_lowers_the_bound():
     torch.manual_seed(0)
     m = BiVOGenerator(codes=8, hidden=64, feat=32)
     b = _batch(64)
+    # Two kinds of agent: each starts in its own cell and drives at its own constant velocity.
+    kind = torch.arange(64) % 2
+    start = torch.where(kind[:, None] == 0, torch.tensor([10.5, 5.5]), torch.tensor([30.5, -10.5]))
+    vel = torch.where(kind[:, None] == 0, torch.tensor([2.5, 0.0]), torch.tensor([0.0, 1.5]))
+    b["traj"] = start[:, None] + torch.arange(11.0)[None, :, None] * vel[:, None]
     opt = torch.optim.Adam(m.parameters(), lr=3e-3)
     before = m.neg_elbo(b).mean().item()
     for _ in range(60):
@@ -100,8 +152,8 @@ def test_sample_reports_acceptance_and_probabilities():
     none_occ = torch.zeros(2, 80, 80, dtype=torch.long)
     _, ok0, _, rate0 = m.sample({**b, "obs": none_occ}, 200, c2f)
     assert rate0 == 0.0 and not ok0.any()
-    mu, log_sigma, log_prior = m.sampler()(b["road"], b["cond"])
-    _, ok1, _, _ = sample(mu, log_sigma, log_prior, all_occ, c2f, 200, generator=torch.Generator().manual_seed(0))
+    _, ok1, _, _ = sample(m.sampler(), b["road"], b["cond"], all_occ, c2f, 200,
+                          generator=torch.Generator().manual_seed(0))
     assert torch.equal(ok1, ok)
 
 
@@ -127,9 +179,10 @@ def test_fit_traj_cvae_then_export_matches(cache_path, tmp_path):
     art = load_artifact(out)
     model = TrajectoryCVAE.load_from_checkpoint(str(ck), map_location="cpu").eval()
     b = _batch(3)
+    u = torch.rand(3, 50, 4, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
-        want = model.sampler()(b["road"], b["cond"])
-    got = art(b["road"], b["cond"])
+        want = model.sampler()(b["road"], b["cond"], u)
+    got = art(b["road"], b["cond"], u)
     for w, g_ in zip(want, got):
         torch.testing.assert_close(g_, w, atol=1e-5, rtol=1e-5)
 

@@ -3,16 +3,16 @@
 Shared by the generator LightningModules (`sample`) and the standalone planner (which only
 has the exported `GeneratorSampler` artifact), so it depends on torch alone.
 
-A generator gives, per context, every latent code's Gaussian over a trajectory
-(mu, log_sigma [B, K, 11, 2], metres, ego frame) and the prior over codes (log_prior [B, K]).
-`draw` picks codes from the prior (and optionally adds the Gaussian noise); `sample` keeps samples that
-start in an ego-occluded cell and respect the dynamic limits of the class. Each sample's
-probability is 1/K' among the K' accepted samples of its frame (draws are i.i.d. from the
-model, so accepted ones are equally likely).
+A generator's sampler maps a context and uniform random numbers u [B, n, 4] to n trajectories
+[B, n, 11, 2] (metres, ego frame at t; see `bivo.models.generator.GeneratorSampler`). `sample`
+draws the uniforms and keeps the samples that start in an ego-occluded cell and respect the
+dynamic limits of the class (`accept`). Each sample's probability is 1/K' among the K' accepted
+samples of its frame (draws are i.i.d. from the model, so accepted ones are equally likely).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import torch
@@ -42,20 +42,6 @@ def limits_for(category: str) -> DynamicLimits:
     if category in ("vehicle.bicycle", "vehicle.motorcycle"):
         return CYCLIST_LIMITS
     return VEHICLE_LIMITS
-
-
-def draw(mu: Tensor, log_sigma: Tensor, log_prior: Tensor, n: int, generator: torch.Generator | None = None,
-         noise: bool = True) -> Tensor:
-    """n samples per context: codes from the prior, then Gaussian noise. [B, n, 11, 2]."""
-    k = torch.multinomial(log_prior.exp(), n, replacement=True, generator=generator)  # [B, n]
-    idx = k[..., None, None].expand(-1, -1, *mu.shape[2:])
-    m = mu.gather(1, idx)
-    if not noise:
-        return m
-    # log_sigma scales the start point and each step's displacement (see GeneratorSampler).
-    s = log_sigma.gather(1, idx).exp()
-    eps = torch.randn(m.shape, generator=generator, dtype=m.dtype, device=m.device)
-    return m + torch.cumsum(s * eps, dim=-2)
 
 
 def feasible(traj: Tensor, limits: DynamicLimits, dt_s: float = 0.5) -> Tensor:
@@ -91,19 +77,39 @@ def starts_occluded(traj: Tensor, obs: Tensor, cell_to_frame: Tensor) -> Tensor:
     return inside & occluded
 
 
-def sample(mu: Tensor, log_sigma: Tensor, log_prior: Tensor, obs: Tensor, cell_to_frame: Tensor, n: int,
-           limits: DynamicLimits = VEHICLE_LIMITS, dt_s: float = 0.5, generator: torch.Generator | None = None,
-           noise: bool = False) -> tuple[Tensor, Tensor, Tensor, float]:
-    """n draws per context, filtered. Returns (traj [B, n, 11, 2], accepted [B, n], prob [B, n], rate).
+def uniforms(b: int, n: int, generator: torch.Generator | None = None, device: str | torch.device = "cpu",
+             dtype: torch.dtype = torch.float32) -> Tensor:
+    """The random numbers of n samples per context, [b, n, 4] in [0, 1) (see `GeneratorSampler`).
 
-    By default a draw is its code's decoded mean (`noise=False`): the decoder's Gaussian is
-    independent per coordinate, so adding its noise gives jagged paths that no road user drives.
-
-    `prob` is 1/(accepted count) for accepted samples and 0 otherwise; `rate` is the
-    fraction of draws accepted over the batch.
+    Drawn on the CPU (where `generator` lives) and moved to `device`, so a seed gives the same
+    samples on any device.
     """
-    traj = draw(mu, log_sigma, log_prior, n, generator, noise=noise)
+    return torch.rand(b, n, 4, generator=generator, dtype=dtype).to(device)
+
+
+def accept(traj: Tensor, obs: Tensor, cell_to_frame: Tensor, limits: DynamicLimits = VEHICLE_LIMITS,
+           dt_s: float = 0.5) -> tuple[Tensor, Tensor, float]:
+    """Which samples traj [B, n, 11, 2] are possible: (accepted [B, n], prob [B, n], rate).
+
+    A sample is kept when it starts in an ego-occluded cell and respects `limits` at every step.
+    `prob` is 1/(accepted count) for accepted samples and 0 otherwise (draws are i.i.d. from the
+    model, so the accepted ones are equally likely); `rate` is the accepted fraction of the batch.
+    """
     ok = starts_occluded(traj, obs, cell_to_frame) & feasible(traj, limits, dt_s)
     cnt = ok.sum(1, keepdim=True).clamp_min(1)
-    prob = ok.float() / cnt
-    return traj, ok, prob, float(ok.float().mean())
+    return ok, ok.to(traj.dtype) / cnt, float(ok.float().mean()) if ok.numel() else 0.0
+
+
+def sample(sampler: Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]], road: Tensor, cond: Tensor,
+           obs: Tensor, cell_to_frame: Tensor, n: int, limits: DynamicLimits = VEHICLE_LIMITS, dt_s: float = 0.5,
+           generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor, float]:
+    """n draws per context from a generator's sampler, filtered by `accept`.
+
+    `sampler(road, cond, u) -> (traj [B, n, 11, 2], log_prob [B, n])` is a `GeneratorSampler` or
+    its exported artifact; u are `uniforms` drawn from `generator`. Returns (traj, accepted [B, n],
+    prob [B, n], rate) as `accept` does.
+    """
+    u = uniforms(road.shape[0], n, generator, road.device, road.dtype)
+    traj, _ = sampler(road, cond, u)
+    ok, prob, rate = accept(traj, obs, cell_to_frame, limits, dt_s)
+    return traj, ok, prob, rate

@@ -25,6 +25,12 @@ from bivo.data.datamodules import GeneratorDataModule
 from bivo.errors import BivoError
 from bivo.models.generator import BiVOGenerator, SimpleCVAE, TrajectoryCVAE, TrajectoryGenerator
 
+#: Adam learning rate of Table I's trainings. The paper's 3e-4 (the LightningModules' default)
+#: needs about 3x the epochs to reach the same bound; on a CPU budget 1e-3 converges in a few.
+DEFAULT_LR = 1e-3
+#: Bumped when the generator's networks change, so that older saved checkpoints are retrained.
+GENERATOR_FORMAT = 2
+
 MODELS: dict[str, tuple[type[TrajectoryGenerator], str, str]] = {
     "generator": (BiVOGenerator, "fused", "BiVO"),
     "traj-cvae": (TrajectoryCVAE, "obs", "Trajectory CVAE"),
@@ -43,14 +49,28 @@ def _mean_neg_elbo(model: TrajectoryGenerator, loader) -> float:
     return total / max(n, 1)
 
 
+def _training_record(cache: str, seed: int, max_epochs: int, batch_size: int, lr: float) -> dict:
+    """What a checkpoint of this table was trained with; a saved one is reused only if it matches."""
+    c = open_cache(cache)
+    return {"format": GENERATOR_FORMAT, "seed": seed, "max_epochs": max_epochs, "batch_size": batch_size, "lr": lr,
+            "cache_config_hash": c.attrs.get("config_hash"),
+            "fused_checkpoint": c.fused.attrs.get("checkpoint_sha256") if c.fused is not None else None,
+            "fusion": c.fused.attrs.get("fusion") if c.fused is not None else None}
+
+
 def train_or_load(name: str, cache: str, seed: int, out: Path, max_epochs: int, batch_size: int,
-                  progress: bool) -> TrajectoryGenerator:
+                  progress: bool, lr: float = DEFAULT_LR) -> TrajectoryGenerator:
+    """The model of `name` for `seed`: loaded from OUT/checkpoints when it was trained with the
+    same settings on the same cache (and fused map), else trained and saved there."""
     cls, cond, _ = MODELS[name]
     ckpt = out / "checkpoints" / f"{name}-seed{seed}.ckpt"
+    record = _training_record(cache, seed, max_epochs, batch_size, lr)
     if ckpt.is_file():
-        return cls.load_from_checkpoint(str(ckpt), map_location="cpu")
+        saved = torch.load(str(ckpt), map_location="cpu", weights_only=False).get("hyper_parameters", {})
+        if saved.get("_trained_with") == record:
+            return cls.load_from_checkpoint(str(ckpt), map_location="cpu")
     L.seed_everything(seed, workers=True, verbose=False)
-    model = cls()
+    model = cls(lr=lr)
     dm = GeneratorDataModule(cache, batch_size=batch_size, conditioning=cond, seed=seed)
     trainer = L.Trainer(max_epochs=max_epochs, accelerator="cpu", devices=1, logger=L.pytorch.loggers.CSVLogger(
         str(out / "runs"), name=f"{name}-seed{seed}"), enable_checkpointing=False, enable_progress_bar=progress,
@@ -59,13 +79,14 @@ def train_or_load(name: str, cache: str, seed: int, out: Path, max_epochs: int, 
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     # Record the class as LightningCLI does, so that `bivo export` knows which model it is.
     model.hparams["_class_path"] = f"{cls.__module__}.{cls.__qualname__}"
+    model.hparams["_trained_with"] = record
     trainer.save_checkpoint(str(ckpt))
     return model
 
 
 def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...] = (0, 1, 2), max_epochs: int = 5,
                   batch_size: int = 128, models: tuple[str, ...] = tuple(MODELS), progress: bool = True,
-                  eval_split: str = "test") -> dict:
+                  eval_split: str = "test", lr: float = DEFAULT_LR) -> dict:
     """Trains or loads each model per seed, computes Table I; returns the results dict.
 
     The "test" column is computed on `eval_split` (the DataModules' test split by default).
@@ -83,7 +104,7 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
     trained: dict[str, TrajectoryGenerator] = {}
     for name in models:
         for seed in seeds:
-            model = train_or_load(name, str(cache), seed, out, max_epochs, batch_size, progress)
+            model = train_or_load(name, str(cache), seed, out, max_epochs, batch_size, progress, lr)
             dm = GeneratorDataModule(str(cache), batch_size=256, conditioning=MODELS[name][1], seed=seed)
             dm.setup("fit")
             per[name]["train"].append(_mean_neg_elbo(model, dm.loader("train")))
@@ -97,7 +118,8 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
             row[split] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0,
                           "per_seed": v.tolist()}
         table[name] = row
-    results = {"cache": str(cache), "seeds": list(seeds), "max_epochs": max_epochs, "unit": "nats per trajectory",
+    results = {"cache": str(cache), "seeds": list(seeds), "max_epochs": max_epochs, "lr": lr, "batch_size": batch_size,
+               "unit": "nats per trajectory",
                "test_split": eval_split, "table": table}
     (out / "elbo.json").write_text(json.dumps(results, indent=2))
     with open(out / "elbo.csv", "w", newline="") as f:

@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
 import os
 import shutil
 import uuid
@@ -112,6 +113,8 @@ class ExportSpec:
     batch_dims: tuple[int | None, ...]  # per input: the batch dimension, or None for a fixed-size input
     meta: dict[str, Any] = field(default_factory=dict)
     min_batch: int = 1  # lowest batch size the artifact accepts (0 where an empty batch is meaningful)
+    # per input: a second dynamic dimension, "samples" (e.g. samples per frame), or None; None: no such dim
+    sample_dims: tuple[int | None, ...] | None = None
     check: bool = True  # compare the artifact with the eager module after export
 
 
@@ -303,11 +306,12 @@ def _describe(ep: torch.export.ExportedProgram, spec: ExportSpec) -> tuple[list[
     out_vals = [a.meta["val"] for a in out_node.args[0]][-len(sig.user_outputs):]
     if len(out_vals) != len(spec.output_names):
         raise ValueError(f"the module returns {len(out_vals)} tensors but output_names has {len(spec.output_names)}")
-    batch = sympy.Symbol("batch", integer=True)
     names: dict[Any, Any] = {}
-    for v, d in zip(in_vals, spec.batch_dims):
-        if d is not None and isinstance(v.shape[d], torch.SymInt):
-            names[v.shape[d].node.expr] = batch
+    for dim_name, dims in (("batch", spec.batch_dims), ("samples", spec.sample_dims or ())):
+        sym = sympy.Symbol(dim_name, integer=True)
+        for v, d in zip(in_vals, dims):
+            if d is not None and isinstance(v.shape[d], torch.SymInt):
+                names[v.shape[d].node.expr] = sym
 
     def entry(name: str, v: Tensor) -> dict:
         return {"name": name, "shape": [_dim(s, names) for s in v.shape], "dtype": str(v.dtype).removeprefix("torch.")}
@@ -351,10 +355,14 @@ def _export(spec: ExportSpec) -> torch.export.ExportedProgram:
     batch = torch.export.Dim("batch", min=spec.min_batch)
     # Keyed by tensor rather than by argument position: a forward(*inputs), like InferenceMethod's, is one
     # tuple argument to torch.export, and a plain tuple of per-input specs would not match its structure.
+    samples = torch.export.Dim("samples", min=1)
     dynamic = torch.export.ShapesCollection()
-    for x, d in zip(spec.example_inputs, spec.batch_dims):
-        if d is not None:
-            dynamic[x] = {d: batch}
+    for i, (x, d) in enumerate(zip(spec.example_inputs, spec.batch_dims)):
+        dims = {d: batch} if d is not None else {}
+        if spec.sample_dims is not None and spec.sample_dims[i] is not None:
+            dims[spec.sample_dims[i]] = samples
+        if dims:
+            dynamic[x] = dims
     with warnings.catch_warnings():
         # nn.LSTM reassigns its `_flat_weights` list in forward; export warns that these tensor attributes
         # were "assigned during export", but they are the module's registered parameters, traced as such
@@ -468,35 +476,42 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
 
 
 def _prepare_generator(model: L.LightningModule, cache: Mapping[str, Any] | None) -> ExportSpec:
-    """GeneratorSampler: road [B, C, H, W], cond [B, 1, H, W] -> mu, log_sigma [B, K, 11, 2], log_prior [B, K]."""
+    """GeneratorSampler: road [B, C, H, W], cond [B, 1, H, W], u [B, N, 4] -> traj [B, N, 11, 2], log_prob [B, N]."""
     from bivo.data.trajectories import CYCLIST_LIMITS, PEDESTRIAN_LIMITS, VEHICLE_LIMITS
-    from bivo.models.generator import TRAJ_STEPS
+    from bivo.models.generator import TRAJ_STEPS, UNIFORMS
 
     c = int(model.hparams.road_channels)
-    h, w = 80, 80
+    grid = model.net.grid
+    h, w = grid.shape
     if cache is not None:
-        h, w = (int(v) for v in cache["ego_grid"]["shape"])
         if len(cache["road_channels"]) != c:
             raise BivoError(f"the checkpoint's generator reads {c} road channels, the cache has "
                             f"{len(cache['road_channels'])}")
         if int(cache["future_steps"]) + 1 != TRAJ_STEPS:
             raise BivoError(f"the checkpoint's generator makes {TRAJ_STEPS} states, the cache has "
                             f"{cache['future_steps']} future steps + 1")
+        cg = cache["ego_grid"]
+        mine = {k: float(getattr(grid, k)) for k in ("resolution_m", "x_min", "x_max", "y_min", "y_max")}
+        if any(k in cg and not math.isclose(float(cg[k]), v) for k, v in mine.items()):
+            raise BivoError(f"the checkpoint's generator uses the ego grid {mine}, the cache another one")
     g = torch.Generator().manual_seed(0)
     b = 3
     road = (torch.rand(b, c, h, w, generator=g) < 0.3).float()
     cond = torch.rand(b, 1, h, w, generator=g)
+    u = torch.rand(b, 5, UNIFORMS, generator=g)
     cond_name = {"fused": "fused/ego_ogm (M_ego)", "obs": "obs_ogm as {0, 1, 0.5} (M_obs)",
                  "none": "unused (zeros)"}[model.hparams.conditioning]
     return ExportSpec(
-        module=model.sampler(), example_inputs=(road, cond), input_names=("road", "cond"),
-        output_names=("mu", "log_sigma", "log_prior"), batch_dims=(0, 0),
+        module=model.sampler(), example_inputs=(road, cond, u), input_names=("road", "cond", "u"),
+        output_names=("traj", "log_prob"), batch_dims=(0, 0, 0), sample_dims=(None, None, 1),
         meta={"conditioning": model.hparams.conditioning, "cond_input": cond_name, "traj_steps": TRAJ_STEPS,
-              "codes": int(model.hparams.codes), "units": "metres, ego frame at t; log_prior natural log",
+              "codes": int(model.hparams.codes),
+              "units": "metres, ego frame at t; log_prob natural log of p(start cell) p(code | start)",
+              "u": "uniforms in [0, 1): start cell (inverse CDF), x and y offset in the cell, code",
               "class_limits": {"vehicle": VEHICLE_LIMITS.to_dict(), "cyclist": CYCLIST_LIMITS.to_dict(),
                                "pedestrian": PEDESTRIAN_LIMITS.to_dict()},
-              "sampling": "bivo.data.trajectories.sample: codes ~ prior, + Gaussian noise, start in an "
-                          "occluded cell, within class_limits"},
+              "sampling": "bivo.data.trajectories.sample: u ~ U[0, 1), keep samples that start in an occluded "
+                          "cell and stay within class_limits"},
     )
 
 

@@ -8,40 +8,60 @@ the road raster R (8 channels) and, depending on the model, one occupancy map M:
 - `traj-cvae` (Trajectory CVAE): M = M_obs, the observed map with {0, 1, 0.5} codes;
 - `simple-cvae` (Simple CVAE): no occupancy input at all (R only).
 
-The model is a VQ-VAE (van den Oord et al., 2017) with a learned conditional prior:
+The map enters as two channels computed from M alone: M itself and "unknown" = [0 < M < 1]
+(the cells the ego does not see; in M_ego those are exactly the cells fusion filled), so the
+convolutions need not learn that threshold from a single channel.
 
-- context encoder: strided convolutions over [R, M] -> a 256-d feature c;
-- trajectory encoder q: four linear layers over [x, c] -> z_e; the posterior is the one-hot
-  nearest codebook entry k* (straight-through gradients, codebook and commitment losses);
-- prior p(k | c): a categorical over the K codebook entries from c;
-- decoder p(x | z_k, c): four linear layers -> a diagonal Gaussian over the start point and
-  the 10 per-step displacements (a density over the 22 coordinates: unit Jacobian).
+The model is a VQ-VAE (van den Oord et al., 2017) with a learned conditional prior, in two
+levels, "where" and "how":
 
-With a one-hot posterior, KL(q || p) = -log p(k* | c), so the bound, in nats per trajectory
-and identical for the three models, is
+- context encoder: strided convolutions over [R, M] -> a 256-d global feature c, and feature
+  maps at strides 2 and 4 that give each cell a local feature h(cell);
+- start: a categorical over the H x W ego cells, p(cell | R, M) (log-linear over the rasters
+  and the feature maps, see `ContextEncoder`), and a uniform position inside the cell, so the
+  start density is p(cell) / cell area (m^-2);
+- trajectory encoder q: four linear layers over [x, h(start), c] -> z_e; the posterior is the
+  one-hot nearest codebook entry k* (straight-through gradients, codebook and commitment losses);
+- prior p(k | c, h(start), start): a categorical over the K codebook entries;
+- decoder p(motion | z_k, c, h(start), start): four linear layers -> a diagonal Gaussian over
+  the 10 per-step displacements (bounded steps, so decoded paths move like road users).
 
-    -ELBO(x) = -log N(x; mu(z_k*, c), sigma(z_k*, c)) - log p(k* | c)  >=  -log p(x | c).
+Positions and (start, displacements) are related by a linear map of determinant 1, so with a
+one-hot posterior (KL(q || p) = -log p(k* | .)) the bound, in nats per trajectory and
+identical for the three models, is
 
-Sampling (`GeneratorSampler`, what `bivo export` writes) decodes every code once per context;
-samples draw codes from the prior and take the code's decoded mean trajectory (the
-per-coordinate Gaussian noise is independent across steps, so noisy draws would break every
-dynamic limit), then are filtered (start in an occluded cell, dynamic limits), see
-`bivo.data.trajectories`.
+    -ELBO(x) = -log p(cell(x_0) | c) + log(cell area) - log N(steps; mu, sigma) - log p(k* | .)
+             >= -log p(x | c).
+
+Sampling (`GeneratorSampler`, what `bivo export` writes) is a deterministic function of
+uniform random numbers u [B, N, 4] given as an input (so the artifact needs no random state
+and equals the LightningModule exactly): u_0 picks the start cell by inverse CDF, u_1, u_2 the
+position inside it, u_3 the code from the prior at that start; the sample is the code's
+decoded mean motion (per-step Gaussian noise would break every dynamic limit). Samples are
+then filtered (start in an occluded cell, dynamic limits), see `bivo.data.trajectories`.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import lightning as L
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from bivo.data.grid import GridSpec, ego_grid
+
 TRAJ_STEPS = 11
-POS_SCALE = 20.0  # metres: network inputs and outputs are positions / POS_SCALE
+POS_SCALE = 20.0  # metres: network inputs are positions / POS_SCALE
 LOG_SIGMA_MIN, LOG_SIGMA_MAX = math.log(0.05), math.log(20.0)  # metres
 MAX_STEP_M = 7.0  # per axis per 0.5 s step: at most ~20 m/s along a diagonal
+UNIFORMS = 4  # random numbers per sample (cell, offset x, offset y, code)
+# The start head's logits are scaled up (its weights start at zero: a uniform start): Adam moves
+# a weight by about lr per step, and at lr 3e-4 an unscaled log-linear head over 6400 cells
+# would need thousands of steps to become a few nats sharper.
+START_LOGIT_SCALE = 30.0
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
@@ -51,97 +71,179 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers[:-1])
 
 
+class SplitMLP(nn.Module):
+    """An MLP over [local, context] whose first layer takes the two parts separately.
+
+    forward(local [B, N, a], context [B, b]) -> [B, N, out]: the context's share of the first
+    layer is computed once per context, not once per sample (what makes 1000 samples of a frame
+    cheap); the function is the same as a plain MLP over the concatenation.
+    """
+
+    def __init__(self, n_local: int, n_context: int, sizes: list[int]):
+        super().__init__()
+        self.local = nn.Linear(n_local, sizes[0])
+        self.context = nn.Linear(n_context, sizes[0], bias=False)
+        self.rest = _mlp(sizes)
+
+    def forward(self, local: Tensor, context: Tensor) -> Tensor:
+        return self.rest(F.relu(self.local(local) + self.context(context)[:, None, :]))
+
+
+def map_channels(cond: Tensor) -> Tensor:
+    """[B, 1, H, W] occupancy probabilities -> [B, 2, H, W]: M and unknown = [0 < M < 1]."""
+    return torch.cat([cond, ((cond > 0) & (cond < 1)).to(cond.dtype)], 1)
+
+
 class ContextEncoder(nn.Module):
-    """[B, C, 80, 80] rasters -> [B, feat] (strided convolutions keep where things are)."""
+    """[B, C, H, W] rasters -> the context of a frame.
+
+    Returns (c [B, feat], maps, start_logits [B, H*W]): c is a global feature (strided
+    convolutions keep where things are); maps are the stride-2 and stride-4 feature maps, which
+    give each start cell its local feature (`cell_features`); the start logits are a sum of a
+    3x3 convolution of the rasters themselves (is this cell occluded, on a road) and of the two
+    feature maps upsampled (behind which car, along which lane): log-linear, so "occluded and on
+    a road" is a product of factors, learnt in a few steps.
+    """
 
     def __init__(self, in_channels: int, feat: int = 256, grid_shape: tuple[int, int] = (80, 80)):
         super().__init__()
         ch = [in_channels, 16, 32, 32, 64]  # light: the CNN is most of a training step on a CPU
-        convs: list[nn.Module] = []
-        for a, b in zip(ch[:-1], ch[1:]):
-            convs += [nn.Conv2d(a, b, 3, stride=2, padding=1), nn.ReLU()]
-        self.convs = nn.Sequential(*convs)
-        h, w = (math.ceil(s / 16) for s in grid_shape)
+        self.down = nn.ModuleList(nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(ch[:-1], ch[1:]))
+        h, w = grid_shape
+        for _ in self.down:
+            h, w = (h + 1) // 2, (w + 1) // 2
         self.fc = nn.Sequential(nn.Linear(64 * h * w, feat), nn.ReLU())
+        self.start_local = nn.Conv2d(in_channels, 1, 3, padding=1)
+        self.start_maps = nn.ModuleList([nn.Conv2d(16, 1, 1), nn.Conv2d(32, 1, 1)])
+        for conv in (self.start_local, *self.start_maps):
+            nn.init.zeros_(conv.weight)
+            nn.init.zeros_(conv.bias)
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.fc(self.convs(x).flatten(1))
+    def forward(self, x: Tensor) -> tuple[Tensor, list[Tensor], Tensor]:
+        size = x.shape[-2:]
+        f = [x]
+        for conv in self.down:
+            f.append(F.relu(conv(f[-1])))
+        c = self.fc(f[-1].flatten(1))
+        logits = self.start_local(x)
+        for head, m in zip(self.start_maps, f[1:3]):
+            logits = logits + F.interpolate(head(m), size=size, mode="nearest")
+        return c, f[1:3], START_LOGIT_SCALE * logits.flatten(1)
 
 
 class GeneratorNet(nn.Module):
-    """Networks of the trajectory VQ-VAE (no training logic)."""
+    """Networks of the trajectory VQ-VAE (no training logic).
+
+    `grid` is the ego grid the start cells index (row 0 at y_max, column 0 at x_min, metres).
+    """
+
+    CELL_CHANNELS = 16 + 32  # the stride-2 and stride-4 feature maps at a start cell
 
     def __init__(self, road_channels: int = 8, use_map: bool = True, codes: int = 64, code_dim: int = 16,
-                 hidden: int = 256, feat: int = 256, grid_shape: tuple[int, int] = (80, 80)):
+                 hidden: int = 256, feat: int = 256, grid: GridSpec | None = None):
         super().__init__()
         self.use_map = use_map
-        self.context = ContextEncoder(road_channels + (1 if use_map else 0), feat, grid_shape)
+        self.grid = grid or ego_grid()
+        self.context = ContextEncoder(road_channels + (2 if use_map else 0), feat, self.grid.shape)
         d = TRAJ_STEPS * 2
-        self.encoder = _mlp([d + feat, hidden, hidden, hidden, code_dim])  # four linear layers
-        self.decoder = _mlp([code_dim + feat, hidden, hidden, hidden, 2 * d])  # four linear layers
-        self.prior = nn.Linear(feat, codes)
+        cell = self.CELL_CHANNELS
+        local = cell + 2  # h(start), start / POS_SCALE; with c [feat] per context
+        # Four linear layers each (the first split in two, see SplitMLP).
+        self.encoder = SplitMLP(d + cell, feat, [hidden, hidden, hidden, code_dim])
+        self.decoder = SplitMLP(code_dim + local, feat, [hidden, hidden, hidden, 2 * 2 * (TRAJ_STEPS - 1)])
+        self.prior = SplitMLP(local, feat, [hidden, codes])
         self.codebook = nn.Parameter(torch.randn(codes, code_dim) * 0.5)
 
-    def features(self, road: Tensor, cond: Tensor | None) -> Tensor:
-        x = torch.cat([road, cond], 1) if self.use_map else road
+    def features(self, road: Tensor, cond: Tensor | None) -> tuple[Tensor, list[Tensor], Tensor]:
+        """(c [B, feat], feature maps, start logits [B, H*W], row-major cells) of a context:
+        road [B, C, H, W], cond [B, 1, H, W] (ignored without a map)."""
+        x = torch.cat([road, map_channels(cond)], 1) if self.use_map else road
         return self.context(x)
 
-    def decode(self, z: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
-        """Gaussian mean and log-sigma [.., 11, 2] in metres for code vectors z and features c.
+    def cells_of(self, xy: Tensor) -> Tensor:
+        """Row-major ego cell index [...] of points xy [..., 2] (metres), clamped onto the grid."""
+        g = self.grid
+        h, w = g.shape
+        col = torch.floor((xy[..., 0] - g.x_min) / g.resolution_m).long().clamp(0, w - 1)
+        row = torch.floor((g.y_max - xy[..., 1]) / g.resolution_m).long().clamp(0, h - 1)
+        return row * w + col
 
-        The mean is a start point plus accumulated steps, each step bounded per axis by
-        MAX_STEP_M (tanh), so decoded trajectories move like road users, not like noise.
-        """
-        out = self.decoder(torch.cat([z, c], -1)).view(*z.shape[:-1], TRAJ_STEPS, 2, 2)
-        start = out[..., :1, :, 0] * POS_SCALE
+    def cell_features(self, maps: list[Tensor], cells: Tensor) -> Tensor:
+        """The feature maps at ego cells [B, N] (row-major) -> [B, N, CELL_CHANNELS]."""
+        w = self.grid.shape[1]
+        row, col = torch.div(cells, w, rounding_mode="floor"), cells % w
+        out = []
+        for level, m in enumerate(maps, start=1):
+            s = 2**level
+            idx = torch.div(row, s, rounding_mode="floor") * m.shape[-1] + torch.div(col, s, rounding_mode="floor")
+            flat = m.flatten(2)  # [B, D, h*w]
+            out.append(flat.gather(2, idx[:, None, :].expand(-1, flat.shape[1], -1)).transpose(1, 2))
+        return torch.cat(out, -1)
+
+    @staticmethod
+    def local(hs: Tensor, start: Tensor) -> Tensor:
+        """Per-sample inputs of the prior and decoder [B, N, D + 2]: h(start), start / POS_SCALE."""
+        return torch.cat([hs, start / POS_SCALE], -1)
+
+    def decode(self, z: Tensor, local: Tensor, c: Tensor, start: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean positions [B, N, 11, 2] (the start, then bounded accumulated steps) and log-sigma of
+        each step's displacement [B, N, 10, 2], metres, for code vectors z [B, N, code_dim]."""
+        out = self.decoder(torch.cat([z, local], -1), c).view(*z.shape[:-1], TRAJ_STEPS - 1, 2, 2)
         # Small initial steps (x 0.1): an untrained decoder should stand still, not zig-zag.
-        steps = torch.tanh(0.1 * out[..., 1:, :, 0]) * MAX_STEP_M
-        mu = torch.cat([start, start + torch.cumsum(steps, dim=-2)], dim=-2)
-        log_sigma = out[..., 1].clamp(LOG_SIGMA_MIN, LOG_SIGMA_MAX)
-        return mu, log_sigma
+        steps = torch.tanh(0.1 * out[..., 0]) * MAX_STEP_M
+        mu = torch.cat([start[..., None, :], start[..., None, :] + torch.cumsum(steps, dim=-2)], dim=-2)
+        return mu, out[..., 1].clamp(LOG_SIGMA_MIN, LOG_SIGMA_MAX)
 
     def quantize(self, z_e: Tensor) -> tuple[Tensor, Tensor]:
-        """Nearest codebook index [B] and vector [B, D]."""
-        k = torch.cdist(z_e, self.codebook).argmin(1)
+        """Nearest codebook index [..] and vector [.., D]."""
+        flat = z_e.reshape(-1, z_e.shape[-1])
+        k = torch.cdist(flat, self.codebook).argmin(1).view(z_e.shape[:-1])
         return k, self.codebook[k]
 
 
-class GeneratorSampler(nn.Module):
-    """Export-friendly inference: every code decoded for each context (no randomness inside).
+def _inverse_cdf(log_p: Tensor, u: Tensor) -> Tensor:
+    """Indices [.., N] drawn from categoricals log_p [.., M] by uniforms u [.., N] in [0, 1)."""
+    cdf = torch.cumsum(log_p.exp(), -1)
+    return torch.searchsorted(cdf, (u * cdf[..., -1:]).contiguous(), right=True).clamp(max=log_p.shape[-1] - 1)
 
-    forward(road [B, C, H, W], cond [B, 1, H, W]) -> (mu [B, K, 11, 2] positions, log_sigma
-    [B, K, 11, 2] of the start point and of each step's displacement, log_prior [B, K]); metres
-    in the ego frame. `cond` is ignored by the Simple CVAE.
+
+class GeneratorSampler(nn.Module):
+    """Export-friendly sampling: a deterministic function of the uniforms u (module docstring).
+
+    forward(road [B, C, H, W], cond [B, 1, H, W], u [B, N, 4] in [0, 1)) -> (traj [B, N, 11, 2]
+    positions in metres, ego frame at t; log_prob [B, N]: log p(start cell) + log p(code | start),
+    natural log). `cond` is ignored by the Simple CVAE.
     """
 
     def __init__(self, net: GeneratorNet):
         super().__init__()
         self.net = net
 
-    def forward(self, road: Tensor, cond: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        c = self.net.features(road, cond)
-        K = self.net.codebook.shape[0]
-        cc = c[:, None, :].expand(-1, K, -1)
-        zz = self.net.codebook[None].expand(c.shape[0], -1, -1)
-        mu, log_sigma = self.net.decode(zz, cc)
-        return mu, log_sigma, F.log_softmax(self.net.prior(c), -1)
-
-
-def to_increments(x: Tensor) -> Tensor:
-    """[.., 11, 2] positions -> start point and the 10 per-step displacements (unit Jacobian)."""
-    return torch.cat([x[..., :1, :], torch.diff(x, dim=-2)], dim=-2)
+    def forward(self, road: Tensor, cond: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        net, g = self.net, self.net.grid
+        c, maps, logits = net.features(road, cond)
+        log_cell = F.log_softmax(logits, -1)  # [B, HW]
+        cells = _inverse_cdf(log_cell, u[..., 0])  # [B, N]
+        w = g.shape[1]
+        row, col = torch.div(cells, w, rounding_mode="floor"), cells % w
+        start = torch.stack([g.x_min + (col.to(u.dtype) + u[..., 1]) * g.resolution_m,
+                             g.y_max - (row.to(u.dtype) + u[..., 2]) * g.resolution_m], -1)  # [B, N, 2]
+        local = net.local(net.cell_features(maps, cells), start)
+        log_code = F.log_softmax(net.prior(local, c), -1)  # [B, N, K]
+        k = _inverse_cdf(log_code, u[..., 3:4])  # [B, N, 1]
+        mu, _ = net.decode(net.codebook[k[..., 0]], local, c, start)
+        log_prob = log_cell.gather(1, cells) + log_code.gather(2, k)[..., 0]
+        return mu, log_prob
 
 
 def gaussian_nll(x: Tensor, mu: Tensor, log_sigma: Tensor) -> Tensor:
-    """-log N over a trajectory [.., 11, 2] (nats): independent Gaussians on the start point and
-    on each step's displacement, with `log_sigma` [.., 11, 2] their scales.
+    """-log N of a trajectory's motion (nats): independent Gaussians on each step's displacement.
 
-    Positions and (start, displacements) are related by a linear map of determinant 1, so this
-    is a density over the positions themselves: the bound stays in nats per trajectory. It lets
-    the start point be uncertain by metres while the motion is precise to centimetres, which a
-    Gaussian on positions cannot (its large start variance starves the motion's gradient).
+    x, mu [.., 11, 2] positions (metres); log_sigma [.., 10, 2] the scales of the displacements
+    x[t+1] - x[t]. Given the start, (start, displacements) -> positions has unit Jacobian, so
+    this plus the start's density is a density over the positions themselves.
     """
-    d = to_increments(x) - to_increments(mu)
+    d = torch.diff(x, dim=-2) - torch.diff(mu, dim=-2)
     return (0.5 * (d / log_sigma.exp()) ** 2 + log_sigma + 0.5 * math.log(2 * math.pi)).sum((-1, -2))
 
 
@@ -155,42 +257,51 @@ class TrajectoryGenerator(L.LightningModule):
         lr: Adam learning rate (3e-4 in the paper).
         commitment: VQ-VAE commitment weight (beta of van den Oord et al.).
         road_channels: channels of the road raster (8 in schema 1).
+        ego_grid: the ego grid's resolution_m, x_min, x_max, y_min, y_max (metres); must equal the
+            cache's (checked when fitting). Default: `bivo.data.grid.ego_grid()`.
     """
 
     def __init__(self, conditioning: str = "fused", codes: int = 64, code_dim: int = 16, hidden: int = 256,
-                 feat: int = 256, lr: float = 3e-4, commitment: float = 0.25, road_channels: int = 8):
+                 feat: int = 256, lr: float = 3e-4, commitment: float = 0.25, road_channels: int = 8,
+                 ego_grid: dict[str, float] | None = None):
         super().__init__()
         if conditioning not in ("fused", "obs", "none"):
             raise ValueError(f"conditioning must be fused, obs or none, got {conditioning!r}")
+        grid = GridSpec(**ego_grid) if ego_grid else _default_grid()
         self.save_hyperparameters()
+        self.hparams["ego_grid"] = _grid_dict(grid)  # recorded in full in every checkpoint
         self.net = GeneratorNet(road_channels, use_map=conditioning != "none", codes=codes, code_dim=code_dim,
-                                hidden=hidden, feat=feat)
+                                hidden=hidden, feat=feat, grid=grid)
 
     # -- the math -------------------------------------------------------------------------
     def losses(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        net = self.net
         x = batch["traj"]
-        c = self.net.features(batch["road"], batch["cond"])
-        z_e = self.net.encoder(torch.cat([x.flatten(1) / POS_SCALE, c], 1))
-        k, z_q = self.net.quantize(z_e)
+        c, maps, logits = net.features(batch["road"], batch["cond"])
+        cell = net.cells_of(x[:, 0])  # [B]
+        start_nll = -F.log_softmax(logits, -1).gather(1, cell[:, None])[:, 0]
+        start_nll = start_nll + 2.0 * math.log(net.grid.resolution_m)  # uniform inside the cell (m^-2)
+        hs = net.cell_features(maps, cell[:, None])  # [B, 1, D]: one sample per context
+        z_e = net.encoder(torch.cat([x.flatten(1)[:, None] / POS_SCALE, hs], -1), c)[:, 0]
+        k, z_q = net.quantize(z_e)
         z_st = z_e + (z_q - z_e).detach()  # straight-through
-        mu, log_sigma = self.net.decode(z_st, c)
-        nll = gaussian_nll(x, mu, log_sigma)
-        log_prior = F.log_softmax(self.net.prior(c), -1)
-        prior_nll = -log_prior.gather(1, k[:, None])[:, 0]
+        start = x[:, None, 0]
+        local = net.local(hs, start)
+        mu, log_sigma = net.decode(z_st[:, None], local, c, start)
+        motion_nll = gaussian_nll(x, mu[:, 0], log_sigma[:, 0])
+        prior_nll = -F.log_softmax(net.prior(local, c)[:, 0], -1).gather(1, k[:, None])[:, 0]
         vq = F.mse_loss(z_q, z_e.detach()) + self.hparams.commitment * F.mse_loss(z_e, z_q.detach())
-        neg_elbo = nll + prior_nll
+        neg_elbo = start_nll + motion_nll + prior_nll
         loss = neg_elbo.mean() + vq
-        return {"loss": loss, "neg_elbo": neg_elbo.mean(), "nll": nll.mean(), "prior_nll": prior_nll.mean(),
-                "vq": vq, "codes_used": torch.tensor(float(torch.unique(k).numel())), "k": k, "z_e": z_e}
+        return {"loss": loss, "neg_elbo": neg_elbo.mean(), "start_nll": start_nll.mean(),
+                "motion_nll": motion_nll.mean(), "prior_nll": prior_nll.mean(), "vq": vq,
+                "codes_used": torch.tensor(float(torch.unique(k).numel())), "k": k, "z_e": z_e,
+                "per_sample": neg_elbo.detach()}
 
     @torch.no_grad()
     def neg_elbo(self, batch: dict[str, Tensor]) -> Tensor:
-        """-ELBO per trajectory [B] (nats)."""
-        out = self.losses(batch)
-        x = batch["traj"]
-        c = self.net.features(batch["road"], batch["cond"])
-        mu, log_sigma = self.net.decode(self.net.codebook[out["k"]], c)
-        return gaussian_nll(x, mu, log_sigma) - F.log_softmax(self.net.prior(c), -1).gather(1, out["k"][:, None])[:, 0]
+        """-ELBO per trajectory [B] (nats); the straight-through code equals the codebook entry."""
+        return self.losses(batch)["per_sample"]
 
     def sampler(self) -> GeneratorSampler:
         return GeneratorSampler(self.net)
@@ -206,11 +317,24 @@ class TrajectoryGenerator(L.LightningModule):
                                  generator=generator)
 
     # -- the Lightning hooks --------------------------------------------------------------
+    def setup(self, stage: str) -> None:
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        path = getattr(dm, "cache", None)
+        if path is None:
+            return
+        from bivo.data.cache import open_cache
+        from bivo.errors import BivoError
+
+        cache_grid = open_cache(path, storage_options=getattr(dm, "storage_options", None)).ego_grid
+        if _grid_dict(cache_grid) != self.hparams["ego_grid"]:
+            raise BivoError(f"{path}: ego grid {_grid_dict(cache_grid)} differs from the model's "
+                            f"{self.hparams['ego_grid']} (set --model.ego_grid)")
+
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         out = self.losses(batch)
         bs = batch["traj"].shape[0]
-        self.log_dict({f"train/{k}": out[k] for k in ("loss", "neg_elbo", "nll", "prior_nll", "vq", "codes_used")},
-                      batch_size=bs)
+        keys = ("loss", "neg_elbo", "start_nll", "motion_nll", "prior_nll", "vq", "codes_used")
+        self.log_dict({f"train/{k}": out[k] for k in keys}, batch_size=bs)
         self.log("elbo", out["neg_elbo"], prog_bar=True, batch_size=bs, logger=False)
         if batch_idx == 0:
             self._restart_dead_codes(out["k"], out["z_e"])
@@ -229,8 +353,8 @@ class TrajectoryGenerator(L.LightningModule):
     def _eval(self, batch: dict[str, Tensor], stage: str) -> None:
         out = self.losses(batch)
         bs = batch["traj"].shape[0]
-        self.log_dict({f"{stage}/neg_elbo": out["neg_elbo"], f"{stage}/nll": out["nll"],
-                       f"{stage}/prior_nll": out["prior_nll"], f"{stage}/codes_used": out["codes_used"]},
+        self.log_dict({f"{stage}/{k}": out[k] for k in ("neg_elbo", "start_nll", "motion_nll", "prior_nll",
+                                                         "codes_used")},
                       batch_size=bs, prog_bar=stage == "val")
 
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
@@ -243,35 +367,43 @@ class TrajectoryGenerator(L.LightningModule):
         return torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
 
 
+def _default_grid() -> GridSpec:
+    return ego_grid()
+
+
+def _grid_dict(g: GridSpec) -> dict[str, float]:
+    return {k: float(getattr(g, k)) for k in ("resolution_m", "x_min", "x_max", "y_min", "y_max")}
+
+
 class BiVOGenerator(TrajectoryGenerator):
     """BiVO's generator: conditioned on the road raster and the fused occupancy map M_ego."""
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
-                 commitment: float = 0.25, road_channels: int = 8):
-        super().__init__("fused", codes, code_dim, hidden, feat, lr, commitment, road_channels)
+                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None):
+        super().__init__("fused", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid)
 
 
 class TrajectoryCVAE(TrajectoryGenerator):
     """Baseline: the same model conditioned on the observed map M_obs ({0, 1, 0.5}) instead of M_ego."""
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
-                 commitment: float = 0.25, road_channels: int = 8):
-        super().__init__("obs", codes, code_dim, hidden, feat, lr, commitment, road_channels)
+                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None):
+        super().__init__("obs", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid)
 
 
 class SimpleCVAE(TrajectoryGenerator):
     """Baseline: the same model without any occupancy input (road raster only)."""
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
-                 commitment: float = 0.25, road_channels: int = 8):
-        super().__init__("none", codes, code_dim, hidden, feat, lr, commitment, road_channels)
+                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None):
+        super().__init__("none", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid)
 
 
 def sample_from_model(model: TrajectoryGenerator, road: Tensor, cond: Tensor, obs: Tensor, cell_to_frame: Tensor,
-                      n: int, limits=None, generator: torch.Generator | None = None):
+                      n: int, limits: Any = None, generator: torch.Generator | None = None):
     """`bivo.data.trajectories.sample` on a LightningModule's own networks (see that function)."""
     from bivo.data.trajectories import VEHICLE_LIMITS, sample
 
     with torch.no_grad():
-        mu, log_sigma, log_prior = model.sampler()(road, cond)
-    return sample(mu, log_sigma, log_prior, obs, cell_to_frame, n, limits or VEHICLE_LIMITS, generator=generator)
+        return sample(model.sampler(), road, cond, obs, cell_to_frame, n, limits or VEHICLE_LIMITS,
+                      generator=generator)

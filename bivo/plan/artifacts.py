@@ -60,7 +60,7 @@ class Artifact:
             raise BivoError(f"{self.kind} artifact takes {len(specs)} inputs ({', '.join(self.input_names)}), "
                             f"got {len(tensors)}")
         lo = int(self.meta["batch"]["min"])
-        batch = None
+        batch = samples = None
         for t, s in zip(tensors, specs):
             name = s["name"]
             if not isinstance(t, Tensor):
@@ -75,11 +75,14 @@ class Artifact:
                 if w == "batch":
                     batch = got if batch is None else batch
                     ok = ok and got == batch and got >= lo
+                elif w == "samples":
+                    samples = got if samples is None else samples
+                    ok = ok and got == samples and got >= 1
                 elif isinstance(w, int):
                     ok = ok and got == w
             if not ok:
                 raise BivoError(f"{self.kind} input {name} must have shape {want} (batch >= {lo}, the same for all "
-                                f"inputs), got {list(t.shape)}")
+                                f"inputs; samples >= 1), got {list(t.shape)}")
 
     def __call__(self, *tensors: Tensor) -> Any:
         """Runs the model on a batch; the outputs are those of the exported forward."""

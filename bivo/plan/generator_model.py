@@ -39,9 +39,8 @@ class GeneratorOcclusionModel(OcclusionModel):
 
     def sample(self, frames_batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         g = generator_grids(frames_batch, self.conditioning)
-        mu, log_sigma, log_prior = self.artifact(g["road"], g["cond"])
-        traj, ok, _, rate = sample(mu, log_sigma, log_prior, g["obs"], self.cell_to_frame, self.n_samples,
-                                   self.limits, generator=self.generator)
+        traj, ok, _, rate = sample(self.artifact, g["road"], g["cond"], g["obs"], self.cell_to_frame.to(g["road"]),
+                                   self.n_samples, self.limits, generator=self.generator)
         self.acceptance.append(rate)
         mask = ok[..., None].expand(*ok.shape, traj.shape[2])
         return traj, mask
