@@ -1,24 +1,30 @@
-"""DriverSensor loading: plain zarr block reads against the DataModule, and a training loop.
+"""DataModule loading against plain zarr reads of the same blocks, and a training loop.
 
-Run: .venv/bin/python benchmarks/loader.py [CACHE] [--scenes 24] [--rounds 7] [--batch-size 256]
+Run: .venv/bin/python benchmarks/loader.py [CACHE] [--scenes 24] [--rounds 5] [--workers 0 2]
 
 Without CACHE it synthesizes a `--scenes`-scene nuScenes-format dataset in a temporary
-folder and preprocesses it (about a minute). In one run it measures, on the training rows:
+folder and preprocesses it (about a minute). In one run, for each DataModule on its
+training rows (`--only driver` or `--only generator` to run one), it measures:
 
-(a) raw: the arrays the DataModule reads (`drivers/past`, `past_mask`, `gt_ogm`,
-    `pose_in_ego`, `frame`), read with plain zarr in chunk-aligned blocks of
-    `cache.block_rows("drivers")` rows, one after the other; nothing else is done with them;
-(b) the DataModule's train loader (`DriverSensorDataModule.train_dataloader()`: shuffled
-    batches of tensors, `gt_ogm` cast to float32) with 0 and 2 workers, and in memory;
-(c) a small MLP (past -> driver grid logits) trained with SGD, on batches held in memory and
-    fed by the loader, in steps/s: if the loader were the bottleneck, the fed rate would fall.
+(a) raw: a fair plain-zarr baseline. It reads the arrays the DataModule reads per epoch,
+    over the same rows and the same chunk-aligned blocks (the DataModule's own
+    `block_spans`: first to last training row of each block), as `array[start:stop]`, one
+    block after another; nothing else is done with them (no shuffling, gathering, casting).
+    DriverSensor: `drivers/past`, `past_mask`, `gt_ogm`, `pose_in_ego`, `frame` per block.
+    Generator: per block, `agents/future` over the block's agent rows and `frames/road`,
+    `frames/obs_ogm` (and `fused/ego_ogm` when conditioning on it) over its frames; the small
+    per-row arrays the DataModule holds from setup are not read by either side per epoch.
+(b) the DataModule's train loader (shuffled batches in their final dtypes) with each of
+    `--workers`, and in memory (DriverSensor only);
+(c) a small MLP (past -> driver grid logits) trained with SGD on DriverSensor batches held
+    in memory and fed by the loader, in steps/s: if the loader were the bottleneck, the fed
+    rate would fall.
 
 (a) and (b) run whole epochs in interleaved rounds (one epoch of each per round, after a
 warm-up round that also starts the persistent workers) and report the median epoch, so that
 other load on the machine hits them alike. The target is a loader rate of at least 80% of
-the raw rate. Samples are DriverSensor samples (drivers rows). A cache whose training rows
-fit in one block (the 24-scene default: ~6k rows, blocks of 8192) cannot overlap reading
-with batching, nor split blocks between workers; pass a larger cache for those effects.
+the raw rate. A cache whose training rows fit in one shuffle window (a few blocks) cannot
+overlap reading with batching, nor split reading between workers.
 """
 
 from __future__ import annotations
@@ -35,9 +41,9 @@ import numpy as np
 import torch
 import zarr
 
-from bivo.data.datamodules import DriverSensorDataModule
+from bivo.data.datamodules import DriverSensorDataModule, GeneratorDataModule
 
-ARRAYS = DriverSensorDataModule.ARRAYS
+Reads = list[tuple[zarr.Array, int, int]]
 
 
 def make_cache(folder: Path, scenes: int) -> Path:
@@ -50,25 +56,39 @@ def make_cache(folder: Path, scenes: int) -> Path:
     return out
 
 
-def raw_epoch(path: Path, rows: np.ndarray, block: int) -> Callable[[int], int]:
-    """One pass of plain zarr reads over the blocks holding `rows` (first to last row of each)."""
-    group = zarr.open_group(str(path), mode="r")["drivers"]
-    arrays = [group[a] for a in ARRAYS]
-    block_of = rows // block
-    _, first = np.unique(block_of, return_index=True)
-    last = np.append(first[1:], len(rows)) - 1
-    spans = [(int(rows[f]), int(rows[e]) + 1) for f, e in zip(first, last)]
+def driver_reads(path: str, dm: DriverSensorDataModule) -> Reads:
+    """The plain-zarr reads of one DriverSensor epoch: every array over every block span."""
+    group = zarr.open_group(path, mode="r")["drivers"]
+    spans = sorted(dm.dataset("train").block_spans.values())
+    return [(group[a], s, e) for s, e in spans for a in DriverSensorDataModule.ARRAYS]
 
+
+def generator_reads(path: str, dm: GeneratorDataModule) -> Reads:
+    """The plain-zarr reads of one generator epoch: futures over the agent rows, grids over the frames."""
+    root = zarr.open_group(path, mode="r")
+    occ_agent = root["occluded/agent"][:]
+    start, stop = root["frames/occluded_start"][:], root["frames/occluded_stop"][:]
+    occ_frame = np.repeat(np.arange(len(start)), stop - start)
+    grids = [root["frames/road"], root["frames/obs_ogm"]]
+    if dm.conditioning == "fused":
+        grids.append(root["fused/ego_ogm"])
+    reads: Reads = []
+    for s, e in sorted(dm.dataset("train").block_spans.values()):
+        reads.append((root["agents/future"], int(occ_agent[s]), int(occ_agent[e - 1]) + 1))
+        reads += [(g, int(occ_frame[s]), int(occ_frame[e - 1]) + 1) for g in grids]
+    return reads
+
+
+def raw_epoch(reads: Reads, n: int) -> Callable[[int], int]:
     def run(_: int) -> int:
-        for s, e in spans:
-            for a in arrays:
-                a[s:e]
-        return len(rows)
+        for array, s, e in reads:
+            array[s:e]
+        return n
 
     return run
 
 
-def loader_epoch(dm: DriverSensorDataModule) -> Callable[[int], int]:
+def loader_epoch(dm: DriverSensorDataModule | GeneratorDataModule) -> Callable[[int], int]:
     loader = dm.train_dataloader()
 
     def run(e: int) -> int:
@@ -88,6 +108,14 @@ def rounds(runs: dict[str, Callable[[int], int]], n: int) -> dict[str, tuple[flo
             samples[name] = run(r)
             times[name].append(time.perf_counter() - t)
     return {k: (samples[k] / statistics.median(v[1:]), v[0]) for k, v in times.items()}
+
+
+def report(result: dict[str, tuple[float, float]]) -> None:
+    raw = next(v[0] for k, v in result.items() if k.startswith("(a)"))
+    print(f"{'read (median epoch)':<32}{'samples/s':>12}{'/ raw':>8}{'warm-up epoch':>15}   target >= 80%")
+    for name, (rate, warm) in result.items():
+        verdict = "" if name.startswith("(a)") else ("met" if rate >= 0.8 * raw else "not met")
+        print(f"{name:<32}{rate:>12,.0f}{rate / raw:>8.0%}{warm:>14.2f}s   {verdict}")
 
 
 def mlp(tp: int) -> torch.nn.Module:
@@ -127,50 +155,77 @@ def fed(loader) -> Callable[[int], Iterable[dict[str, torch.Tensor]]]:
     return epoch
 
 
+def bench_driver(path: str, args: argparse.Namespace) -> None:
+    bs = args.batch_size
+    base = DriverSensorDataModule(path, batch_size=bs)
+    base.setup()
+    rows = base.split_rows["train"]
+    spans = base.dataset("train").block_spans
+    print(
+        f"\nDriverSensorDataModule: {len(rows):,} training samples (drivers rows) in {len(spans)} block(s) of "
+        f"{base.source.block_rows} rows; batch {bs}; shuffle buffer {base.shuffle_buffer_blocks} blocks"
+    )
+    runs = {"(a) raw zarr, same blocks": raw_epoch(driver_reads(path, base), len(rows))}
+    for w in args.workers:
+        runs[f"(b) DataModule workers={w}"] = loader_epoch(DriverSensorDataModule(path, batch_size=bs, num_workers=w))
+    runs["(b) DataModule in_memory"] = loader_epoch(DriverSensorDataModule(path, batch_size=bs, in_memory=True))
+    report(rounds(runs, args.rounds))
+    if args.seconds <= 0:
+        return
+    tp = int(base.source.cache.attrs["past_steps"])
+    held = list(DriverSensorDataModule(path, batch_size=bs).train_dataloader())
+    table = [("batches in memory", train_rate(lambda e: held, tp, args.seconds))]
+    for w in args.workers:
+        loader = DriverSensorDataModule(path, batch_size=bs, num_workers=w).train_dataloader()
+        table.append((f"fed by loader, workers={w}", train_rate(fed(loader), tp, args.seconds)))
+    print(f"\n{'(c) MLP training':<32}{'steps/s':>12}{'samples/s':>12}{'/ memory':>10}")
+    for name, rate in table:
+        print(f"{name:<32}{rate:>12,.1f}{rate * bs:>12,.0f}{rate / table[0][1]:>10.0%}")
+
+
+def bench_generator(path: str, args: argparse.Namespace) -> None:
+    bs = args.generator_batch_size
+    fused = "fused" in zarr.open_group(path, mode="r")
+    cond = "fused" if fused else "obs"
+    base = GeneratorDataModule(path, batch_size=bs, conditioning=cond)
+    base.setup()
+    rows = base.split_rows["train"]
+    spans = base.dataset("train").block_spans
+    print(
+        f"\nGeneratorDataModule (conditioning {cond!r}): {len(rows):,} training samples (occluded rows) in "
+        f"{len(spans)} block(s); batch {bs}; shuffle buffer {base.shuffle_buffer_blocks} blocks"
+    )
+    runs = {"(a) raw zarr, same blocks": raw_epoch(generator_reads(path, base), len(rows))}
+    for w in args.workers:
+        dm = GeneratorDataModule(path, batch_size=bs, num_workers=w, conditioning=cond)
+        runs[f"(b) DataModule workers={w}"] = loader_epoch(dm)
+    report(rounds(runs, args.rounds))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cache", nargs="?", help="cache path or URL (default: a synthetic one)")
     ap.add_argument("--scenes", type=int, default=24, help="scenes of the synthetic cache")
-    ap.add_argument("--rounds", type=int, default=7, help="timed rounds of (a) and (b)")
-    ap.add_argument("--seconds", type=float, default=3.0, help="per training measurement (c)")
-    ap.add_argument("--batch-size", type=int, default=256)
+    ap.add_argument("--rounds", type=int, default=5, help="timed rounds of (a) and (b)")
+    ap.add_argument("--workers", type=int, nargs="+", default=[0, 2], help="loader num_workers to measure")
+    ap.add_argument("--seconds", type=float, default=3.0, help="per training measurement (c); 0 skips it")
+    ap.add_argument("--batch-size", type=int, default=256, help="DriverSensor batch")
+    ap.add_argument("--generator-batch-size", type=int, default=128)
+    ap.add_argument("--only", choices=("driver", "generator"), help="measure one DataModule")
     args = ap.parse_args()
     torch.set_num_threads(1)  # one core for the main process, as beside DataLoader workers
 
     with tempfile.TemporaryDirectory() as tmp:
         path = args.cache or str(make_cache(Path(tmp), args.scenes))
-        bs = args.batch_size
-        base = DriverSensorDataModule(path, batch_size=bs)
-        base.setup()
-        rows = base.split_rows["train"]
-        block = base.source.block_rows
-        n_blocks = len(np.unique(rows // block))
         print(
-            f"cache {path}: {len(rows):,} training DriverSensor samples in {n_blocks} block(s) of {block} rows; "
-            f"batch {bs}; shuffle buffer {base.shuffle_buffer_blocks} blocks; main process 1 torch thread; "
-            f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start"
+            f"cache {path}; main process 1 torch thread; {os.cpu_count()} CPUs, "
+            f"load average {os.getloadavg()[0]:.1f} at start"
         )
-
-        runs = {"(a) raw zarr blocks": raw_epoch(Path(path), rows, block)}
-        for name, kw in (("workers=0", {}), ("workers=2", {"num_workers": 2}), ("in_memory", {"in_memory": True})):
-            runs[f"(b) DataModule {name}"] = loader_epoch(DriverSensorDataModule(path, batch_size=bs, **kw))
-        result = rounds(runs, args.rounds)
-        raw = result["(a) raw zarr blocks"][0]
-        print(f"\n{'read (median epoch)':<28}{'samples/s':>12}{'/ raw':>8}{'warm-up epoch':>15}   target >= 80%")
-        for name, (rate, warm) in result.items():
-            verdict = "" if name.startswith("(a)") else ("met" if rate >= 0.8 * raw else "not met")
-            print(f"{name:<28}{rate:>12,.0f}{rate / raw:>8.0%}{warm:>14.2f}s   {verdict}")
-
-        tp = int(base.source.cache.attrs["past_steps"])
-        held = list(DriverSensorDataModule(path, batch_size=bs).train_dataloader())
-        table = [("batches in memory", train_rate(lambda e: held, tp, args.seconds))]
-        for w in (0, 2):
-            loader = DriverSensorDataModule(path, batch_size=bs, num_workers=w).train_dataloader()
-            table.append((f"fed by loader, workers={w}", train_rate(fed(loader), tp, args.seconds)))
-        print(f"\n{'(c) MLP training':<28}{'steps/s':>12}{'samples/s':>12}{'/ memory':>10}")
-        for name, rate in table:
-            print(f"{name:<28}{rate:>12,.1f}{rate * bs:>12,.0f}{rate / table[0][1]:>10.0%}")
-        print(f"load average {os.getloadavg()[0]:.1f} at the end")
+        if args.only != "generator":
+            bench_driver(path, args)
+        if args.only != "driver":
+            bench_generator(path, args)
+        print(f"\nload average {os.getloadavg()[0]:.1f} at the end")
 
 
 if __name__ == "__main__":

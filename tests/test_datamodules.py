@@ -220,6 +220,25 @@ def test_workers_see_the_same_rows(cache_path):
                 torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
 
 
+def test_messages_of_several_batches_keep_order_and_contents(cache_path, monkeypatch):
+    import bivo.data.blocks as blocks
+
+    serial = DriverSensorDataModule(str(cache_path), **SMALL)
+    ds = serial.dataset("predict")
+    ds.pack_batches = True
+    monkeypatch.setattr(blocks, "PACK_BYTES", 3 * ds.source.row_nbytes() * SMALL["batch_size"])
+    assert ds.group_size() == 3  # workers (forked) see the same message size
+    workers = DriverSensorDataModule(str(cache_path), num_workers=2, **SMALL)
+    got, want = list(workers.predict_dataloader()), list(serial.predict_dataloader())
+    assert len(got) == len(want) == len(workers.predict_dataloader()) > 4 * 3  # several messages per worker
+    for x, y in zip(got, want, strict=True):  # in row order, as without workers
+        for k in y:
+            torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
+    shuffled = [b["row"] for b in workers.train_dataloader()]
+    assert len(shuffled) == len(workers.train_dataloader())
+    np.testing.assert_array_equal(np.sort(torch.cat(shuffled).numpy()), workers.split_rows["train"])
+
+
 def test_persistent_workers_follow_the_epoch(cache_path):
     serial = DriverSensorDataModule(str(cache_path), **SMALL).train_dataloader()
     workers = DriverSensorDataModule(str(cache_path), num_workers=2, **SMALL).train_dataloader()
@@ -279,13 +298,16 @@ def test_pack_round_trip():
         "r": torch.tensor([7, 8, 9], dtype=torch.int64),
         "g": torch.ones((2, 1, 5), dtype=torch.uint8),
     }
-    packed = pack(batch)
-    assert packed[0].dtype == torch.uint8 and packed[0].dim() == 1  # one buffer for the batch
+    second = {k: v[:1] + 1 for k, v in batch.items()}
+    packed = pack([batch, second])
+    assert packed[0].dtype == torch.uint8 and packed[0].dim() == 1  # one buffer for the message
     out = unpack([packed[0], [list(e) for e in packed[1]]])  # as the DataLoader hands it back
-    assert out.keys() == batch.keys()
-    for k in batch:
-        assert out[k].dtype == batch[k].dtype
-        torch.testing.assert_close(out[k], batch[k], rtol=0, atol=0)
+    assert len(out) == 2
+    for got, want in zip(out, (batch, second)):
+        assert got.keys() == want.keys()
+        for k in want:
+            assert got[k].dtype == want[k].dtype
+            torch.testing.assert_close(got[k], want[k], rtol=0, atol=0)
 
 
 def _rank_rows(rank: int, world: int, cache: str, rows: np.ndarray, out: str) -> None:

@@ -19,9 +19,10 @@ The pieces:
   the final tensors (float32 grids, ...).
 - `BlockDataset`: an `IterableDataset` over a set of allowed rows of a source; it yields
   collated batches. `EpochLoader`: the DataLoader for it, which finishes each batch in the
-  main process and sets the epoch. Its workers send each batch packed into one buffer
-  (`pack`): every tensor sent between processes costs a shared-memory segment, whatever its
-  size, so one per batch instead of one per array.
+  main process and sets the epoch. Its workers send batches packed into one buffer per
+  message (`pack`), several small batches per message (about `PACK_BYTES`): every tensor
+  sent between processes costs a shared-memory segment and a file descriptor, whatever its
+  size, so one per message instead of one per array of every batch.
 
 ## One epoch (`BlockDataset` with `shuffle=True`)
 
@@ -38,18 +39,19 @@ The pieces:
    ranks. `BlockDataset.dropped(epoch)` names the dropped rows.
 3. **Batches**: the rank's rows are cut into batches of `batch_size` in order (the last one
    may be smaller, on every rank alike), so batch contents do not depend on the number of
-   workers. Inside a batch the rows are put in block order (stable), so that each block
-   contributes one contiguous slice, gathered in one pass; the order inside a batch carries
-   no meaning.
+   workers. A window is read into one array per name (`BlockSource.read_window`), and
+   inside a batch the rows are sorted by their position in it (blocks in window order, rows
+   ascending), so that a batch gathers each array in one forward pass per window it
+   touches; the order inside a batch carries no meaning.
 4. **Workers**: DataLoader worker w of n takes the w-th contiguous share of the rank's
    batches; a worker reads only the windows its batches touch (a window at a share border
    is read by both neighbours).
 
 Without shuffling (evaluation, prediction) `S` is the allowed rows in ascending order, each
 block is its own window, nothing is dropped (ranks get `N // W` or `N // W + 1` rows), and
-workers take batches round-robin, which the DataLoader also collects round-robin: batches
-come out in row order whatever `num_workers` is. A worker keeps the block it is in, so a
-block is read once per worker.
+workers take batches round-robin, one message (`group_size` batches) at a time, which the
+DataLoader also collects round-robin: batches come out in row order whatever `num_workers`
+is. A worker keeps the block it is in, so a block is read once per worker.
 
 The epoch is set with `set_epoch` (main process, before iterating); it is kept in shared
 memory, so DataLoader workers see it, persistent ones included. `EpochLoader` calls
@@ -58,12 +60,16 @@ workers start.
 
 Memory: a worker holds the window it is batching plus the next one, read ahead in a
 background thread (`read_ahead`; decompression releases the GIL, so reading overlaps
-batching), i.e. up to `2 * buffer_blocks` blocks.
+batching), i.e. up to `2 * buffer_blocks` blocks. A window's arrays are decoded into the
+buffers of a window already batched (`Buffers`: no fresh pages to fault in per window), so
+those buffers stay allocated between epochs.
 """
 
 from __future__ import annotations
 
 import os
+import threading
+import weakref
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -75,6 +81,7 @@ import torch
 import torch.distributed as dist
 import zarr
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from zarr.core.buffer import default_buffer_prototype
 
 from bivo.data.cache import Cache, open_cache
 from bivo.errors import BivoError
@@ -101,6 +108,9 @@ class Block:
     def __len__(self) -> int:
         return len(self.rows["row"])
 
+
+#: `np.empty`-like allocator of a window's arrays: (shape, dtype) -> uninitialised array.
+Empty = Callable[[tuple[int, ...], Any], np.ndarray]
 
 #: The rows of a batch, block by block: (block, positions in that block), concatenated in turn.
 Parts = Sequence[tuple[Block, np.ndarray]]
@@ -173,6 +183,29 @@ class BlockSource(ABC):
     def read(self, start: int, stop: int) -> Block:
         """Rows `[start, stop)` (within one block) from the cache."""
 
+    def read_window(self, spans: Sequence[tuple[int, int]], empty: Empty = np.empty) -> Block:
+        """The rows of several blocks (`spans`, each `(start, stop)` as for `read`), concatenated
+        in the order given: one shuffle window, so that a batch gathers each array in one pass.
+
+        `empty(shape, dtype)` allocates the window's large arrays (`Buffers.empty` reuses those
+        of windows already batched, so `collate` must copy, never return views of a block).
+        The default reads each span and concatenates the rows; a source whose blocks carry
+        `shared` arrays must override it (only it knows how to shift its index column).
+        """
+        blocks = [self.read(s, e) for s, e in spans]
+        if len(blocks) == 1:
+            return blocks[0]
+        if any(b.shared for b in blocks):
+            raise NotImplementedError(f"{type(self).__name__} has shared arrays: it must define read_window")
+        return Block({k: np.concatenate([b.rows[k] for b in blocks]) for k in blocks[0].rows})
+
+    def row_nbytes(self) -> int:
+        """Bytes per row of a collated batch (sizes the messages of loader workers); reads one row."""
+        if self.n_rows == 0:
+            return 0
+        block = self.memory if self.memory is not None else self.read(0, 1)
+        return sum(t.numel() * t.element_size() for t in self.collate([(block, np.zeros(1, np.int64))]).values())
+
     @abstractmethod
     def collate(self, parts: Parts) -> Batch:
         """The batch of tensors of `parts`: for each (block, idx), the rows idx of block, in turn.
@@ -192,6 +225,14 @@ class BlockSource(ABC):
         if self.memory is None:
             self.memory = self.read(0, self.n_rows)
         return self.memory
+
+
+def read_into(array: zarr.Array, start: int, stop: int, out: np.ndarray) -> None:
+    """`out[:] = array[start:stop]`, decoded straight into `out` (no intermediate array)."""
+    if array.dtype.kind in "biufc" and out.flags.c_contiguous:
+        array.get_basic_selection(slice(start, stop), out=default_buffer_prototype().nd_buffer.from_numpy_array(out))
+    else:  # strings and other object data: zarr returns a new array
+        out[...] = array[start:stop]
 
 
 def aligned_bounds(n_rows: int, block_rows: int) -> np.ndarray:
@@ -237,9 +278,25 @@ class ArraySource(BlockSource):
         return aligned_bounds(self._n, self.block_rows)
 
     def read(self, start: int, stop: int) -> Block:
-        rows = {a: self.array(f"{self.group}/{a}")[start:stop] for a in self.arrays}
-        rows["row"] = np.arange(start, stop, dtype=np.int64)
+        return self.read_window([(start, stop)])
+
+    def read_window(self, spans: Sequence[tuple[int, int]], empty: Empty = np.empty) -> Block:
+        n = sum(e - s for s, e in spans)
+        rows = {}
+        for a in self.arrays:
+            array = self.array(f"{self.group}/{a}")
+            out = (empty if array.dtype.kind in "biufc" else np.empty)((n, *array.shape[1:]), array.dtype)
+            o = 0
+            for s, e in spans:
+                read_into(array, s, e, out[o : o + e - s])
+                o += e - s
+            rows[a] = out
+        rows["row"] = np.concatenate([np.arange(s, e, dtype=np.int64) for s, e in spans])
         return Block(rows)
+
+    def row_nbytes(self) -> int:
+        arrays = [self.array(f"{self.group}/{a}") for a in self.arrays]
+        return 8 + sum(int(np.prod(a.shape[1:], dtype=np.int64)) * a.dtype.itemsize for a in arrays)
 
     def collate(self, parts: Parts) -> Batch:
         return {name: torch.from_numpy(take([(b.rows[name], i) for b, i in parts])) for name in parts[0][0].rows}
@@ -250,32 +307,46 @@ class ArraySource(BlockSource):
         return batch
 
 
-Packed = tuple[torch.Tensor, tuple[tuple[str, torch.dtype, tuple[int, ...], int], ...]]
+Packed = tuple[torch.Tensor, tuple[tuple[int, str, torch.dtype, tuple[int, ...], int], ...]]
 
 #: Byte alignment of the tensors inside a packed buffer (enough for any dtype's view).
 _ALIGN = 16
 
+#: A loader worker sends its batches in messages of about this many bytes (several small
+#: batches per message: each message costs a shared-memory segment and a file descriptor).
+PACK_BYTES = 4 << 20
 
-def pack(batch: Batch) -> Packed:
-    """One uint8 buffer holding every tensor of `batch`, and where each one lies in it."""
+#: At most this many batches per message.
+PACK_MAX = 16
+
+
+def pack(batches: Sequence[Batch]) -> Packed:
+    """One uint8 buffer holding every tensor of `batches`, and where each one lies in it."""
     layout, offset = [], 0
-    for name, t in batch.items():
-        layout.append((name, t.dtype, tuple(t.shape), offset))
-        offset += -(-t.numel() * t.element_size() // _ALIGN) * _ALIGN
-    buf = torch.empty(offset, dtype=torch.uint8)
-    for (_, _, _, off), t in zip(layout, batch.values()):
+    for i, batch in enumerate(batches):
+        for name, t in batch.items():
+            layout.append((i, name, t.dtype, tuple(t.shape), offset))
+            offset += -(-t.numel() * t.element_size() // _ALIGN) * _ALIGN
+    if get_worker_info() is None:
+        buf = torch.empty(offset, dtype=torch.uint8)
+    else:  # straight into shared memory, as DataLoader's own collate does: sending it copies nothing
+        buf = torch.empty(0, dtype=torch.uint8).set_(torch.UntypedStorage._new_shared(offset))
+    tensors = [t for batch in batches for t in batch.values()]
+    for (*_, off), t in zip(layout, tensors):
         flat = t.contiguous().view(-1).view(torch.uint8)
         buf[off : off + len(flat)] = flat
     return buf, tuple(layout)
 
 
-def unpack(packed: Packed | list) -> Batch:
-    """The batch of `pack`, as views into its buffer (no copy)."""
+def unpack(packed: Packed | list) -> list[Batch]:
+    """The batches of `pack`, as views into its buffer (no copy)."""
     buf, layout = packed
-    out = {}
-    for name, dtype, shape, off in layout:
+    out: list[Batch] = []
+    for i, name, dtype, shape, off in layout:
+        if i == len(out):
+            out.append({})
         n = int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
-        out[name] = buf[off : off + n].view(dtype).view(tuple(shape))
+        out[i][name] = buf[off : off + n].view(dtype).view(tuple(shape))
     return out
 
 
@@ -317,7 +388,8 @@ def epoch_layout(
 ) -> EpochLayout:
     """The epoch order of `rows` (ascending, unique) over blocks `bounds`; see the module doc."""
     block_of = np.searchsorted(bounds, rows, side="right") - 1
-    blocks, first = np.unique(block_of, return_index=True)
+    first = np.flatnonzero(np.diff(block_of, prepend=-1))  # rows ascend: so do their blocks
+    blocks = block_of[first]
     ends = np.append(first[1:], len(rows))
     window_of = np.full(max(len(bounds) - 1, 0), -1, np.int64)
     if not shuffle:
@@ -338,36 +410,81 @@ def epoch_layout(
     return EpochLayout(order, np.asarray(offsets, np.int64), windows, window_of)
 
 
-class _Window:
-    """The blocks of one window, each as read (joining them would copy them all)."""
+def _batch_order(batch_of: np.ndarray, window_of: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """The permutation sorting rows by (batch, window, position): one int64 key (several times
+    faster than `np.lexsort`), unless the key could overflow."""
+    n_pos, n_win = int(pos.max()) + 1, int(window_of.max()) + 1
+    if n_pos * n_win * (int(batch_of[-1]) + 1) >= 2**62:
+        return np.lexsort((pos, window_of, batch_of))
+    return np.argsort((batch_of * n_win + window_of) * n_pos + pos)  # keys are unique: any sort will do
 
-    def __init__(self, source: BlockSource, spans: dict[int, tuple[int, int]], blocks: np.ndarray) -> None:
-        self.memory = source.memory
-        self.blocks = {} if self.memory is not None else {int(k): source.read(*spans[int(k)]) for k in blocks}
-        self.starts = {int(k): spans[int(k)][0] for k in blocks}
 
-    def block(self, k: int) -> tuple[Block, int]:
-        """Block k and the global row of its first row."""
-        if self.memory is not None:
-            return self.memory, 0
-        return self.blocks[k], self.starts[k]
+class Buffers:
+    """Window arrays for reuse: a window is decoded into the buffers of one already batched.
+
+    A fresh array of many MiB is mapped anew by the allocator and costs a page fault per
+    4 KiB page on first touch, every window; reused buffers cost none. `empty` hands out
+    (a view of) a free buffer of that dtype and row shape with enough rows, or a new one;
+    `recycle` takes back those of a window nobody reads any more (batches are copies). At
+    most `keep` free buffers per dtype and row shape are kept. Thread-safe; not pickled.
+    """
+
+    def __init__(self, keep: int = 1) -> None:
+        self.keep = keep
+        self._free: dict[tuple[str, tuple[int, ...]], list[np.ndarray]] = {}
+        self._mine: weakref.WeakValueDictionary[int, np.ndarray] = weakref.WeakValueDictionary()
+        self._lock = threading.Lock()
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"keep": self.keep}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["keep"])
+
+    def empty(self, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+        """An uninitialised array of `shape` and `dtype` (a reused buffer where one fits)."""
+        key = (np.dtype(dtype).str, tuple(shape[1:]))
+        with self._lock:
+            free = self._free.get(key, [])
+            for i, buf in enumerate(free):
+                if len(buf) >= shape[0]:
+                    return free.pop(i)[: shape[0]]
+        buf = np.empty(shape, dtype)
+        with self._lock:
+            self._mine[id(buf)] = buf
+        return buf
+
+    def recycle(self, block: Block) -> None:
+        """Take back the buffers of `block` that `empty` handed out."""
+        with self._lock:
+            for arr in (*block.rows.values(), *block.shared.values()):
+                buf = arr if arr.base is None else arr.base
+                if self._mine.get(id(buf)) is not buf:
+                    continue
+                free = self._free.setdefault((buf.dtype.str, buf.shape[1:]), [])
+                if all(b is not buf for b in free):
+                    free.append(buf)
+                    free.sort(key=len, reverse=True)
+                    del free[self.keep :]
 
 
 class _WindowReader:
-    """The windows a worker needs, in order, each read once; with `read_ahead` the next one is
-    read in a background thread while the current one is being batched."""
+    """The windows a worker needs, in order, each read once (`source.read_window`: one Block
+    per window); with `read_ahead` the next one is read in a background thread while the
+    current one is being batched."""
 
     def __init__(self, ds: BlockDataset, lay: EpochLayout, needed: list[int], read_ahead: bool) -> None:
         self.ds, self.lay = ds, lay
         self.next = dict(zip(needed, needed[1:]))
-        self.ready: dict[int, _Window] = {}
+        self.ready: dict[int, Block] = {}
         self.pending: dict[int, Future] = {}
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="bivo-read-ahead") if read_ahead else None
 
-    def _load(self, u: int) -> _Window:
-        return _Window(self.ds.source, self.ds._spans, self.lay.windows[u])
+    def _load(self, u: int) -> Block:
+        spans = self.ds._spans
+        return self.ds.source.read_window([spans[int(k)] for k in self.lay.windows[u]], self.ds.buffers.empty)
 
-    def get(self, u: int) -> _Window:
+    def get(self, u: int) -> Block:
         if u not in self.ready:
             fut = self.pending.pop(u, None)
             self.ready[u] = fut.result() if fut is not None else self._load(u)
@@ -379,11 +496,13 @@ class _WindowReader:
     def release_before(self, u: int) -> None:
         # A worker's windows are visited in increasing order: the ones before u are done.
         for k in [k for k in self.ready if k < u]:
-            del self.ready[k]
+            self.ds.buffers.recycle(self.ready.pop(k))
 
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
+        for k in list(self.ready):
+            self.ds.buffers.recycle(self.ready.pop(k))
 
 
 class BlockDataset(IterableDataset):
@@ -436,6 +555,13 @@ class BlockDataset(IterableDataset):
         self.rank, self.world_size = resolve_distributed(rank, world_size)
         self._bounds = source.bounds()
         self._spans = self._block_spans()
+        self._span_start = np.zeros(max(len(self._bounds) - 1, 0), np.int64)
+        self._span_len = np.zeros_like(self._span_start)
+        for k, (a, b) in self._spans.items():
+            self._span_start[k], self._span_len[k] = a, b - a
+        self._group: int | None = None
+        #: This process's reusable window buffers (see `Buffers`; fresh in each worker).
+        self.buffers = Buffers()
         if in_memory:
             source.load()
 
@@ -446,6 +572,11 @@ class BlockDataset(IterableDataset):
         blocks, first = np.unique(block_of, return_index=True)
         last = np.append(first[1:], len(self.rows)) - 1
         return {int(b): (int(self.rows[f]), int(self.rows[e]) + 1) for b, f, e in zip(blocks, first, last)}
+
+    @property
+    def block_spans(self) -> dict[int, tuple[int, int]]:
+        """Block number -> the rows `(start, stop)` read for it: its first to last allowed row."""
+        return dict(self._spans)
 
     @property
     def epoch(self) -> int:
@@ -461,10 +592,21 @@ class BlockDataset(IterableDataset):
         if not self._explicit:
             self.rank, self.world_size = resolve_distributed()
 
-    def finish(self, batch: Batch | Packed) -> Batch:
-        """The final batch from a yielded one (unpacked, then `source.finish`)."""
+    def finish(self, item: Batch | Packed) -> list[Batch]:
+        """The final batches of one yielded item: a collated batch, or a packed message of several
+        (unpacked), each through `source.finish`."""
         # DataLoader's conversion and pinning turn the packed tuple into a list.
-        return self.source.finish(unpack(batch) if isinstance(batch, (tuple, list)) else batch)
+        batches = unpack(item) if isinstance(item, (tuple, list)) else [item]
+        return [self.source.finish(b) for b in batches]
+
+    def group_size(self) -> int:
+        """Batches per message of a loader worker (`pack_batches`): about `PACK_BYTES` of them."""
+        if not self.pack_batches or self.batch_size is None:
+            return 1
+        if self._group is None:
+            per_batch = max(self.source.row_nbytes() * self.batch_size, 1)
+            self._group = int(np.clip(PACK_BYTES // per_batch, 1, PACK_MAX))
+        return self._group
 
     def set_distributed(self, rank: int, world_size: int) -> None:
         """Fix this dataset's rank and world size (e.g. from Lightning's trainer)."""
@@ -511,7 +653,17 @@ class BlockDataset(IterableDataset):
         w, n = info.id, info.num_workers
         if self.shuffle:  # contiguous shares: a worker reads its own windows
             return batches[w * len(batches) // n : (w + 1) * len(batches) // n]
-        return batches[w::n]  # round-robin: the DataLoader returns them in row order
+        # round-robin by message (group_size batches each): the DataLoader returns them in row order
+        g = self.group_size()
+        return [x for i in range(w * g, len(batches), n * g) for x in batches[i : i + g]]
+
+    def _window_base(self, lay: EpochLayout) -> np.ndarray:
+        """Per block k: position in its window's Block of global row r is `r + base[k]`."""
+        base = np.zeros_like(self._span_start)
+        for blocks in lay.windows:
+            start, n = self._span_start[blocks], self._span_len[blocks]
+            base[blocks] = np.cumsum(n) - n - start
+        return base
 
     def iter_batches(self) -> Iterator[Batch]:
         """This rank's and this worker's batches of the current epoch, in order."""
@@ -519,44 +671,57 @@ class BlockDataset(IterableDataset):
         if not batches:
             return
         lay = self.layout()
-        # All of this worker's rows at once (vectorised, once per epoch): put each batch's
-        # rows in block order and find the runs of one block (the parts of a batch).
+        # All of this worker's rows at once (vectorised, once per epoch): the window of each
+        # row and its position in the window's Block; each batch's rows sorted by (window,
+        # position), so a batch gathers each array in one ascending pass per window it touches.
         sizes = np.array([b - a for a, b in batches])
         rows = np.concatenate([lay.order[a:b] for a, b in batches])
         batch_of = np.repeat(np.arange(len(batches)), sizes)
         block_of = np.searchsorted(self._bounds, rows, side="right") - 1
-        by_block = np.lexsort((block_of, batch_of))  # stable: batch, then block
-        rows, block_of = rows[by_block], block_of[by_block]
-        run_starts = np.flatnonzero(np.diff(block_of) != 0) + 1
+        window_of, pos = lay.window_of[block_of], rows + self._window_base(lay)[block_of]
+        by = _batch_order(batch_of, window_of, pos)
+        window_of, pos = window_of[by], pos[by]
+        memory = self.source.memory
+        if memory is not None:  # one Block for everything, its positions are the rows: same order
+            pos = rows[by]
         batch_starts = np.append(0, np.cumsum(sizes))
-        runs = np.union1d(np.append(run_starts, batch_starts[1:-1]), [0])  # a run never spans batches
-        run_stops = np.append(runs[1:], len(rows))
+        runs = np.union1d(np.flatnonzero(np.diff(window_of) != 0) + 1, batch_starts[:-1])  # never across batches
+        run_stops = np.append(runs[1:], len(pos))
         first_run = np.searchsorted(runs, batch_starts)
-        memory = self.source.memory is not None
-        first_window = np.searchsorted(lay.offsets, [a for a, _ in batches], side="right") - 1
-        last_window = np.searchsorted(lay.offsets, [b - 1 for _, b in batches], side="right") - 1
-        needed = list(dict.fromkeys(u for u0, u1 in zip(first_window, last_window) for u in range(u0, u1 + 1)))
-        reader = _WindowReader(self, lay, needed, self.read_ahead and not memory)
+        reader = None
+        if memory is None:
+            needed = list(dict.fromkeys(window_of[runs].tolist()))  # ascending: batches follow the order
+            reader = _WindowReader(self, lay, needed, self.read_ahead)
         try:
-            for i, (u0, u1) in enumerate(zip(first_window, last_window)):
-                for u in range(u0, u1 + 1):
-                    reader.get(u)  # in window order, so that reading ahead follows it
+            for i in range(len(batches)):
                 parts = []
                 for r in range(first_run[i], first_run[i + 1]):
-                    k = int(block_of[runs[r]])
-                    block, base = reader.get(int(lay.window_of[k])).block(k)
-                    parts.append((block, rows[runs[r] : run_stops[r]] - base))
-                reader.release_before(u1)
-                yield self.source.collate(parts)
+                    u = int(window_of[runs[r]])
+                    parts.append((memory if reader is None else reader.get(u), pos[runs[r] : run_stops[r]]))
+                batch = self.source.collate(parts)  # copies: the window's buffers may be reused now
+                if reader is not None:
+                    reader.release_before(u)
+                yield batch
         finally:
-            reader.close()
+            if reader is not None:
+                reader.close()
 
-    def __iter__(self) -> Iterator[Batch]:
+    def __iter__(self) -> Iterator[Batch | Packed]:
         if self.batch_size is not None:
-            yield from map(pack, self.iter_batches()) if self.pack_batches else self.iter_batches()
+            if not self.pack_batches:
+                yield from self.iter_batches()
+                return
+            group, g = [], self.group_size()
+            for batch in self.iter_batches():
+                group.append(batch)
+                if len(group) == g:
+                    yield pack(group)
+                    group = []
+            if group:
+                yield pack(group)
             return
         for batch in self.iter_batches():
-            batch = self.finish(batch)
+            batch = self.source.finish(batch)
             for i in range(len(batch["row"])):
                 yield {k: v[i] for k, v in batch.items()}
 
@@ -579,4 +744,4 @@ class EpochLoader(DataLoader):
     def __iter__(self):  # noqa: ANN204 - DataLoader's own iterator type is private
         if self.epoch_fn is not None and (epoch := self.epoch_fn()) is not None:
             self.dataset.set_epoch(epoch)
-        return map(self.dataset.finish, super().__iter__())
+        return (batch for item in super().__iter__() for batch in self.dataset.finish(item))

@@ -52,9 +52,11 @@ from bivo.data.blocks import (
     Block,
     BlockDataset,
     BlockSource,
+    Empty,
     EpochLoader,
     Parts,
     as_float32,
+    read_into,
     take,
 )
 from bivo.data.cache import Cache, open_cache
@@ -212,7 +214,7 @@ class DriverSensorDataModule(_BlockDataModule):
     `predict` yields every drivers row in row order, unfiltered (for `bivo fuse`).
     Blocks are `block_rows` rows (default `cache.block_rows("drivers")`, chunk-aligned; see
     `ArraySource`); the shuffle buffer holds `shuffle_buffer_blocks` of them. Memory per
-    loader worker: about two buffers, e.g. 2 x 4 x 65536 rows x ~0.75 kB = 400 MB at the
+    loader worker: about two buffers (kept for reuse), e.g. 2 x 4 x 65536 rows x ~0.75 kB = 400 MB at the
     full nuScenes' chunking (a smaller `block_rows` such as 8192 cuts it, and lets more
     workers share an epoch, at the cost of decoding the small per-row arrays' chunks again).
     """
@@ -276,7 +278,8 @@ class OccludedSource(BlockSource):
     A block is the occluded rows of a chunk-aligned run of frames (as many frames as the
     largest frame chunk of the grids read), so one read of each frame grid serves all the
     rows of that frame. Per-row data that is small (agent, frame, category, state at t) is
-    held in memory from setup; futures and frame grids are read per block.
+    held in memory from setup; futures and frame grids are read per shuffle window
+    (`read_window`: the window's blocks into one array each, so a batch gathers in one pass).
     """
 
     def __init__(
@@ -304,22 +307,53 @@ class OccludedSource(BlockSource):
         return self._bounds
 
     def read(self, start: int, stop: int) -> Block:
-        agent, frame = self.occ_agent[start:stop], self.occ_frame[start:stop]
-        a0, a1 = int(agent[0]), int(agent[-1]) + 1  # occluded rows are in agent order
-        f0, f1 = int(frame[0]), int(frame[-1]) + 1
-        rows = {
-            "row": np.arange(start, stop, dtype=np.int64),
-            "agent": agent,
-            "frame": frame,
-            "category": self.occ_category[start:stop],
-            "state": self.occ_state[start:stop],
-            "future": self.array("agents/future")[a0:a1][agent - a0],
-            "frame_local": frame - f0,
-        }
-        shared = {"road": self.array("frames/road")[f0:f1], "obs_ogm": self.array("frames/obs_ogm")[f0:f1]}
+        return self.read_window([(start, stop)])
+
+    def read_window(self, spans: Sequence[tuple[int, int]], empty: Empty = np.empty) -> Block:
+        """The occluded rows of `spans` with the grids of their frames, each frame read once.
+
+        Grids are stored ready to widen: `road` clamped to 0/1, `obs_ogm` as twice the
+        occupancy probability (0 free, 2 occupied, 1 occluded), so `finish` is one cast each.
+        """
+        frames = [(int(self.occ_frame[s]), int(self.occ_frame[e - 1]) + 1) for s, e in spans]
+        f_off = np.cumsum([0] + [f1 - f0 for f0, f1 in frames])
+        future = self.array("agents/future")
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("row", "agent", "frame", "frame_local", "future")}
+        for (s, e), (f0, _), off in zip(spans, frames, f_off):
+            agent, frame = self.occ_agent[s:e], self.occ_frame[s:e]
+            a0, a1 = int(agent[0]), int(agent[-1]) + 1  # occluded rows are in agent order
+            parts["row"].append(np.arange(s, e, dtype=np.int64))
+            parts["agent"].append(agent)
+            parts["frame"].append(frame)
+            parts["frame_local"].append(frame - f0 + off)
+            parts["future"].append(future[a0:a1][agent - a0])
+        rows = {k: np.concatenate(v) for k, v in parts.items()}
+        rows["category"] = np.concatenate([self.occ_category[s:e] for s, e in spans])
+        rows["state"] = np.concatenate([self.occ_state[s:e] for s, e in spans])
+        names = {"road": "frames/road", "obs_ogm": "frames/obs_ogm"}
         if self.conditioning == "fused":
-            shared["ego_ogm"] = self.array("fused/ego_ogm")[f0:f1]
+            names["ego_ogm"] = "fused/ego_ogm"
+        shared = {}
+        for name, path in names.items():
+            array = self.array(path)
+            out = empty((int(f_off[-1]), *array.shape[1:]), array.dtype)
+            for (f0, f1), off in zip(frames, f_off):
+                read_into(array, f0, f1, out[off : off + f1 - f0])
+            shared[name] = out
+        np.minimum(shared["road"], 1, out=shared["road"])  # codes: 0 absent, > 0 present
+        obs = shared["obs_ogm"]  # codes 0 free, 1 occupied, 2 occluded -> 0, 2, 1 (2 x probability)
+        high = obs >> 1
+        obs &= 1
+        obs <<= 1
+        obs |= high
         return Block(rows, shared)  # rows["frame_local"] indexes the shared frame grids
+
+    def row_nbytes(self) -> int:
+        arrays = [self.array("agents/future"), self.array("frames/road"), self.array("frames/obs_ogm")]
+        if self.conditioning == "fused":
+            arrays.append(self.array("fused/ego_ogm"))
+        per = sum(int(np.prod(a.shape[1:], dtype=np.int64)) * a.dtype.itemsize for a in arrays)
+        return per + self.occ_state.itemsize * self.occ_state.shape[1] + 3 * 8 + 1
 
     def collate(self, parts: Parts) -> Batch:
         def rows(name: str) -> torch.Tensor:
@@ -329,9 +363,7 @@ class OccludedSource(BlockSource):
             return torch.from_numpy(take([(b.shared[name], b.rows["frame_local"][i]) for b, i in parts]))
 
         batch = {k: rows(k) for k in ("state", "future", "category", "frame", "row", "agent")}
-        road = grids("road")
-        torch.clamp_(road, max=1)  # codes: 0 absent, > 0 present; clamped while still uint8 (4x fewer bytes)
-        batch["road"], batch["obs_ogm"] = road, grids("obs_ogm")  # uint8 until finish
+        batch["road"], batch["obs2"] = grids("road"), grids("obs_ogm")  # uint8 (0/1; 2 x probability) until finish
         if self.conditioning == "fused":
             batch["cond"] = grids("ego_ogm")[:, None]
         return batch
@@ -339,20 +371,23 @@ class OccludedSource(BlockSource):
     def finish(self, batch: Batch) -> Batch:
         state, future = batch.pop("state"), batch.pop("future")
         traj_state = torch.cat([state[:, None], future], dim=1)
-        codes = batch.pop("obs_ogm")
-        obs = as_float32(codes).masked_fill_(codes == 2, float(OBS_PROBABILITY[2]))  # 0, 1 stay; occluded: 0.5
-        road = as_float32(batch["road"])
+        obs2 = batch.pop("obs2")
+
+        def probability() -> torch.Tensor:  # 0 free, 1 occupied, 0.5 occluded; one pass
+            return torch.mul(obs2, 0.5, out=torch.empty(obs2.shape, dtype=torch.float32, pin_memory=obs2.is_pinned()))
+
+        obs = probability()
         if self.conditioning == "fused":
             batch["cond"] = as_float32(batch["cond"])
         elif self.conditioning == "obs":
-            batch["cond"] = obs[:, None].clone()
+            batch["cond"] = probability()[:, None]
         elif self.conditioning == "none":
             batch["cond"] = torch.zeros((len(obs), 1, *obs.shape[1:]), dtype=torch.float32)
         batch.update(
             traj=traj_state[..., :2].contiguous(),
             traj_state=traj_state,
             category=batch["category"].long(),
-            road=road,
+            road=as_float32(batch["road"]),
             obs=obs,
         )
         return batch
