@@ -26,7 +26,7 @@ def add_parser(sub) -> None:
     p.add_argument("--scenes", type=positive_int, default=40, help="synthetic scenes (default 40)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ds-epochs", type=positive_int, default=3, help="DriverSensor epochs (default 3)")
-    p.add_argument("--gen-epochs", type=positive_int, default=3, help="generator epochs per model and seed (3)")
+    p.add_argument("--gen-epochs", type=positive_int, default=5, help="generator epochs per model and seed (5)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="generator seeds for Table I")
     p.add_argument("--samples", type=positive_int, default=200, help="generator samples per frame when planning")
     p.add_argument("--fresh", action="store_true", help="redo every stage instead of reusing finished ones")

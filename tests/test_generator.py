@@ -39,7 +39,9 @@ def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior():
     for i in range(len(got)):
         road, cond = b["road"][i:i + 1], b["cond"][i:i + 1]
         unknown = ((cond > 0) & (cond < 1)).float()
-        inp = torch.cat([road, cond, unknown], 1)
+        covered = unknown * (cond != 0.5).float()
+        log_odds = unknown * torch.log(cond.clamp(1e-3, 1 - 1e-3) / (1 - cond.clamp(1e-3, 1 - 1e-3)))
+        inp = torch.cat([road, cond, unknown, covered, log_odds], 1)
         f1 = torch.relu(net.context.down[0](inp))
         f2 = torch.relu(net.context.down[1](f1))
         c, _, _ = net.context(inp)
@@ -60,7 +62,7 @@ def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior():
                                           + net.decoder.local.bias + c[0] @ net.decoder.context.weight.T))
         out = out.view(10, 2, 2)
         steps = torch.tanh(0.1 * out[..., 0]) * 7.0
-        sigma = out[..., 1].clamp(math.log(0.05), math.log(20.0)).exp()
+        sigma = out[..., 1].clamp(math.log(0.2), math.log(20.0)).exp()
         dx = x[1:] - x[:-1]
         nll = (((dx - steps) ** 2) / (2 * sigma**2) + torch.log(sigma * math.sqrt(2 * math.pi))).sum()
         logits = net.prior.rest(torch.relu(local @ net.prior.local.weight.T + net.prior.local.bias
@@ -216,3 +218,15 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
     again = evaluate_elbo(work, tmp_path / "ev", seeds=(0, 1), max_epochs=1, batch_size=64, progress=False,
                           eval_split="val")
     assert again["table"] == table
+
+
+def test_map_channels_by_hand():
+    from bivo.models.generator import map_channels
+
+    m = torch.tensor([0.0, 1.0, 0.5, 0.2, 0.9]).view(1, 1, 1, 5)
+    out = map_channels(m)[0, :, 0]
+    torch.testing.assert_close(out[0], m.flatten())
+    assert out[1].tolist() == [0, 0, 1, 1, 1]  # unknown: not seen by the ego
+    assert out[2].tolist() == [0, 0, 0, 1, 1]  # covered: a driver informs it (fusion leaves others at 0.5)
+    want = [0.0, 0.0, 0.0, math.log(0.2 / 0.8), math.log(0.9 / 0.1)]
+    torch.testing.assert_close(out[3], torch.tensor(want), atol=1e-5, rtol=1e-5)

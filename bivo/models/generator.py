@@ -8,9 +8,10 @@ the road raster R (8 channels) and, depending on the model, one occupancy map M:
 - `traj-cvae` (Trajectory CVAE): M = M_obs, the observed map with {0, 1, 0.5} codes;
 - `simple-cvae` (Simple CVAE): no occupancy input at all (R only).
 
-The map enters as two channels computed from M alone: M itself and "unknown" = [0 < M < 1]
-(the cells the ego does not see; in M_ego those are exactly the cells fusion filled), so the
-convolutions need not learn that threshold from a single channel.
+The map enters as four channels computed from M alone (`map_channels`): M, "unknown" =
+[0 < M < 1] (the cells the ego does not see; in M_ego those are exactly the cells fusion
+filled), "covered" (unknown cells a driver informs) and the log-odds of M there, so the
+convolutions need not learn thresholds from a single channel.
 
 The model is a VQ-VAE (van den Oord et al., 2017) with a learned conditional prior, in two
 levels, "where" and "how":
@@ -55,7 +56,11 @@ from bivo.data.grid import GridSpec, ego_grid
 
 TRAJ_STEPS = 11
 POS_SCALE = 20.0  # metres: network inputs are positions / POS_SCALE
-LOG_SIGMA_MIN, LOG_SIGMA_MAX = math.log(0.05), math.log(20.0)  # metres
+# Scale of a step's displacement, metres. The floor is about the positional noise of nuScenes
+# boxes: finer than that, the bound rewards fitting annotation noise and is dominated by the
+# rare trajectory the decoder misses (with a 0.05 m floor one demo seed's test -ELBO was
+# +28 nats against -17 for the others, from a handful of trajectories at 1000+ nats).
+LOG_SIGMA_MIN, LOG_SIGMA_MAX = math.log(0.2), math.log(20.0)
 MAX_STEP_M = 7.0  # per axis per 0.5 s step: at most ~20 m/s along a diagonal
 UNIFORMS = 4  # random numbers per sample (cell, offset x, offset y, code)
 # The start head's logits are scaled up (its weights start at zero: a uniform start): Adam moves
@@ -89,9 +94,23 @@ class SplitMLP(nn.Module):
         return self.rest(F.relu(self.local(local) + self.context(context)[:, None, :]))
 
 
+MAP_CHANNELS = 4
+
+
 def map_channels(cond: Tensor) -> Tensor:
-    """[B, 1, H, W] occupancy probabilities -> [B, 2, H, W]: M and unknown = [0 < M < 1]."""
-    return torch.cat([cond, ((cond > 0) & (cond < 1)).to(cond.dtype)], 1)
+    """[B, 1, H, W] occupancy probabilities M -> [B, 4, H, W], functions of M alone:
+
+    M; unknown = [0 < M < 1] (the cells the ego does not see); covered = unknown and M != 0.5
+    (cells some driver informs: fusion leaves uncovered cells exactly 0.5); and the log-odds of M
+    in unknown cells (0 elsewhere). The start head is log-linear, and in that form a probability
+    map enters naturally as log-odds: p(start) proportional to odds(M)^a. For M_obs the last two
+    channels are zero.
+    """
+    unknown = (cond > 0) & (cond < 1)
+    covered = unknown & (cond != 0.5)
+    p = cond.clamp(1e-3, 1 - 1e-3)
+    log_odds = torch.where(unknown, torch.log(p) - torch.log1p(-p), torch.zeros_like(cond))
+    return torch.cat([cond, unknown.to(cond.dtype), covered.to(cond.dtype), log_odds], 1)
 
 
 class ContextEncoder(nn.Module):
@@ -144,7 +163,7 @@ class GeneratorNet(nn.Module):
         super().__init__()
         self.use_map = use_map
         self.grid = grid or ego_grid()
-        self.context = ContextEncoder(road_channels + (2 if use_map else 0), feat, self.grid.shape)
+        self.context = ContextEncoder(road_channels + (MAP_CHANNELS if use_map else 0), feat, self.grid.shape)
         d = TRAJ_STEPS * 2
         cell = self.CELL_CHANNELS
         local = cell + 2  # h(start), start / POS_SCALE; with c [feat] per context
