@@ -214,6 +214,21 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
         assert row["test"]["se"] == pytest.approx(v.std(ddof=1) / np.sqrt(2))
     assert (tmp_path / "ev" / "elbo.png").stat().st_size > 10_000
     assert "BiVO" in format_table(res)
+    # The "where" column, independently: -log softmax(start logits)[start cell] over the split.
+    from bivo.data.datamodules import GeneratorDataModule
+
+    m = TrajectoryCVAE.load_from_checkpoint(str(tmp_path / "ev" / "checkpoints" / "traj-cvae-seed0.ckpt")).eval()
+    dm = GeneratorDataModule(str(work), batch_size=256, conditioning="obs", seed=0)
+    dm.setup("fit")
+    nll = []
+    with torch.no_grad():
+        for b in dm.loader("val"):
+            _, _, logits = m.net.features(b["road"], b["cond"])
+            x0 = b["traj"][:, 0]
+            cell = ((40.0 - x0[:, 1]) // 1).long() * 80 + ((x0[:, 0] + 20.0) // 1).long()
+            nll.append(-torch.log_softmax(logits, -1).gather(1, cell[:, None])[:, 0])
+    want = torch.cat(nll).mean().item()
+    assert table["traj-cvae"]["test_start"]["per_seed"][0] == pytest.approx(want, rel=1e-4)
     # A second call loads the checkpoints instead of training, and gives the same numbers.
     again = evaluate_elbo(work, tmp_path / "ev", seeds=(0, 1), max_epochs=1, batch_size=64, progress=False,
                           eval_split="val")

@@ -4,7 +4,9 @@ For each model (BiVO `generator`, `traj-cvae`, `simple-cvae`) and each seed, the
 trained with Lightning on the cache's train split (or loaded from
 `OUT/checkpoints/<model>-seed<S>.ckpt` when that exists), then -ELBO (nats per trajectory,
 `TrajectoryGenerator.neg_elbo`, the same bound for all three) is averaged over every
-occluded trajectory of the train and test splits. The table reports mean and standard
+occluded trajectory of the train and test splits; the test bound's start term ("where":
+-log p(start cell) + log cell area) is reported beside it, since that is where the
+occupancy maps enter. The table reports mean and standard
 error over seeds; `elbo.json`, `elbo.csv` and `elbo.png` (sampled trajectories on test
 frames: occluded area shaded, visible agents, the hidden agents' true paths, each model's
 samples) go to OUT.
@@ -38,15 +40,18 @@ MODELS: dict[str, tuple[type[TrajectoryGenerator], str, str]] = {
 }
 
 
-def _mean_neg_elbo(model: TrajectoryGenerator, loader) -> float:
-    total, n = 0.0, 0
+def _mean_neg_elbo(model: TrajectoryGenerator, loader) -> tuple[float, float]:
+    """Mean -ELBO and mean start term (-log p(start cell) + log cell area) over a loader, nats."""
+    total = start = 0.0
+    n = 0
     model.eval()
     with torch.no_grad():
         for batch in loader:
-            v = model.neg_elbo(batch)
-            total += float(v.sum())
-            n += len(v)
-    return total / max(n, 1)
+            out = model.losses(batch)
+            total += float(out["per_sample"].sum())
+            start += float(out["per_sample_start"].sum())
+            n += len(out["per_sample"])
+    return total / max(n, 1), start / max(n, 1)
 
 
 def _training_record(cache: str, seed: int, max_epochs: int, batch_size: int, lr: float) -> dict:
@@ -100,20 +105,22 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
     probe.setup("fit")
     if not len(probe.split_rows[eval_split]):
         raise BivoError(f"{cache} has no occluded trajectories in its {eval_split} split (too few scenes?)")
-    per: dict[str, dict[str, list[float]]] = {m: {"train": [], "test": []} for m in models}
+    per: dict[str, dict[str, list[float]]] = {m: {"train": [], "test": [], "test_start": []} for m in models}
     trained: dict[str, TrajectoryGenerator] = {}
     for name in models:
         for seed in seeds:
             model = train_or_load(name, str(cache), seed, out, max_epochs, batch_size, progress, lr)
             dm = GeneratorDataModule(str(cache), batch_size=256, conditioning=MODELS[name][1], seed=seed)
             dm.setup("fit")
-            per[name]["train"].append(_mean_neg_elbo(model, dm.loader("train")))
-            per[name]["test"].append(_mean_neg_elbo(model, dm.loader(eval_split)))
+            per[name]["train"].append(_mean_neg_elbo(model, dm.loader("train"))[0])
+            test, test_start = _mean_neg_elbo(model, dm.loader(eval_split))
+            per[name]["test"].append(test)
+            per[name]["test_start"].append(test_start)
             trained.setdefault(name, model)
     table = {}
     for name in models:
         row = {}
-        for split in ("train", "test"):
+        for split in ("train", "test", "test_start"):
             v = np.array(per[name][split])
             row[split] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0,
                           "per_seed": v.tolist()}
@@ -124,23 +131,22 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
     (out / "elbo.json").write_text(json.dumps(results, indent=2))
     with open(out / "elbo.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["model", "train_mean", "train_se", "test_mean", "test_se"])
+        w.writerow(["model", "train_mean", "train_se", "test_mean", "test_se", "test_start_mean", "test_start_se"])
         for name, row in table.items():
-            w.writerow([MODELS[name][2], f"{row['train']['mean']:.3f}", f"{row['train']['se']:.3f}",
-                        f"{row['test']['mean']:.3f}", f"{row['test']['se']:.3f}"])
+            w.writerow([MODELS[name][2], *(f"{row[k][m]:.3f}" for k in ("train", "test", "test_start")
+                                           for m in ("mean", "se"))])
     _figure(out / "elbo.png", c, str(cache), trained, eval_split)
     results["files"] = [str(out / n) for n in ("elbo.json", "elbo.csv", "elbo.png")]
     return results
 
 
 def format_table(results: dict) -> str:
+    """Table I as text; "of which where" is the test bound's start term (-log p(start cell))."""
     lines = [f"-ELBO ({results['unit']}; mean ± s.e. over seeds {results['seeds']}; lower is better)",
-             f"{'model':<18}{'train':>18}{'test':>18}"]
+             f"{'model':<18}{'train':>18}{'test':>18}{'of which where':>18}"]
     for name, row in results["table"].items():
-        tr, te = row["train"], row["test"]
-        train = f"{tr['mean']:>10.2f} ± {tr['se']:<5.2f}"
-        test = f"{te['mean']:>10.2f} ± {te['se']:<5.2f}"
-        lines.append(f"{MODELS[name][2]:<18}{train}{test}")
+        cells = [f"{row[k]['mean']:>10.2f} ± {row[k]['se']:<5.2f}" for k in ("train", "test", "test_start") if k in row]
+        lines.append(f"{MODELS[name][2]:<18}{''.join(cells)}")
     return "\n".join(lines)
 
 

@@ -315,7 +315,7 @@ class TrajectoryGenerator(L.LightningModule):
         return {"loss": loss, "neg_elbo": neg_elbo.mean(), "start_nll": start_nll.mean(),
                 "motion_nll": motion_nll.mean(), "prior_nll": prior_nll.mean(), "vq": vq,
                 "codes_used": torch.tensor(float(torch.unique(k).numel())), "k": k, "z_e": z_e,
-                "per_sample": neg_elbo.detach()}
+                "per_sample": neg_elbo.detach(), "per_sample_start": start_nll.detach()}
 
     @torch.no_grad()
     def neg_elbo(self, batch: dict[str, Tensor]) -> Tensor:
