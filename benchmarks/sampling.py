@@ -66,7 +66,7 @@ def main() -> None:
           f"{args.repeats}")
     print(f"  generator sampler (context, starts, codes, decoding) {t_net:8.2f} ms")
     print(f"  filters (occluded start, dynamic limits)             {t_filter:8.2f} ms   "
-          f"(acceptance {rate:.0%}: untrained weights, random inputs)")
+          f"(acceptance {rate:.0%} on random inputs)")
     print(f"  total (artifact)                                     {t_all:8.2f} ms")
     print(f"  total (eager LightningModule)                        {t_eager:8.2f} ms   "
           f"ratio artifact/eager {t_all / t_eager:.2f}")
