@@ -40,3 +40,33 @@ def cache_path(synth_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("cache") / "synth.zarr"
     preprocess(synth_root, "v1.0-trainval", out, workers=2, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def stand_in_fused_path(cache_path, tmp_path_factory):
+    """A copy of the session cache with a stand-in fused/ego_ogm, for tests that read M_ego (read-only).
+
+    Occluded cells get 0.5 + 0.35 * truth + noise: informative, unlike a DriverSensor's, so tests
+    of the planner's heuristic and of figures see a map that varies.
+    """
+    import shutil
+    import warnings
+
+    import numpy as np
+    import zarr
+
+    dst = tmp_path_factory.mktemp("fused") / "fused.zarr"
+    shutil.copytree(cache_path, dst)
+    root = zarr.open_group(str(dst), mode="r+")
+    obs, gt = root["frames/obs_ogm"][:], root["frames/gt_ogm"][:]
+    rng = np.random.default_rng(0)
+    p = np.where(obs == 1, 1.0, np.where(obs == 0, 0.0, 0.5 + 0.35 * gt + rng.normal(0, 0.05, obs.shape)))
+    g = root.create_group("fused")
+    arr = g.create_array("ego_ogm", shape=obs.shape, chunks=(64, *obs.shape[1:]), dtype="float32",
+                         dimension_names=("frame", "row", "col"))
+    arr[:] = np.clip(p, 0, 1).astype(np.float32)
+    g.attrs.update({"stand_in": "tests only", "complete": True})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # consolidated metadata is not in the v3 spec yet
+        zarr.consolidate_metadata(str(dst))
+    return dst

@@ -10,8 +10,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import shutil
-import warnings
 
 import numpy as np
 import pytest
@@ -59,27 +57,11 @@ CFG = PlannerConfig(accelerations=(-3.0, -1.0, 0.0, 1.0))
 
 
 @pytest.fixture(scope="module")
-def fused_cache(cache_path, tmp_path_factory):
-    """A copy of the session cache with a stand-in fused/ego_ogm (tests only, see module docstring)."""
-    import zarr
-
+def fused_cache(stand_in_fused_path):
+    """The session cache with a stand-in fused/ego_ogm (conftest.py), opened."""
     from bivo.data.cache import open_cache
 
-    dst = tmp_path_factory.mktemp("replay") / "fused.zarr"
-    shutil.copytree(cache_path, dst)
-    root = zarr.open_group(str(dst), mode="r+")
-    obs, gt = root["frames/obs_ogm"][:], root["frames/gt_ogm"][:]
-    rng = np.random.default_rng(0)
-    p = np.where(obs == 1, 1.0, np.where(obs == 0, 0.0, 0.5 + 0.35 * gt + rng.normal(0, 0.05, obs.shape)))
-    g = root.create_group("fused")
-    arr = g.create_array("ego_ogm", shape=obs.shape, chunks=(64, *obs.shape[1:]), dtype="float32",
-                         dimension_names=("frame", "row", "col"))
-    arr[:] = np.clip(p, 0, 1).astype(np.float32)
-    g.attrs.update({"stand_in": "tests only", "complete": True})
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # consolidated metadata is not in the v3 spec yet
-        zarr.consolidate_metadata(str(dst))
-    return open_cache(dst)
+    return open_cache(stand_in_fused_path)
 
 
 def _methods(cache):

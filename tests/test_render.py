@@ -9,8 +9,6 @@ drawing and the command, not the models.
 from __future__ import annotations
 
 import dataclasses
-import shutil
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,25 +21,9 @@ from bivo.plan import render as R
 
 
 @pytest.fixture(scope="module")
-def fused_cache(cache_path, tmp_path_factory) -> Path:
-    """A copy of the session cache with a stand-in fused/ego_ogm (tests only)."""
-    import zarr
-
-    dst = tmp_path_factory.mktemp("render") / "fused.zarr"
-    shutil.copytree(cache_path, dst)
-    root = zarr.open_group(str(dst), mode="r+")
-    obs, gt = root["frames/obs_ogm"][:], root["frames/gt_ogm"][:]
-    rng = np.random.default_rng(0)
-    p = np.where(obs == 1, 1.0, np.where(obs == 0, 0.0, 0.5 + 0.35 * gt + rng.normal(0, 0.05, obs.shape)))
-    g = root.create_group("fused")
-    arr = g.create_array("ego_ogm", shape=obs.shape, chunks=(64, *obs.shape[1:]), dtype="float32",
-                         dimension_names=("frame", "row", "col"))
-    arr[:] = np.clip(p, 0, 1).astype(np.float32)
-    g.attrs.update({"stand_in": "tests only", "complete": True})
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        zarr.consolidate_metadata(str(dst))
-    return dst
+def fused_cache(stand_in_fused_path) -> Path:
+    """The session cache with a stand-in fused/ego_ogm (conftest.py)."""
+    return stand_in_fused_path
 
 
 @pytest.fixture(scope="module")

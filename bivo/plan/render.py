@@ -48,7 +48,7 @@ from bivo.data.grid import GridSpec
 from bivo.plan.config import PlannerConfig
 from bivo.plan.methods import Method, SampledMethod
 from bivo.plan.planner import Planner
-from bivo.plan.replay import LoggedScenes, collate, ordered_methods
+from bivo.plan.replay import LoggedScenes, collate, ordered_methods, subsample_samples
 
 #: Road channels drawn, in painting order, with their fill colours (others are not drawn).
 ROAD_STYLE: dict[str, tuple[str, str]] = {
@@ -138,13 +138,6 @@ class FrameView:
 # Data: frames of a cache, planned
 
 
-def _subsample(xy: np.ndarray, mask: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    alive = np.flatnonzero(mask.any(-1))
-    if len(alive) > k:
-        alive = alive[np.linspace(0, len(alive) - 1, k).round().astype(int)]
-    return xy[alive], mask[alive]
-
-
 def frame_views(
     cache: Any,
     frames: Sequence[int],
@@ -218,7 +211,7 @@ def frame_views(
                             sx = aset.samples_xy[j].double().cpu().numpy()
                             sm = aset.samples_mask[j].cpu().numpy()
                             v.samples_total[m.name] = int(sm.any(-1).sum())
-                            v.samples[m.name] = _subsample(sx, sm, max_plot_samples)
+                            v.samples[m.name] = subsample_samples(sx, sm, max_plot_samples)
     return [views[f] for f in frames]
 
 

@@ -490,7 +490,9 @@ def _scene_batches(logged: LoggedScenes, frames_of: dict[int, np.ndarray], batch
     return batches
 
 
-def _subsample(xy: np.ndarray, mask: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def subsample_samples(xy: np.ndarray, mask: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """At most k of a frame's samples xy [K, T, 2] / mask [K, T] with any valid state, evenly spread
+    over their order (for figures)."""
     alive = np.flatnonzero(mask.any(-1))
     if len(alive) > k:
         alive = alive[np.linspace(0, len(alive) - 1, k).round().astype(int)]
@@ -584,7 +586,7 @@ def run_open_loop(
                 if aset.samples_xy is not None:
                     sx = aset.samples_xy[j].double().cpu().numpy()
                     sm = aset.samples_mask[j].cpu().numpy()
-                    data["samples"][m.name] = _subsample(sx, sm, config.max_plot_samples)
+                    data["samples"][m.name] = subsample_samples(sx, sm, config.max_plot_samples)
             figure_frames[s] = data
         if progress:
             print(f"open loop: batch {bi + 1}/{len(batches)} ({len(local)} frames), {time.perf_counter() - t0:.1f} s")
