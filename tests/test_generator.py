@@ -24,9 +24,10 @@ def _batch(b=5, seed=0):
             "cond": torch.rand(b, 1, 80, 80, generator=g)}
 
 
-def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior():
+@pytest.mark.parametrize("likelihood", ["laplace", "gaussian"])
+def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior(likelihood):
     torch.manual_seed(0)
-    m = BiVOGenerator(codes=8, code_dim=4, hidden=32, feat=32).eval()
+    m = BiVOGenerator(codes=8, code_dim=4, hidden=32, feat=32, motion_likelihood=likelihood).eval()
     net = m.net
     with torch.no_grad():  # the start head starts uniform (zeros): give it weights to check
         for conv in (net.context.start_local, *net.context.start_maps):
@@ -64,7 +65,10 @@ def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior():
         steps = torch.tanh(0.1 * out[..., 0]) * 7.0
         sigma = out[..., 1].clamp(math.log(0.2), math.log(20.0)).exp()
         dx = x[1:] - x[:-1]
-        nll = (((dx - steps) ** 2) / (2 * sigma**2) + torch.log(sigma * math.sqrt(2 * math.pi))).sum()
+        if likelihood == "laplace":
+            nll = ((dx - steps).abs() / sigma + torch.log(2 * sigma)).sum()
+        else:
+            nll = (((dx - steps) ** 2) / (2 * sigma**2) + torch.log(sigma * math.sqrt(2 * math.pi))).sum()
         logits = net.prior.rest(torch.relu(local @ net.prior.local.weight.T + net.prior.local.bias
                                            + c[0] @ net.prior.context.weight.T))
         log_prior = torch.log_softmax(logits, -1)[k]

@@ -31,7 +31,7 @@ from bivo.models.generator import BiVOGenerator, SimpleCVAE, TrajectoryCVAE, Tra
 #: needs about 3x the epochs to reach the same bound; on a CPU budget 1e-3 converges in a few.
 DEFAULT_LR = 1e-3
 #: Bumped when the generator's networks change, so that older saved checkpoints are retrained.
-GENERATOR_FORMAT = 4
+GENERATOR_FORMAT = 5
 
 MODELS: dict[str, tuple[type[TrajectoryGenerator], str, str]] = {
     "generator": (BiVOGenerator, "fused", "BiVO"),

@@ -24,14 +24,15 @@ levels, "where" and "how":
 - trajectory encoder q: four linear layers over [x, h(start), c] -> z_e; the posterior is the
   one-hot nearest codebook entry k* (straight-through gradients, codebook and commitment losses);
 - prior p(k | c, h(start), start): a categorical over the K codebook entries;
-- decoder p(motion | z_k, c, h(start), start): four linear layers -> a diagonal Gaussian over
-  the 10 per-step displacements (bounded steps, so decoded paths move like road users).
+- decoder p(motion | z_k, c, h(start), start): four linear layers -> independent Laplace
+  densities (or Gaussians, `motion_likelihood`) over the 10 per-step displacements (bounded
+  steps, so decoded paths move like road users).
 
 Positions and (start, displacements) are related by a linear map of determinant 1, so with a
 one-hot posterior (KL(q || p) = -log p(k* | .)) the bound, in nats per trajectory and
 identical for the three models, is
 
-    -ELBO(x) = -log p(cell(x_0) | c) + log(cell area) - log N(steps; mu, sigma) - log p(k* | .)
+    -ELBO(x) = -log p(cell(x_0) | c) + log(cell area) - log p(steps | mu, b) - log p(k* | .)
              >= -log p(x | c).
 
 Sampling (`GeneratorSampler`, what `bivo export` writes) is a deterministic function of
@@ -56,10 +57,10 @@ from bivo.data.grid import GridSpec, ego_grid
 
 TRAJ_STEPS = 11
 POS_SCALE = 20.0  # metres: network inputs are positions / POS_SCALE
-# Scale of a step's displacement, metres. The floor is about the positional noise of nuScenes
-# boxes: finer than that, the bound rewards fitting annotation noise and is dominated by the
-# rare trajectory the decoder misses (with a 0.05 m floor one demo seed's test -ELBO was
-# +28 nats against -17 for the others, from a handful of trajectories at 1000+ nats).
+# Scale (Laplace b or Gaussian sigma) of a step's displacement, metres. The floor is about the
+# positional noise of nuScenes boxes: finer than that, the bound rewards fitting annotation
+# noise and is dominated by the rare trajectory the decoder misses (with a 0.05 m Gaussian
+# floor one demo seed's test -ELBO was +28 nats against -17 for the others).
 LOG_SIGMA_MIN, LOG_SIGMA_MAX = math.log(0.2), math.log(20.0)
 MAX_STEP_M = 7.0  # per axis per 0.5 s step: at most ~20 m/s along a diagonal
 UNIFORMS = 4  # random numbers per sample (cell, offset x, offset y, code)
@@ -266,6 +267,18 @@ def gaussian_nll(x: Tensor, mu: Tensor, log_sigma: Tensor) -> Tensor:
     return (0.5 * (d / log_sigma.exp()) ** 2 + log_sigma + 0.5 * math.log(2 * math.pi)).sum((-1, -2))
 
 
+def laplace_nll(x: Tensor, mu: Tensor, log_b: Tensor) -> Tensor:
+    """-log Laplace of a trajectory's motion (nats), as `gaussian_nll` with scales b = exp(log_b):
+    |d| / b + log(2 b) per displacement coordinate. Linear tails: a trajectory the decoder
+    misses costs nats in proportion to the miss, not to its square (HiVT and QCNet train their
+    trajectory heads with the same likelihood)."""
+    d = torch.diff(x, dim=-2) - torch.diff(mu, dim=-2)
+    return (d.abs() / log_b.exp() + log_b + math.log(2.0)).sum((-1, -2))
+
+
+MOTION_NLL = {"gaussian": gaussian_nll, "laplace": laplace_nll}
+
+
 class TrajectoryGenerator(L.LightningModule):
     """The trajectory VQ-VAE; `conditioning` says which occupancy map it sees.
 
@@ -278,14 +291,17 @@ class TrajectoryGenerator(L.LightningModule):
         road_channels: channels of the road raster (8 in schema 1).
         ego_grid: the ego grid's resolution_m, x_min, x_max, y_min, y_max (metres); must equal the
             cache's (checked when fitting). Default: `bivo.data.grid.ego_grid()`.
+        motion_likelihood: "laplace" or "gaussian": the family of each step displacement's density.
     """
 
     def __init__(self, conditioning: str = "fused", codes: int = 64, code_dim: int = 16, hidden: int = 256,
                  feat: int = 256, lr: float = 3e-4, commitment: float = 0.25, road_channels: int = 8,
-                 ego_grid: dict[str, float] | None = None):
+                 ego_grid: dict[str, float] | None = None, motion_likelihood: str = "laplace"):
         super().__init__()
         if conditioning not in ("fused", "obs", "none"):
             raise ValueError(f"conditioning must be fused, obs or none, got {conditioning!r}")
+        if motion_likelihood not in MOTION_NLL:
+            raise ValueError(f"motion_likelihood must be one of {', '.join(MOTION_NLL)}, got {motion_likelihood!r}")
         grid = GridSpec(**ego_grid) if ego_grid else _default_grid()
         self.save_hyperparameters()
         self.hparams["ego_grid"] = _grid_dict(grid)  # recorded in full in every checkpoint
@@ -307,7 +323,7 @@ class TrajectoryGenerator(L.LightningModule):
         start = x[:, None, 0]
         local = net.local(hs, start)
         mu, log_sigma = net.decode(z_st[:, None], local, c, start)
-        motion_nll = gaussian_nll(x, mu[:, 0], log_sigma[:, 0])
+        motion_nll = MOTION_NLL[self.hparams.motion_likelihood](x, mu[:, 0], log_sigma[:, 0])
         prior_nll = -F.log_softmax(net.prior(local, c)[:, 0], -1).gather(1, k[:, None])[:, 0]
         vq = F.mse_loss(z_q, z_e.detach()) + self.hparams.commitment * F.mse_loss(z_e, z_q.detach())
         neg_elbo = start_nll + motion_nll + prior_nll
@@ -398,24 +414,30 @@ class BiVOGenerator(TrajectoryGenerator):
     """BiVO's generator: conditioned on the road raster and the fused occupancy map M_ego."""
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
-                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None):
-        super().__init__("fused", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid)
+                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
+                 motion_likelihood: str = "laplace"):
+        super().__init__("fused", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
+                         motion_likelihood)
 
 
 class TrajectoryCVAE(TrajectoryGenerator):
     """Baseline: the same model conditioned on the observed map M_obs ({0, 1, 0.5}) instead of M_ego."""
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
-                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None):
-        super().__init__("obs", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid)
+                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
+                 motion_likelihood: str = "laplace"):
+        super().__init__("obs", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
+                         motion_likelihood)
 
 
 class SimpleCVAE(TrajectoryGenerator):
     """Baseline: the same model without any occupancy input (road raster only)."""
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
-                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None):
-        super().__init__("none", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid)
+                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
+                 motion_likelihood: str = "laplace"):
+        super().__init__("none", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
+                         motion_likelihood)
 
 
 def sample_from_model(model: TrajectoryGenerator, road: Tensor, cond: Tensor, obs: Tensor, cell_to_frame: Tensor,
