@@ -196,7 +196,7 @@ class BlockSource(ABC):
         if len(blocks) == 1:
             return blocks[0]
         if any(b.shared for b in blocks):
-            raise NotImplementedError(f"{type(self).__name__} has shared arrays: it must define read_window")
+            raise TypeError(f"{type(self).__name__} has shared arrays: it must override read_window")
         return Block({k: np.concatenate([b.rows[k] for b in blocks]) for k in blocks[0].rows})
 
     def row_nbytes(self) -> int:
