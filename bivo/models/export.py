@@ -478,7 +478,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
 def _prepare_generator(model: L.LightningModule, cache: Mapping[str, Any] | None) -> ExportSpec:
     """GeneratorSampler: road [B, C, H, W], cond [B, 1, H, W], u [B, N, 4] -> traj [B, N, 11, 2], log_prob [B, N]."""
     from bivo.data.trajectories import CYCLIST_LIMITS, PEDESTRIAN_LIMITS, VEHICLE_LIMITS
-    from bivo.models.generator import TRAJ_STEPS, UNIFORMS
+    from bivo.models.generator import TRAJ_STEPS, UNIFORMS, grid_dict
 
     c = int(model.hparams.road_channels)
     grid = model.net.grid
@@ -491,7 +491,7 @@ def _prepare_generator(model: L.LightningModule, cache: Mapping[str, Any] | None
             raise BivoError(f"the checkpoint's generator makes {TRAJ_STEPS} states, the cache has "
                             f"{cache['future_steps']} future steps + 1")
         cg = cache["ego_grid"]
-        mine = {k: float(getattr(grid, k)) for k in ("resolution_m", "x_min", "x_max", "y_min", "y_max")}
+        mine = grid_dict(grid)
         if any(k in cg and not math.isclose(float(cg[k]), v) for k, v in mine.items()):
             raise BivoError(f"the checkpoint's generator uses the ego grid {mine}, the cache another one")
     g = torch.Generator().manual_seed(0)

@@ -53,7 +53,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from bivo.data.grid import GridSpec, ego_grid
+from bivo.data.grid import GridSpec
+from bivo.data.grid import ego_grid as default_ego_grid
 
 TRAJ_STEPS = 11
 POS_SCALE = 20.0  # metres: network inputs are positions / POS_SCALE
@@ -163,7 +164,7 @@ class GeneratorNet(nn.Module):
                  hidden: int = 256, feat: int = 256, grid: GridSpec | None = None):
         super().__init__()
         self.use_map = use_map
-        self.grid = grid or ego_grid()
+        self.grid = grid or default_ego_grid()
         self.context = ContextEncoder(road_channels + (MAP_CHANNELS if use_map else 0), feat, self.grid.shape)
         d = TRAJ_STEPS * 2
         cell = self.CELL_CHANNELS
@@ -302,9 +303,9 @@ class TrajectoryGenerator(L.LightningModule):
             raise ValueError(f"conditioning must be fused, obs or none, got {conditioning!r}")
         if motion_likelihood not in MOTION_NLL:
             raise ValueError(f"motion_likelihood must be one of {', '.join(MOTION_NLL)}, got {motion_likelihood!r}")
-        grid = GridSpec(**ego_grid) if ego_grid else _default_grid()
+        grid = GridSpec(**ego_grid) if ego_grid else default_ego_grid()
         self.save_hyperparameters()
-        self.hparams["ego_grid"] = _grid_dict(grid)  # recorded in full in every checkpoint
+        self.hparams["ego_grid"] = grid_dict(grid)  # recorded in full in every checkpoint
         self.net = GeneratorNet(road_channels, use_map=conditioning != "none", codes=codes, code_dim=code_dim,
                                 hidden=hidden, feat=feat, grid=grid)
 
@@ -361,8 +362,8 @@ class TrajectoryGenerator(L.LightningModule):
         from bivo.errors import BivoError
 
         cache_grid = open_cache(path, storage_options=getattr(dm, "storage_options", None)).ego_grid
-        if _grid_dict(cache_grid) != self.hparams["ego_grid"]:
-            raise BivoError(f"{path}: ego grid {_grid_dict(cache_grid)} differs from the model's "
+        if grid_dict(cache_grid) != self.hparams["ego_grid"]:
+            raise BivoError(f"{path}: ego grid {grid_dict(cache_grid)} differs from the model's "
                             f"{self.hparams['ego_grid']} (set --model.ego_grid)")
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
@@ -402,11 +403,8 @@ class TrajectoryGenerator(L.LightningModule):
         return torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
 
 
-def _default_grid() -> GridSpec:
-    return ego_grid()
-
-
-def _grid_dict(g: GridSpec) -> dict[str, float]:
+def grid_dict(g: GridSpec) -> dict[str, float]:
+    """The extent of a grid as the generators record it (`ego_grid` hyperparameter), metres."""
     return {k: float(getattr(g, k)) for k in ("resolution_m", "x_min", "x_max", "y_min", "y_max")}
 
 
