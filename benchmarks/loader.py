@@ -10,12 +10,16 @@ training rows (`--only driver` or `--only generator` to run one), it measures:
     over the same rows and the same chunk-aligned blocks (the DataModule's own
     `block_spans`: first to last training row of each block), as `array[start:stop]`, one
     block after another; nothing else is done with them (no shuffling, gathering, casting).
-    DriverSensor: `drivers/past`, `past_mask`, `gt_ogm`, `pose_in_ego`, `frame` per block.
-    Generator: per block, `agents/future` over the block's agent rows and `frames/road`,
-    `frames/obs_ogm` (and `fused/ego_ogm` when conditioning on it) over its frames; the small
-    per-row arrays the DataModule holds from setup are not read by either side per epoch.
-(b) the DataModule's train loader (shuffled batches in their final dtypes) with each of
-    `--workers`, and in memory (DriverSensor only);
+    DriverSensor: `drivers/past` and `gt_ogm` per block. Generator: per block,
+    `agents/future` over the block's agent rows and `frames/road`, `frames/obs_ogm` (and
+    `fused/ego_ogm` when conditioning on it) over its frames. The small per-row arrays the
+    DataModules hold from setup (DriverSensor: `past_mask`, `pose_in_ego`, `frame`; generator:
+    agent, frame, category, state) are not read by either side per epoch.
+(b) the DataModule's train loader, as the Trainer gets it (shuffled compact batches: stored
+    dtypes, the generator's grids once per frame; `on_after_batch_transfer` finishes them on
+    the device), with each of `--workers`, and in memory (DriverSensor only); (b') the same
+    with the batches finished on the CPU in the loader (`dm.loader("train")`), which is what
+    a CPU-only fit pays in total (not a target: on a GPU the finishing runs there);
 (c) a small MLP (past -> driver grid logits) trained with SGD on DriverSensor batches held
     in memory and fed by the loader, in steps/s: if the loader were the bottleneck, the fed
     rate would fall.
@@ -60,7 +64,8 @@ def driver_reads(path: str, dm: DriverSensorDataModule) -> Reads:
     """The plain-zarr reads of one DriverSensor epoch: every array over every block span."""
     group = zarr.open_group(path, mode="r")["drivers"]
     spans = sorted(dm.dataset("train").block_spans.values())
-    return [(group[a], s, e) for s, e in spans for a in DriverSensorDataModule.ARRAYS]
+    streamed = [a for a in DriverSensorDataModule.ARRAYS if a not in DriverSensorDataModule.HELD]
+    return [(group[a], s, e) for s, e in spans for a in streamed]
 
 
 def generator_reads(path: str, dm: GeneratorDataModule) -> Reads:
@@ -88,8 +93,10 @@ def raw_epoch(reads: Reads, n: int) -> Callable[[int], int]:
     return run
 
 
-def loader_epoch(dm: DriverSensorDataModule | GeneratorDataModule) -> Callable[[int], int]:
-    loader = dm.train_dataloader()
+def loader_epoch(dm: DriverSensorDataModule | GeneratorDataModule, finished: bool = False) -> Callable[[int], int]:
+    """One epoch of the Trainer's loader (compact batches), or with `finished` of `dm.loader`
+    (batches finished on the CPU, as a CPU-only fit pays it in `on_after_batch_transfer`)."""
+    loader = dm.loader("train") if finished else dm.train_dataloader()
 
     def run(e: int) -> int:
         loader.dataset.set_epoch(e)
@@ -114,7 +121,7 @@ def report(result: dict[str, tuple[float, float]]) -> None:
     raw = next(v[0] for k, v in result.items() if k.startswith("(a)"))
     print(f"{'read (median epoch)':<32}{'samples/s':>12}{'/ raw':>8}{'warm-up epoch':>15}   target >= 80%")
     for name, (rate, warm) in result.items():
-        verdict = "" if name.startswith("(a)") else ("met" if rate >= 0.8 * raw else "not met")
+        verdict = "" if name.startswith(("(a)", "(b')")) else ("met" if rate >= 0.8 * raw else "not met")
         print(f"{name:<32}{rate:>12,.0f}{rate / raw:>8.0%}{warm:>14.2f}s   {verdict}")
 
 
@@ -169,14 +176,15 @@ def bench_driver(path: str, args: argparse.Namespace) -> None:
     for w in args.workers:
         runs[f"(b) DataModule workers={w}"] = loader_epoch(DriverSensorDataModule(path, batch_size=bs, num_workers=w))
     runs["(b) DataModule in_memory"] = loader_epoch(DriverSensorDataModule(path, batch_size=bs, in_memory=True))
+    runs["(b') workers=0, finished on CPU"] = loader_epoch(DriverSensorDataModule(path, batch_size=bs), finished=True)
     report(rounds(runs, args.rounds))
     if args.seconds <= 0:
         return
     tp = int(base.source.cache.attrs["past_steps"])
-    held = list(DriverSensorDataModule(path, batch_size=bs).train_dataloader())
+    held = list(DriverSensorDataModule(path, batch_size=bs).loader("train"))
     table = [("batches in memory", train_rate(lambda e: held, tp, args.seconds))]
     for w in args.workers:
-        loader = DriverSensorDataModule(path, batch_size=bs, num_workers=w).train_dataloader()
+        loader = DriverSensorDataModule(path, batch_size=bs, num_workers=w).loader("train")
         table.append((f"fed by loader, workers={w}", train_rate(fed(loader), tp, args.seconds)))
     print(f"\n{'(c) MLP training':<32}{'steps/s':>12}{'samples/s':>12}{'/ memory':>10}")
     for name, rate in table:
@@ -199,6 +207,8 @@ def bench_generator(path: str, args: argparse.Namespace) -> None:
     for w in args.workers:
         dm = GeneratorDataModule(path, batch_size=bs, num_workers=w, conditioning=cond)
         runs[f"(b) DataModule workers={w}"] = loader_epoch(dm)
+    dm = GeneratorDataModule(path, batch_size=bs, conditioning=cond)
+    runs["(b') workers=0, finished on CPU"] = loader_epoch(dm, finished=True)
     report(rounds(runs, args.rounds))
 
 

@@ -83,7 +83,7 @@ def test_split_rows_follow_scenes(cache_path, drivers_dm):
 def test_driver_batches_equal_raw_rows(cache_path, drivers_dm):
     past, mask, gt, frame = (raw(cache_path, f"drivers/{a}") for a in ("past", "past_mask", "gt_ogm", "frame"))
     tp = past.shape[1]
-    loader = drivers_dm.train_dataloader()
+    loader = drivers_dm.loader("train")
     batches = list(loader)
     assert len(batches) == len(loader)
     for b in batches:
@@ -135,7 +135,7 @@ def test_generator_batches_equal_raw_rows(cache_path):
     usable = fmask[occ].all(1) & np.isin(cat[occ], codes)
 
     seen = []
-    for b in dm.train_dataloader():
+    for b in dm.loader("train"):
         r = b["row"].numpy()
         a, f = occ[r], a_frame[occ[r]]
         n, tf = len(r), future.shape[1]
@@ -159,7 +159,7 @@ def test_generator_batches_equal_raw_rows(cache_path):
     np.testing.assert_array_equal(np.sort(seen), np.flatnonzero(usable & in_train))
 
     none = GeneratorDataModule(str(cache_path), conditioning="none", categories=["vehicle.car"])
-    b = next(iter(none.val_dataloader()))
+    b = next(iter(none.loader("val")))
     assert not b["cond"].any() and (b["category"] == names.index("vehicle.car")).all()
 
 
@@ -175,8 +175,31 @@ def test_generator_fused_conditioning(cache_path, tmp_path):
     root.create_group("fused").create_array("ego_ogm", shape=ego.shape, dtype="float32", chunks=(32, h, w))[:] = ego
     zarr.consolidate_metadata(str(copy))
     dm = GeneratorDataModule(str(copy), batch_size=50)
-    for b in dm.val_dataloader():
+    for b in dm.loader("val"):
         np.testing.assert_array_equal(b["cond"][:, 0].numpy(), ego[b["frame"].numpy()])
+
+
+def test_trainer_loaders_send_compact_batches_finished_after_transfer(cache_path):
+    """What the Trainer's loaders send (stored dtypes; generator grids once per frame), finished
+    by `on_after_batch_transfer`, equals the final batches of `loader()`, value for value."""
+    for dm in (
+        DriverSensorDataModule(str(cache_path), **SMALL),
+        GeneratorDataModule(str(cache_path), batch_size=32, conditioning="obs", frames_per_block=16),
+    ):
+        compact_bytes = final_bytes = 0
+        for split in ("train", "val"):
+            for x, y in zip(getattr(dm, f"{split}_dataloader")(), dm.loader(split), strict=True):
+                compact_bytes += sum(t.numel() * t.element_size() for t in x.values())
+                x = dm.on_after_batch_transfer(x, 0)
+                final_bytes += sum(t.numel() * t.element_size() for t in y.values())
+                assert x.keys() == y.keys()
+                for k in y:
+                    assert x[k].dtype == y[k].dtype
+                    torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
+        assert compact_bytes < final_bytes / 2  # uint8 grids; the generator's once per frame
+    b = next(iter(dm.train_dataloader()))  # the generator's: fewer grids than rows, indexed per row
+    assert b["road_grids"].dtype == torch.uint8 and len(b["road_grids"]) < len(b["row"])
+    assert int(b["grid_index"].max()) < len(b["road_grids"])
 
 
 def test_unknown_category_is_a_clear_error(cache_path):
@@ -259,9 +282,7 @@ def test_in_memory_equals_streaming(cache_path):
         held.setup()
         assert held.source.memory is not None and streamed.source is None
         for split in ("train", "val"):
-            for x, y in zip(
-                getattr(streamed, f"{split}_dataloader")(), getattr(held, f"{split}_dataloader")(), strict=True
-            ):
+            for x, y in zip(streamed.loader(split), held.loader(split), strict=True):
                 assert x.keys() == y.keys()
                 for k in x:
                     torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
@@ -393,3 +414,21 @@ def test_ddp_fit_sees_every_training_sample_once_per_epoch(cache_path, tmp_path)
             np.testing.assert_array_equal(per_rank[r], rows_of(ds))
         orders.append(seen)
     assert not np.array_equal(orders[0], orders[1])
+
+
+def test_held_arrays_give_the_same_batches_and_blocks_of_the_streamed_chunks(cache_path):
+    arrays, held = DriverSensorDataModule.ARRAYS, DriverSensorDataModule.HELD
+    group = zarr.open_group(str(cache_path), mode="r")["drivers"]
+    streamed = [a for a in arrays if a not in held]
+    assert ArraySource(str(cache_path), "drivers", arrays, hold=held).block_rows == max(
+        group[a].chunks[0] for a in streamed)
+    assert ArraySource(str(cache_path), "drivers", arrays).block_rows == max(group[a].chunks[0] for a in arrays)
+    rows = np.arange(group["frame"].shape[0])
+    plain, holding = (BlockDataset(ArraySource(str(cache_path), "drivers", arrays, block_rows=256, hold=h), rows,
+                                   batch_size=100, buffer_blocks=2, seed=3) for h in ((), held))
+    for x, y in zip(plain, holding, strict=True):
+        assert x.keys() == y.keys()
+        for k in x:
+            torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="hold"):
+        ArraySource(str(cache_path), "drivers", ["frame"], hold=["past"])

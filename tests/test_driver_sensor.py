@@ -98,6 +98,13 @@ def test_metrics_by_hand():
     assert M.image_similarity(p, truth, mask) == pytest.approx(0.0)  # same occupied cell
     p2 = np.array([[0.1, 0.9], [0.1, 0.1]], np.float32)
     assert M.image_similarity(p2, truth, mask) == pytest.approx(2.0)  # 1 m each way
+    # reliability: 0.1 and 0.3 free, 0.5 free, 0.7 occupied; bins [0, 0.2), [0.2, 0.6), [0.6, 1]
+    bins = M.reliability(p, truth, mask, edges=(0.0, 0.2, 0.6, 1.0))
+    assert [b["cells"] for b in bins] == [1, 2, 1]
+    assert [b["rate"] for b in bins] == [0.0, 0.0, 1.0]
+    assert [b["mean_p"] for b in bins] == pytest.approx([0.1, 0.4, 0.7])
+    one = M.reliability(np.ones((2, 2), np.float32), truth, mask, edges=(0.0, 0.5, 1.0))
+    assert one[1]["cells"] == 4 and one[1]["rate"] == 0.25 and one[0]["cells"] == 0  # P = 1 in the last bin
 
 
 def _bivo(*args, cwd=None):
@@ -230,7 +237,15 @@ def test_evaluate_driver_sensor_writes_table_and_figure(cache_path, checkpoint, 
     assert b == pytest.approx(res["fusion"]["cell_rate"], rel=1e-9) and b > res["base_rate"]
     assert m["near drivers/base rate"]["mse"] == pytest.approx(rate * (1 - b) ** 2 + (1 - rate) * b ** 2, rel=1e-4)
     assert (tmp_path / "ev" / "driver_sensor.png").stat().st_size > 10_000
+    assert (tmp_path / "ev" / "driver_sensor_reliability.png").stat().st_size > 10_000
     assert "fused" in r.stdout and math.isfinite(m["near drivers/fused"]["mse"])
+    # The reliability bins partition the near-driver cells, and their occupied cells add up to the rate.
+    bins = res["reliability"]["near drivers"]
+    cells = res["cells"]["near drivers"]
+    assert sum(b["cells"] for b in bins) == cells
+    occupied = sum(b["rate"] * b["cells"] for b in bins if b["cells"])
+    assert occupied == pytest.approx(res["occupancy_rate"]["near drivers"] * cells, rel=1e-6)
+    assert "reliability" in r.stdout
 
 
 def test_evaluate_without_fuse_is_one_line(cache_path, tmp_path):

@@ -249,3 +249,27 @@ def test_map_channels_by_hand():
     assert out[2].tolist() == [0, 0, 0, 1, 1]  # covered: a driver informs it (fusion leaves others at 0.5)
     want = [0.0, 0.0, 0.0, math.log(0.2 / 0.8), math.log(0.9 / 0.1)]
     torch.testing.assert_close(out[3], torch.tensor(want), atol=1e-5, rtol=1e-5)
+
+
+def test_cosine_lr_schedule_follows_the_formula_per_step():
+    import lightning as L
+
+    class LRs(L.Callback):
+        def __init__(self):
+            self.lrs = []
+
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+            self.lrs.append(trainer.optimizers[0].param_groups[0]["lr"])
+
+    batches = [_batch(4, seed=s) for s in range(3)]
+    m = SimpleCVAE(codes=4, hidden=16, feat=16, lr=1e-3, lr_schedule="cosine")
+    rec = LRs()
+    trainer = L.Trainer(max_epochs=2, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, callbacks=[rec])
+    trainer.fit(m, torch.utils.data.DataLoader(batches, batch_size=None))
+    total = 2 * len(batches)
+    want = [1e-3 * 0.5 * (1 + math.cos(math.pi * s / total)) for s in range(total)]
+    np.testing.assert_allclose(rec.lrs, want, rtol=1e-6)
+    assert rec.lrs[0] == 1e-3 and rec.lrs[-1] < 0.1e-3
+    with pytest.raises(ValueError, match="lr_schedule"):
+        SimpleCVAE(lr_schedule="step")

@@ -245,10 +245,13 @@ def aligned_bounds(n_rows: int, block_rows: int) -> np.ndarray:
 class ArraySource(BlockSource):
     """Any group, any of its arrays: each batch maps array name -> tensor of the rows, + `row`.
 
-    Blocks are `block_rows` rows, by default `cache.block_rows(group)`: chunk-aligned for
-    every array of the group, and so is any multiple of it (a larger shuffle unit). Smaller
-    blocks still give the same samples but decode some chunks more than once (tiny caches,
-    tests). Arrays named in `as_float` are cast to float32 (e.g. uint8 grids) by `finish`.
+    Arrays named in `hold` (small ones: a few bytes per row) are read whole into RAM here,
+    once, and sliced per block; the others are read per block. Blocks are `block_rows` rows,
+    by default the largest chunk of the arrays read per block: chunk-aligned for each of
+    them (chunk lengths are powers of two), and so is any multiple of it (a larger shuffle
+    unit). So a tiny array with long chunks does not force long blocks on the large ones.
+    Smaller blocks still give the same samples but decode some chunks more than once (tiny
+    caches, tests). Arrays named in `as_float` are cast to float32 (e.g. uint8 grids) by `finish`.
     """
 
     def __init__(
@@ -259,6 +262,7 @@ class ArraySource(BlockSource):
         as_float: Sequence[str] = (),
         block_rows: int | None = None,
         storage_options: dict[str, Any] | None = None,
+        hold: Sequence[str] = (),
     ) -> None:
         super().__init__(location, storage_options)
         self.group = group
@@ -267,8 +271,13 @@ class ArraySource(BlockSource):
         missing = [a for a in self.arrays if a not in self.cache.root[group]]
         if missing:
             raise BivoError(f"{self.location}: group {group!r} has no array(s) {', '.join(missing)}")
+        if not set(hold) <= set(self.arrays):
+            raise ValueError(f"hold {sorted(hold)} must be among the arrays {self.arrays}")
         self._n = int(self.cache.root[group][self.arrays[0]].shape[0])
-        self.block_rows = int(block_rows) if block_rows else self.cache.block_rows(group)
+        self.held = {a: self.cache.root[group][a][:] for a in hold}
+        streamed = [a for a in self.arrays if a not in self.held] or self.arrays
+        chunk = max(int(self.cache.root[group][a].chunks[0]) for a in streamed)
+        self.block_rows = int(block_rows) if block_rows else chunk
 
     @property
     def n_rows(self) -> int:
@@ -284,6 +293,9 @@ class ArraySource(BlockSource):
         n = sum(e - s for s, e in spans)
         rows = {}
         for a in self.arrays:
+            if a in self.held:
+                rows[a] = np.concatenate([self.held[a][s:e] for s, e in spans])
+                continue
             array = self.array(f"{self.group}/{a}")
             out = (empty if array.dtype.kind in "biufc" else np.empty)((n, *array.shape[1:]), array.dtype)
             o = 0
@@ -350,12 +362,20 @@ def unpack(packed: Packed | list) -> list[Batch]:
     return out
 
 
+def empty_like_on(x: torch.Tensor, shape: Sequence[int] | None = None,
+                  dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """An uninitialised tensor on `x`'s device (pinned when `x` is pinned host memory)."""
+    shape = tuple(x.shape if shape is None else shape)
+    if x.device.type == "cpu":
+        return torch.empty(shape, dtype=dtype, pin_memory=x.is_pinned())
+    return torch.empty(shape, dtype=dtype, device=x.device)
+
+
 def as_float32(x: torch.Tensor) -> torch.Tensor:
-    """`x` as float32, in pinned memory when `x` is pinned (so host->device copies stay async)."""
+    """`x` as float32 on its device, in pinned memory when `x` is pinned (host->device copies stay async)."""
     if x.dtype == torch.float32:
         return x
-    out = torch.empty(x.shape, dtype=torch.float32, pin_memory=x.is_pinned())
-    return out.copy_(x)
+    return empty_like_on(x).copy_(x)
 
 
 def resolve_distributed(rank: int | None = None, world_size: int | None = None) -> tuple[int, int]:
@@ -592,12 +612,14 @@ class BlockDataset(IterableDataset):
         if not self._explicit:
             self.rank, self.world_size = resolve_distributed()
 
-    def finish(self, item: Batch | Packed) -> list[Batch]:
-        """The final batches of one yielded item: a collated batch, or a packed message of several
-        (unpacked), each through `source.finish`."""
+    def unpacked(self, item: Batch | Packed) -> list[Batch]:
+        """The collated (compact) batches of one yielded item: a batch, or a packed message of several."""
         # DataLoader's conversion and pinning turn the packed tuple into a list.
-        batches = unpack(item) if isinstance(item, (tuple, list)) else [item]
-        return [self.source.finish(b) for b in batches]
+        return unpack(item) if isinstance(item, (tuple, list)) else [item]
+
+    def finish(self, item: Batch | Packed) -> list[Batch]:
+        """The final batches of one yielded item, each through `source.finish`."""
+        return [self.source.finish(b) for b in self.unpacked(item)]
 
     def group_size(self) -> int:
         """Batches per message of a loader worker (`pack_batches`): about `PACK_BYTES` of them."""
@@ -731,17 +753,25 @@ class EpochLoader(DataLoader):
 
     `epoch_fn` returns the epoch to use (e.g. Lightning's `trainer.current_epoch`), or None
     to keep the dataset's own. The dataset yields whole batches (`batch_size=None` here);
-    workers send them collated (compact) and packed, and the main process finishes them.
+    workers send them collated (compact) and packed, and the main process unpacks them.
+    With `finish=True` (default) it also finishes them (`source.finish`: final dtypes and
+    shapes); with `finish=False` it yields the compact batches, for a consumer that finishes
+    them itself after moving them to its device (the DataModules' `on_after_batch_transfer`).
     """
 
-    def __init__(self, dataset: BlockDataset, epoch_fn: Callable[[], int | None] | None = None, **kwargs: Any) -> None:
+    def __init__(self, dataset: BlockDataset, epoch_fn: Callable[[], int | None] | None = None, finish: bool = True,
+                 **kwargs: Any) -> None:
         if dataset.batch_size is None or kwargs.setdefault("batch_size", None) is not None:
             raise ValueError("EpochLoader batches in the dataset: give BlockDataset a batch_size, not the loader")
         dataset.pack_batches = kwargs.get("num_workers", 0) > 0
         super().__init__(dataset, **kwargs)
         self.epoch_fn = epoch_fn
+        self.finish = finish
 
     def __iter__(self):  # noqa: ANN204 - DataLoader's own iterator type is private
         if self.epoch_fn is not None and (epoch := self.epoch_fn()) is not None:
             self.dataset.set_epoch(epoch)
-        return (batch for item in super().__iter__() for batch in self.dataset.finish(item))
+        items = super().__iter__()
+        if self.finish:
+            return (batch for item in items for batch in self.dataset.finish(item))
+        return (batch for item in items for batch in self.dataset.unpacked(item))

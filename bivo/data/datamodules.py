@@ -34,6 +34,18 @@ operation in every evaluation step is not. Loader workers are persistent; they l
 epoch from shared memory. Within a batch, rows come grouped by block (their order inside a
 batch carries no meaning). `in_memory=True` reads the group (and, for the generator, every
 frame's grids) into RAM once in `setup`, for small caches; batches are the same.
+
+## Compact batches, finished on the device
+
+The Trainer's loaders (`train_dataloader()` ... `predict_dataloader()`) send batches compact:
+arrays in their stored dtypes (uint8 grids), and the generator's frame grids once per frame
+of the batch with a per-row `grid_index` (a frame has several occluded rows). The
+DataModule's `on_after_batch_transfer` hook (Lightning calls it after moving the batch to the
+model's device) turns them into the batches documented on each class (`finish`), so the
+widening to float32 and the per-row copies happen on the GPU, and the loader moves about the
+bytes it decodes. A LightningModule always sees final batches. Outside a Trainer, use
+`dm.loader(split)`, whose batches are final (finished on the CPU in the loader), or call
+`dm.finish(batch)` on a compact one.
 """
 
 from __future__ import annotations
@@ -56,6 +68,7 @@ from bivo.data.blocks import (
     EpochLoader,
     Parts,
     as_float32,
+    empty_like_on,
     read_into,
     take,
 )
@@ -175,17 +188,30 @@ class _BlockDataModule(L.LightningDataModule, ABC):
         )
 
     def loader(self, split: str) -> EpochLoader:
-        """A loader of any split outside a Trainer (train is shuffled, the rest in row order)."""
-        return self._loader(split)
+        """A loader of any split outside a Trainer (train is shuffled, the rest in row order):
+        its batches are final (the dtypes and shapes documented on the class)."""
+        return self._loader(split, finish=True)
 
-    def _loader(self, split: str) -> EpochLoader:
+    def _loader(self, split: str, finish: bool = False) -> EpochLoader:
         return EpochLoader(
             self.dataset(split),
             epoch_fn=self._epoch if split == "train" else None,
+            finish=finish,
             num_workers=self.num_workers,
             persistent_workers=self.num_workers > 0,  # the epoch reaches them through shared memory
             pin_memory=torch.cuda.is_available(),
         )
+
+    def finish(self, batch: Batch) -> Batch:
+        """A compact batch of the Trainer's loaders -> the final batch, on the batch's device."""
+        self.setup()
+        assert self.source is not None
+        return self.source.finish(batch)
+
+    def on_after_batch_transfer(self, batch: Batch, dataloader_idx: int) -> Batch:
+        # The Trainer's loaders send compact batches (stored dtypes; the generator's grids once
+        # per frame); they are widened here, after the copy to the device (Lightning's hook).
+        return self.finish(batch)
 
     def train_dataloader(self) -> EpochLoader:
         return self._loader("train")
@@ -212,15 +238,19 @@ class DriverSensorDataModule(_BlockDataModule):
     `min_speed_mps` > 0 drops training/val/test samples whose driver moves slower than that
     (speed `hypot(vx, vy)` of `agents/state`, m/s); the count is in `stats["slow_dropped"]`.
     `predict` yields every drivers row in row order, unfiltered (for `bivo fuse`).
-    Blocks are `block_rows` rows (default `cache.block_rows("drivers")`, chunk-aligned; see
-    `ArraySource`); the shuffle buffer holds `shuffle_buffer_blocks` of them. Memory per
-    loader worker: about two buffers (kept for reuse), e.g. 2 x 4 x 65536 rows x ~0.75 kB = 400 MB at the
-    full nuScenes' chunking (a smaller `block_rows` such as 8192 cuts it, and lets more
-    workers share an epoch, at the cost of decoding the small per-row arrays' chunks again).
+    The small arrays `HELD` (`past_mask`, `pose_in_ego`, `frame`: 24 bytes per row) are read
+    into RAM in setup (72 MB for 3 million rows); `past` and `gt_ogm` are read per block.
+    Blocks are `block_rows` rows (default: the longest chunk of `past` and `gt_ogm`, 8192 rows
+    in bivo's caches, chunk-aligned; see `ArraySource`); the shuffle buffer holds
+    `shuffle_buffer_blocks` of them, so an epoch of several buffers reads the next one while
+    it batches the current one. Memory per loader worker: about two buffers (kept for reuse),
+    e.g. 2 x 4 x 8192 rows x ~0.7 kB = 46 MB.
     """
 
     interval = "driver"
     ARRAYS = ("past", "past_mask", "gt_ogm", "pose_in_ego", "frame")
+    #: Held in RAM from setup (24 bytes per row; their long chunks would set the block length).
+    HELD = ("past_mask", "pose_in_ego", "frame")
 
     def __init__(
         self,
@@ -250,6 +280,7 @@ class DriverSensorDataModule(_BlockDataModule):
             as_float=("gt_ogm",),
             block_rows=self.block_rows,
             storage_options=self.storage_options,
+            hold=self.HELD,
         )
         keep = np.ones(source.n_rows, bool)
         if self.min_speed_mps > 0 and source.n_rows:
@@ -312,8 +343,8 @@ class OccludedSource(BlockSource):
     def read_window(self, spans: Sequence[tuple[int, int]], empty: Empty = np.empty) -> Block:
         """The occluded rows of `spans` with the grids of their frames, each frame read once.
 
-        Grids are stored ready to widen: `road` clamped to 0/1, `obs_ogm` as twice the
-        occupancy probability (0 free, 2 occupied, 1 occluded), so `finish` is one cast each.
+        Grids stay as stored (road codes, obs_ogm codes); `finish` turns them into
+        probabilities on the batch's device.
         """
         frames = [(int(self.occ_frame[s]), int(self.occ_frame[e - 1]) + 1) for s, e in spans]
         f_off = np.cumsum([0] + [f1 - f0 for f0, f1 in frames])
@@ -340,12 +371,6 @@ class OccludedSource(BlockSource):
             for (f0, f1), off in zip(frames, f_off):
                 read_into(array, f0, f1, out[off : off + f1 - f0])
             shared[name] = out
-        np.minimum(shared["road"], 1, out=shared["road"])  # codes: 0 absent, > 0 present
-        obs = shared["obs_ogm"]  # codes 0 free, 1 occupied, 2 occluded -> 0, 2, 1 (2 x probability)
-        high = obs >> 1
-        obs &= 1
-        obs <<= 1
-        obs |= high
         return Block(rows, shared)  # rows["frame_local"] indexes the shared frame grids
 
     def row_nbytes(self) -> int:
@@ -359,35 +384,48 @@ class OccludedSource(BlockSource):
         def rows(name: str) -> torch.Tensor:
             return torch.from_numpy(take([(b.rows[name], i) for b, i in parts]))
 
+        # Each frame's grids once per batch (a frame has several rows), with each row's index into
+        # them: the loader moves the bytes it decoded, not one copy per row; `finish` expands.
+        frames, index, n = [], [], 0
+        for b, i in parts:
+            local, inverse = np.unique(b.rows["frame_local"][i], return_inverse=True)
+            frames.append((b, local))
+            index.append(inverse + n)
+            n += len(local)
+
         def grids(name: str) -> torch.Tensor:
-            return torch.from_numpy(take([(b.shared[name], b.rows["frame_local"][i]) for b, i in parts]))
+            return torch.from_numpy(take([(b.shared[name], local) for b, local in frames]))
 
         batch = {k: rows(k) for k in ("state", "future", "category", "frame", "row", "agent")}
-        batch["road"], batch["obs2"] = grids("road"), grids("obs_ogm")  # uint8 (0/1; 2 x probability) until finish
+        batch["grid_index"] = torch.from_numpy(np.concatenate(index).astype(np.int64))
+        batch["road_grids"], batch["obs_grids"] = grids("road"), grids("obs_ogm")  # stored uint8 codes
         if self.conditioning == "fused":
-            batch["cond"] = grids("ego_ogm")[:, None]
+            batch["cond_grids"] = grids("ego_ogm")
         return batch
 
     def finish(self, batch: Batch) -> Batch:
+        """Final tensors on the batch's device: per-row float32 grids from the batch's frames."""
         state, future = batch.pop("state"), batch.pop("future")
         traj_state = torch.cat([state[:, None], future], dim=1)
-        obs2 = batch.pop("obs2")
+        index = batch.pop("grid_index")
 
-        def probability() -> torch.Tensor:  # 0 free, 1 occupied, 0.5 occluded; one pass
-            return torch.mul(obs2, 0.5, out=torch.empty(obs2.shape, dtype=torch.float32, pin_memory=obs2.is_pinned()))
+        def per_row(grids: torch.Tensor) -> torch.Tensor:  # the batch's frames [F, ...] -> float32 [B, ...]
+            out = empty_like_on(grids, (len(index), *grids.shape[1:]))
+            return torch.index_select(as_float32(grids), 0, index, out=out)
 
-        obs = probability()
+        codes = batch.pop("obs_grids")
+        obs = per_row(torch.as_tensor(OBS_PROBABILITY, device=codes.device)[codes.long()])  # 0, 1; 0.5 occluded
         if self.conditioning == "fused":
-            batch["cond"] = as_float32(batch["cond"])
+            batch["cond"] = per_row(batch.pop("cond_grids"))[:, None]
         elif self.conditioning == "obs":
-            batch["cond"] = probability()[:, None]
+            batch["cond"] = obs[:, None].clone()
         elif self.conditioning == "none":
-            batch["cond"] = torch.zeros((len(obs), 1, *obs.shape[1:]), dtype=torch.float32)
+            batch["cond"] = torch.zeros((len(obs), 1, *obs.shape[1:]), dtype=torch.float32, device=obs.device)
         batch.update(
             traj=traj_state[..., :2].contiguous(),
             traj_state=traj_state,
             category=batch["category"].long(),
-            road=as_float32(batch["road"]),
+            road=per_row(batch.pop("road_grids").clamp_(max=1)),  # codes: 0 absent, > 0 present
             obs=obs,
         )
         return batch

@@ -108,6 +108,7 @@ def evaluate_driver_sensor(cache_path: str | Path, out_dir: str | Path, split: s
             results["metrics"][f"{region}/{name}"] = {
                 "accuracy": M.accuracy(p, gt, mask), "mse": M.mse(p, gt, mask),
                 "image_similarity_m": float(np.mean(psi)) if psi else float("nan")}
+    results["reliability"] = {"near drivers": M.reliability(fused, gt, near)}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "driver_sensor.json").write_text(json.dumps(results, indent=2))
@@ -118,7 +119,10 @@ def evaluate_driver_sensor(cache_path: str | Path, out_dir: str | Path, split: s
             region, name = key.split("/")
             wr.writerow([region, name, f"{m['accuracy']:.4f}", f"{m['mse']:.4f}", f"{m['image_similarity_m']:.3f}"])
     _figure(out / "driver_sensor.png", obs, fused, gt, near, c.ego_grid, n_examples)
-    results["files"] = [str(out / n) for n in ("driver_sensor.json", "driver_sensor.csv", "driver_sensor.png")]
+    _reliability_figure(out / "driver_sensor_reliability.png", results["reliability"]["near drivers"],
+                        base_rates["near drivers"])
+    results["files"] = [str(out / n) for n in ("driver_sensor.json", "driver_sensor.csv", "driver_sensor.png",
+                                               "driver_sensor_reliability.png")]
     return results
 
 
@@ -130,7 +134,40 @@ def format_table(results: dict) -> str:
     for key, m in results["metrics"].items():
         region, name = key.split("/")
         lines.append(f"{region:<14}{name:<18}{m['accuracy']:>10.4f}{m['mse']:>9.4f}{m['image_similarity_m']:>10.2f}")
+    bins = [b for b in results.get("reliability", {}).get("near drivers", []) if b["cells"]]
+    if bins:
+        lines.append("reliability of the fused map near drivers (P bin: cells, mean P, truly occupied):")
+        lines += [f"  [{b['lo']:.2f}, {b['hi']:.2f}){b['cells']:>10}{b['mean_p']:>8.3f}{b['rate']:>8.3f}" for b in bins]
+        best = max(bins, key=lambda b: b["rate"])
+        if best["rate"] <= 0.5:
+            lines.append(f"  no bin is more often occupied than free (highest {best['rate']:.3f}): in every bin, "
+                         "calling the cells free is the most accurate decision, so on accuracy the base rate "
+                         "(all free) is the best these probabilities allow")
     return "\n".join(lines)
+
+
+def _reliability_figure(path: Path, bins: list[dict], base_rate: float) -> None:
+    """Reliability diagram: fraction truly occupied against mean P per bin (near drivers)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    full = [b for b in bins if b["cells"]]
+    fig, (ax, hx) = plt.subplots(1, 2, figsize=(9, 3.8))
+    ax.plot([0, 1], [0, 1], color="0.6", ls="--", lw=1, label="calibrated")
+    ax.axhline(0.5, color="tab:red", lw=0.8, ls=":", label="more often occupied than free")
+    ax.axhline(base_rate, color="tab:green", lw=0.8, label=f"base rate {base_rate:.3f}")
+    ax.plot([b["mean_p"] for b in full], [b["rate"] for b in full], marker="o", color="tab:blue", label="fused M_ego")
+    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="mean fused P(occupied) in bin", ylabel="fraction truly occupied",
+           title="reliability, occluded cells near drivers")
+    ax.legend(fontsize=7, loc="upper left")
+    hx.bar(range(len(full)), [b["cells"] for b in full], color="tab:blue")
+    hx.set_xticks(range(len(full)), [f"{b['lo']:.2f}" for b in full], rotation=60, fontsize=7)
+    hx.set(yscale="log", xlabel="bin (lower edge of P)", ylabel="cells", title="cells per bin")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _figure(path: Path, obs, fused, gt, near, grid, n: int) -> None:

@@ -278,6 +278,7 @@ def laplace_nll(x: Tensor, mu: Tensor, log_b: Tensor) -> Tensor:
 
 
 MOTION_NLL = {"gaussian": gaussian_nll, "laplace": laplace_nll}
+LR_SCHEDULES = ("constant", "cosine")
 
 
 class TrajectoryGenerator(L.LightningModule):
@@ -293,16 +294,20 @@ class TrajectoryGenerator(L.LightningModule):
         ego_grid: the ego grid's resolution_m, x_min, x_max, y_min, y_max (metres); must equal the
             cache's (checked when fitting). Default: `bivo.data.grid.ego_grid()`.
         motion_likelihood: "laplace" or "gaussian": the family of each step displacement's density.
+        lr_schedule: "constant" (the paper's Adam) or "cosine" (annealed to 0 over the fit, per step).
     """
 
     def __init__(self, conditioning: str = "fused", codes: int = 64, code_dim: int = 16, hidden: int = 256,
                  feat: int = 256, lr: float = 3e-4, commitment: float = 0.25, road_channels: int = 8,
-                 ego_grid: dict[str, float] | None = None, motion_likelihood: str = "laplace"):
+                 ego_grid: dict[str, float] | None = None, motion_likelihood: str = "laplace",
+                 lr_schedule: str = "constant"):
         super().__init__()
         if conditioning not in ("fused", "obs", "none"):
             raise ValueError(f"conditioning must be fused, obs or none, got {conditioning!r}")
         if motion_likelihood not in MOTION_NLL:
             raise ValueError(f"motion_likelihood must be one of {', '.join(MOTION_NLL)}, got {motion_likelihood!r}")
+        if lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {lr_schedule!r}")
         grid = GridSpec(**ego_grid) if ego_grid else default_ego_grid()
         self.save_hyperparameters()
         self.hparams["ego_grid"] = grid_dict(grid)  # recorded in full in every checkpoint
@@ -400,7 +405,16 @@ class TrajectoryGenerator(L.LightningModule):
         self._eval(batch, "test")
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
+        opt = torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
+        if self.hparams.get("lr_schedule", "constant") == "constant":
+            return opt
+        total = self.trainer.estimated_stepping_batches
+        if not math.isfinite(total) or total < 1:
+            raise ValueError("lr_schedule 'cosine' needs a known number of steps (set --trainer.max_epochs "
+                             "or --trainer.max_steps)")
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total)))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
 def grid_dict(g: GridSpec) -> dict[str, float]:
@@ -413,9 +427,9 @@ class BiVOGenerator(TrajectoryGenerator):
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
                  commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace"):
+                 motion_likelihood: str = "laplace", lr_schedule: str = "constant"):
         super().__init__("fused", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
-                         motion_likelihood)
+                         motion_likelihood, lr_schedule)
 
 
 class TrajectoryCVAE(TrajectoryGenerator):
@@ -423,9 +437,9 @@ class TrajectoryCVAE(TrajectoryGenerator):
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
                  commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace"):
+                 motion_likelihood: str = "laplace", lr_schedule: str = "constant"):
         super().__init__("obs", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
-                         motion_likelihood)
+                         motion_likelihood, lr_schedule)
 
 
 class SimpleCVAE(TrajectoryGenerator):
@@ -433,9 +447,9 @@ class SimpleCVAE(TrajectoryGenerator):
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
                  commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace"):
+                 motion_likelihood: str = "laplace", lr_schedule: str = "constant"):
         super().__init__("none", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
-                         motion_likelihood)
+                         motion_likelihood, lr_schedule)
 
 
 def sample_from_model(model: TrajectoryGenerator, road: Tensor, cond: Tensor, obs: Tensor, cell_to_frame: Tensor,
