@@ -21,6 +21,8 @@ def add_parser(sub) -> None:
     el.add_argument("--lr", type=float, default=None,
                     help="Adam learning rate (default 1e-3, bivo.models.eval_elbo.DEFAULT_LR; the paper's 3e-4 "
                     "needs about 3x the epochs)")
+    el.add_argument("--lr-schedule", default="constant", choices=["constant", "cosine"],
+                    help="constant (the paper's Adam) or cosine (annealed to 0 over the training, per step)")
     el.add_argument("--split", default="test", choices=["val", "test"], help="split of the test column")
     el.add_argument("--quiet", action="store_true")
     el.set_defaults(run=run_elbo)
@@ -35,6 +37,7 @@ def add_parser(sub) -> None:
                     "(default count: expected occluded vehicles per frame; see bivo.plan.methods.estimate_pi_e)")
     pl.add_argument("--no-upper-bound", action="store_true",
                     help="leave out the extra row planning with the true occluded vehicles as samples")
+    pl.add_argument("--quiet", action="store_true", help="no progress lines (on stderr)")
     pl.set_defaults(run=run_plan)
 
 
@@ -52,7 +55,7 @@ def run_elbo(args) -> int:
 
     res = evaluate_elbo(args.cache, args.out, seeds=tuple(args.seeds), max_epochs=args.epochs,
                         progress=not args.quiet, eval_split=args.split,
-                        lr=DEFAULT_LR if args.lr is None else args.lr)
+                        lr=DEFAULT_LR if args.lr is None else args.lr, lr_schedule=args.lr_schedule)
     print(format_table(res))
     print("wrote " + ", ".join(res["files"]))
     return 0
@@ -109,7 +112,7 @@ def run_plan(args) -> int:
     from bivo.plan.report import format_table
 
     methods = plan_methods(args.cache, args.artifacts, args.samples, args.pi_e, not args.no_upper_bound)
-    res = evaluate(args.cache, methods, args.out, split=args.split)
+    res = evaluate(args.cache, methods, args.out, split=args.split, progress=not args.quiet)
     print(format_table(res))
     print(f"wrote {args.out}/plan_results.json, plan_results.csv and figures/")
     return 0

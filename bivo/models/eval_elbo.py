@@ -54,28 +54,30 @@ def _mean_neg_elbo(model: TrajectoryGenerator, loader) -> tuple[float, float]:
     return total / max(n, 1), start / max(n, 1)
 
 
-def _training_record(cache: str, seed: int, max_epochs: int, batch_size: int, lr: float) -> dict:
+def _training_record(cache: str, seed: int, max_epochs: int, batch_size: int, lr: float,
+                     lr_schedule: str = "constant") -> dict:
     """What a checkpoint of this table was trained with; a saved one is reused only if it matches."""
     c = open_cache(cache)
     return {"format": GENERATOR_FORMAT, "seed": seed, "max_epochs": max_epochs, "batch_size": batch_size, "lr": lr,
+            "lr_schedule": lr_schedule,
             "cache_config_hash": c.attrs.get("config_hash"),
             "fused_checkpoint": c.fused.attrs.get("checkpoint_sha256") if c.fused is not None else None,
             "fusion": c.fused.attrs.get("fusion") if c.fused is not None else None}
 
 
 def train_or_load(name: str, cache: str, seed: int, out: Path, max_epochs: int, batch_size: int,
-                  progress: bool, lr: float = DEFAULT_LR) -> TrajectoryGenerator:
+                  progress: bool, lr: float = DEFAULT_LR, lr_schedule: str = "constant") -> TrajectoryGenerator:
     """The model of `name` for `seed`: loaded from OUT/checkpoints when it was trained with the
     same settings on the same cache (and fused map), else trained and saved there."""
     cls, cond, _ = MODELS[name]
     ckpt = out / "checkpoints" / f"{name}-seed{seed}.ckpt"
-    record = _training_record(cache, seed, max_epochs, batch_size, lr)
+    record = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule)
     if ckpt.is_file():
         saved = torch.load(str(ckpt), map_location="cpu", weights_only=False).get("hyper_parameters", {})
         if saved.get("_trained_with") == record:
             return cls.load_from_checkpoint(str(ckpt), map_location="cpu")
     L.seed_everything(seed, workers=True, verbose=False)
-    model = cls(lr=lr)
+    model = cls(lr=lr, lr_schedule=lr_schedule)
     dm = GeneratorDataModule(cache, batch_size=batch_size, conditioning=cond, seed=seed)
     trainer = L.Trainer(max_epochs=max_epochs, accelerator="cpu", devices=1, logger=L.pytorch.loggers.CSVLogger(
         str(out / "runs"), name=f"{name}-seed{seed}"), enable_checkpointing=False, enable_progress_bar=progress,
@@ -91,7 +93,7 @@ def train_or_load(name: str, cache: str, seed: int, out: Path, max_epochs: int, 
 
 def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...] = (0, 1, 2), max_epochs: int = 5,
                   batch_size: int = 128, models: tuple[str, ...] = tuple(MODELS), progress: bool = True,
-                  eval_split: str = "test", lr: float = DEFAULT_LR) -> dict:
+                  eval_split: str = "test", lr: float = DEFAULT_LR, lr_schedule: str = "constant") -> dict:
     """Trains or loads each model per seed, computes Table I; returns the results dict.
 
     The "test" column is computed on `eval_split` (the DataModules' test split by default).
@@ -109,7 +111,7 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
     trained: dict[str, TrajectoryGenerator] = {}
     for name in models:
         for seed in seeds:
-            model = train_or_load(name, str(cache), seed, out, max_epochs, batch_size, progress, lr)
+            model = train_or_load(name, str(cache), seed, out, max_epochs, batch_size, progress, lr, lr_schedule)
             dm = GeneratorDataModule(str(cache), batch_size=256, conditioning=MODELS[name][1], seed=seed)
             dm.setup("fit")
             per[name]["train"].append(_mean_neg_elbo(model, dm.loader("train"))[0])
@@ -125,7 +127,8 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
             row[split] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0,
                           "per_seed": v.tolist()}
         table[name] = row
-    results = {"cache": str(cache), "seeds": list(seeds), "max_epochs": max_epochs, "lr": lr, "batch_size": batch_size,
+    results = {"cache": str(cache), "seeds": list(seeds), "max_epochs": max_epochs, "lr": lr,
+               "lr_schedule": lr_schedule, "batch_size": batch_size,
                "unit": "nats per trajectory",
                "test_split": eval_split, "table": table}
     (out / "elbo.json").write_text(json.dumps(results, indent=2))

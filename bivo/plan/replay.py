@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -589,7 +590,8 @@ def run_open_loop(
                     data["samples"][m.name] = subsample_samples(sx, sm, config.max_plot_samples)
             figure_frames[s] = data
         if progress:
-            print(f"open loop: batch {bi + 1}/{len(batches)} ({len(local)} frames), {time.perf_counter() - t0:.1f} s")
+            print(f"open loop: batch {bi + 1}/{len(batches)} ({len(local)} frames), {time.perf_counter() - t0:.1f} s",
+                  file=sys.stderr, flush=True)
     local = np.concatenate(local_all) if local_all else np.zeros(0, np.int64)
 
     def cat(name, key):
@@ -744,7 +746,8 @@ def run_closed_loop(
                     state[s] = logged.ego_now[a + i + 1].copy()
                 executed[s].append(states_to_world(state[s], pose[s]))
         if progress:
-            print(f"closed loop {name}: scenes {bi + 1}-{bi + len(group)}, {time.perf_counter() - t0:.1f} s")
+            print(f"closed loop {name}: scenes {bi + 1}-{bi + len(group)}, {time.perf_counter() - t0:.1f} s",
+                  file=sys.stderr, flush=True)
     # Hindsight cost of every executed 11-state window, in the ego frame where it starts.
     window_cost, window_terms = [], []
     for s in scenes:
