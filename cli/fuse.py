@@ -15,6 +15,12 @@ def add_parser(sub) -> None:
     p.add_argument("--checkpoint", required=True, help="a DriverSensor checkpoint (.ckpt) from bivo fit")
     p.add_argument("--evidence", type=float, default=FusionConfig().evidence,
                    help="mass a driver's prediction carries (default 0.95; the rest is ignorance)")
+    p.add_argument("--driver-rate", type=float, default=None,
+                   help="the DriverSensor's mean P(occupied) r (default: estimated on the training split; set it "
+                        "to reuse another cache's fusion, e.g. the one the generators were trained on)")
+    p.add_argument("--cell-rate", type=float, default=None,
+                   help="prior P(occupied) of an ego-occluded cell inside a driver grid (default: the training "
+                        "split's rate)")
     p.add_argument("--overwrite", action="store_true", help="replace fused/ from another checkpoint")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -26,7 +32,10 @@ def run(args) -> int:
 
     if not 0.0 < args.evidence <= 1.0:
         raise BivoError(f"--evidence must be in (0, 1], got {args.evidence}")
-    attrs = fuse_cache(args.cache, args.checkpoint, FusionConfig(evidence=args.evidence), overwrite=args.overwrite,
-                       progress=not args.quiet)
+    for flag, v in (("--driver-rate", args.driver_rate), ("--cell-rate", args.cell_rate)):
+        if v is not None and not 0.0 < v < 1.0:
+            raise BivoError(f"{flag} must be in (0, 1), got {v}")
+    cfg = FusionConfig(evidence=args.evidence, driver_rate=args.driver_rate, cell_rate=args.cell_rate)
+    attrs = fuse_cache(args.cache, args.checkpoint, cfg, overwrite=args.overwrite, progress=not args.quiet)
     print(json.dumps({k: attrs[k] for k in ("checkpoint_name", "checkpoint_sha256", "fusion", "complete")}))
     return 0
