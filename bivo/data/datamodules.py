@@ -374,6 +374,8 @@ class OccludedSource(BlockSource):
         return Block(rows, shared)  # rows["frame_local"] indexes the shared frame grids
 
     def row_nbytes(self) -> int:
+        # An upper bound: it counts a frame's grids for every row, while a collated batch holds
+        # them once per frame, so worker messages carry a few batches fewer than PACK_BYTES allows.
         arrays = [self.array("agents/future"), self.array("frames/road"), self.array("frames/obs_ogm")]
         if self.conditioning == "fused":
             arrays.append(self.array("fused/ego_ogm"))
