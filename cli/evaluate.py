@@ -23,6 +23,9 @@ def add_parser(sub) -> None:
                     "needs about 3x the epochs)")
     el.add_argument("--lr-schedule", default="constant", choices=["constant", "cosine"],
                     help="constant (the paper's Adam) or cosine (annealed to 0 over the training, per step)")
+    el.add_argument("--motion-map", default="observed", choices=["observed", "full"],
+                    help="what of the map the motion level reads: observed (default; the ego's own observation "
+                    "in it) or full (the whole map, as the start does)")
     el.add_argument("--split", default="test", choices=["val", "test"], help="split of the test column")
     el.add_argument("--quiet", action="store_true")
     el.set_defaults(run=run_elbo)
@@ -55,7 +58,8 @@ def run_elbo(args) -> int:
 
     res = evaluate_elbo(args.cache, args.out, seeds=tuple(args.seeds), max_epochs=args.epochs,
                         progress=not args.quiet, eval_split=args.split,
-                        lr=DEFAULT_LR if args.lr is None else args.lr, lr_schedule=args.lr_schedule)
+                        lr=DEFAULT_LR if args.lr is None else args.lr, lr_schedule=args.lr_schedule,
+                        motion_map=args.motion_map)
     print(format_table(res))
     print("wrote " + ", ".join(res["files"]))
     return 0

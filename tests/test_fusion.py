@@ -269,9 +269,9 @@ def test_total_conflict_gives_no_nan():
     out = fuse(occluded(), const(1.0, 0.8, 0.0), [ORIGIN] * 3, None, EGO, DRV, cfg)
     assert out[CELL].item() == 0.5
     # Certain vs uncertain, e = 1: m1 = (1, 0, 0), m2 (p = 0.5) = (0.5, 0.5, 0); K = 0.5,
-    # m(O) = (1*0 + 0*0.5 + 1*0.5) / 0.5 = 1 -> P = 1.
+    # m(O) = (1*0 + 0*0.5 + 1*0.5) / 0.5 = 1 -> P = 1, kept just below 1 (an occluded cell).
     out = fuse(occluded(), const(1.0, 0.5), [ORIGIN, ORIGIN], None, EGO, DRV, cfg)
-    assert out[CELL].item() == 1.0
+    assert out[CELL].item() == pytest.approx(1.0, abs=2e-6) and out[CELL].item() < 1.0
     # Fully uncovered cells stay 0.5 at e = 1 too (no 0 * log 0).
     assert out[0, 0].item() == 0.5
     many = combine_all(t([[1.0], [0.5], [0.0]]), t([[0.0], [0.5], [1.0]]), t([[0.0], [0.0], [0.0]]))
@@ -455,3 +455,17 @@ def test_cuda_matches_cpu():
     gpu = fuse(obs.cuda(), probs.cuda(), poses.cuda(), frame.cuda(), EGO, DRV, PAS)
     assert gpu.device.type == "cuda"
     torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-5, rtol=0)
+
+
+def test_occluded_cells_never_read_as_seen():
+    # Twelve certain drivers: P would round to exactly 1 (or reach 0 at e = 1) in float32; an
+    # occluded cell must stay strictly inside (0, 1), which is how the generators tell it from seen.
+    from bivo.models.fusion import FUSED_MIN
+
+    for p, e in ((1.0, 0.95), (0.0, 1.0), (1.0, 1.0)):
+        cfg = FusionConfig(evidence=e, driver_rate=0.06, cell_rate=0.04)
+        out = fuse(occluded(), const(*[p] * 12), [ORIGIN] * 12, None, EGO, DRV, cfg)
+        lo, hi = torch.tensor([FUSED_MIN, 1.0 - FUSED_MIN], dtype=torch.float32).tolist()
+        assert lo <= out[CELL].item() <= hi
+        assert 0.0 < out[CELL].item() < 1.0
+        assert (out[CELL].item() > 0.5) == (p == 1.0)

@@ -30,28 +30,38 @@ def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior(likelihood):
     m = BiVOGenerator(codes=8, code_dim=4, hidden=32, feat=32, motion_likelihood=likelihood).eval()
     net = m.net
     with torch.no_grad():  # the start head starts uniform (zeros): give it weights to check
-        for conv in (net.context.start_local, *net.context.start_maps):
+        for conv in (net.start.start_local, *net.start.start_maps):
             conv.weight.normal_(0.0, 0.05)
             conv.bias.normal_(0.0, 0.05)
     b = _batch()
+    b["cond"][:, :, :40] = (b["cond"][:, :, :40] > 0.5).float()  # the top half seen by the ego (0 or 1)
     got = m.neg_elbo(b)
     g = ego_grid()
     x_all = b["traj"]
-    for i in range(len(got)):
-        road, cond = b["road"][i:i + 1], b["cond"][i:i + 1]
+
+    def channels(cond):
         unknown = ((cond > 0) & (cond < 1)).float()
         covered = unknown * (cond != 0.5).float()
         log_odds = unknown * torch.log(cond.clamp(1e-3, 1 - 1e-3) / (1 - cond.clamp(1e-3, 1 - 1e-3)))
-        inp = torch.cat([road, cond, unknown, covered, log_odds], 1)
-        f1 = torch.relu(net.context.down[0](inp))
+        return torch.cat([cond, unknown, covered, log_odds], 1)
+
+    for i in range(len(got)):
+        road, cond = b["road"][i:i + 1], b["cond"][i:i + 1]
+        # "where" reads the whole map; "how" only what the ego itself sees (unknown cells as 0.5).
+        inp = torch.cat([road, channels(cond)], 1)
+        seen = torch.where((cond > 0) & (cond < 1), torch.full_like(cond, 0.5), cond)
+        inp_how = torch.cat([road, channels(seen)], 1)
+        f1 = torch.relu(net.context.down[0](inp_how))
         f2 = torch.relu(net.context.down[1](f1))
-        c, _, _ = net.context(inp)
+        c, _ = net.context(inp_how)
+        w1 = torch.relu(net.start.down[0](inp))
+        w2 = torch.relu(net.start.down[1](w1))
         x = x_all[i]
         # The start cell by hand: row from the top (y_max), column from the left (x_min), 1 m cells.
         row, col = int((g.y_max - x[0, 1].item()) // 1.0), int((x[0, 0].item() - g.x_min) // 1.0)
-        logit_map = (net.context.start_local(inp)[0, 0]
-                     + net.context.start_maps[0](f1)[0, 0].repeat_interleave(2, 0).repeat_interleave(2, 1)
-                     + net.context.start_maps[1](f2)[0, 0].repeat_interleave(4, 0).repeat_interleave(4, 1))
+        logit_map = (net.start.start_local(inp)[0, 0]
+                     + net.start.start_maps[0](w1)[0, 0].repeat_interleave(2, 0).repeat_interleave(2, 1)
+                     + net.start.start_maps[1](w2)[0, 0].repeat_interleave(4, 0).repeat_interleave(4, 1))
         log_cell = torch.log_softmax(30.0 * logit_map.flatten(), 0)[row * 80 + col]
         hs = torch.cat([f1[0, :, row // 2, col // 2], f2[0, :, row // 4, col // 4]])
         local = torch.cat([hs, x[0] / 20.0])
@@ -79,7 +89,7 @@ def test_sampler_draws_start_cells_from_the_start_distribution():
     torch.manual_seed(0)
     m = TrajectoryCVAE(codes=4, hidden=16, feat=16).eval()
     with torch.no_grad():
-        for conv in (m.net.context.start_local, *m.net.context.start_maps):
+        for conv in (m.net.start.start_local, *m.net.start.start_maps):
             conv.weight.zero_()
             conv.bias.zero_()
     b = _batch(1)
@@ -101,11 +111,59 @@ def test_sampler_draws_start_cells_from_the_start_distribution():
 def test_simple_cvae_ignores_the_map_and_the_others_do_not():
     torch.manual_seed(0)
     b = _batch()
-    b2 = dict(b, cond=torch.rand_like(b["cond"]))
+    b["cond"] = (b["cond"] > 0.5).float()  # seen cells (0 or 1): the motion reads them too
+    b2 = dict(b, cond=(torch.rand_like(b["cond"]) > 0.5).float())
     s = SimpleCVAE(hidden=32, feat=32).eval()
     torch.testing.assert_close(s.neg_elbo(b), s.neg_elbo(b2))
     t = TrajectoryCVAE(hidden=32, feat=32).eval()
     assert not torch.allclose(t.neg_elbo(b), t.neg_elbo(b2))
+
+
+def test_the_drivers_evidence_reaches_the_start_and_not_the_motion():
+    torch.manual_seed(0)
+    b = _batch()
+    b["cond"][:, :, :40] = (b["cond"][:, :, :40] > 0.5).float()  # seen cells: 0 or 1; the rest unknown
+    for motion_map in ("observed", "full"):
+        m = BiVOGenerator(hidden=32, feat=32, motion_map=motion_map).eval()
+        with torch.no_grad():
+            for conv in (m.net.start.start_local, *m.net.start.start_maps):
+                conv.weight.normal_(0.0, 0.05)
+        cond = b["cond"].clone().requires_grad_(True)
+        out = m.losses(dict(b, cond=cond))
+        unknown = (b["cond"] > 0) & (b["cond"] < 1)
+        g_start, = torch.autograd.grad(out["start_nll"], cond, retain_graph=True)
+        g_how, = torch.autograd.grad(out["motion_nll"] + out["prior_nll"], cond)
+        assert g_start[unknown].abs().max() > 0
+        if motion_map == "observed":
+            assert torch.count_nonzero(g_how[unknown]) == 0  # fused values in unknown cells: "where" only
+        else:
+            assert g_how[unknown].abs().max() > 0
+
+
+def test_bivo_and_the_trajectory_cvae_learn_the_same_motion_from_the_same_seed():
+    """M_ego and M_obs differ only in unknown cells, which reach only the start head: with the same
+    seed and batches, the two models' "how" levels stay bit for bit equal through training."""
+    batches = []
+    for s in range(4):
+        b = _batch(16, seed=s)
+        seen = b["cond"] < 0.7
+        b["cond"] = torch.where(seen, (b["cond"] > 0.35).float(), b["cond"])  # M_ego: fused values in unknown cells
+        b["obs"] = torch.where(seen, b["cond"], torch.full_like(b["cond"], 0.5))  # M_obs: 0.5 there
+        batches.append(b)
+    models = {}
+    for cls, key in ((BiVOGenerator, "cond"), (TrajectoryCVAE, "obs")):
+        torch.manual_seed(0)
+        m = cls(codes=8, hidden=32, feat=32)
+        opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+        for b in batches * 3:
+            opt.zero_grad()
+            m.losses(dict(b, cond=b[key]))["loss"].backward()
+            opt.step()
+        models[key] = m
+    bivo, traj = (dict(models[k].net.named_parameters()) for k in ("cond", "obs"))
+    how = [n for n in bivo if not n.startswith("start.")]
+    assert how and all(torch.equal(bivo[n], traj[n]) for n in how)
+    assert not torch.equal(bivo["start.start_local.weight"], traj["start.start_local.weight"])
 
 
 def test_training_lowers_the_bound():
@@ -216,6 +274,14 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
         v = np.array(row["test"]["per_seed"])
         assert len(v) == 2 and np.isfinite(v).all()
         assert row["test"]["se"] == pytest.approx(v.std(ddof=1) / np.sqrt(2))
+    # Same seed, same motion: BiVO and the Trajectory CVAE differ only in the start term.
+    bivo, traj = (np.subtract(table[m]["test"]["per_seed"], table[m]["test_start"]["per_seed"])
+                  for m in ("generator", "traj-cvae"))
+    np.testing.assert_allclose(bivo, traj, rtol=0, atol=1e-4)
+    gap = res["gaps"]["generator - traj-cvae"]
+    d = np.subtract(table["generator"]["test"]["per_seed"], table["traj-cvae"]["test"]["per_seed"])
+    assert gap["test"]["mean"] == pytest.approx(d.mean()) and gap["test"]["se"] == pytest.approx(d.std(ddof=1) / 2**0.5)
+    assert "BiVO - Trajectory CVAE" in format_table(res)
     assert (tmp_path / "ev" / "elbo.png").stat().st_size > 10_000
     assert "BiVO" in format_table(res)
     # The "where" column, independently: -log softmax(start logits)[start cell] over the split.

@@ -31,7 +31,7 @@ from bivo.models.generator import BiVOGenerator, SimpleCVAE, TrajectoryCVAE, Tra
 #: needs about 3x the epochs to reach the same bound; on a CPU budget 1e-3 converges in a few.
 DEFAULT_LR = 1e-3
 #: Bumped when the generator's networks change, so that older saved checkpoints are retrained.
-GENERATOR_FORMAT = 5
+GENERATOR_FORMAT = 6
 
 MODELS: dict[str, tuple[type[TrajectoryGenerator], str, str]] = {
     "generator": (BiVOGenerator, "fused", "BiVO"),
@@ -55,29 +55,30 @@ def _mean_neg_elbo(model: TrajectoryGenerator, loader) -> tuple[float, float]:
 
 
 def _training_record(cache: str, seed: int, max_epochs: int, batch_size: int, lr: float,
-                     lr_schedule: str = "constant") -> dict:
+                     lr_schedule: str = "constant", motion_map: str = "observed") -> dict:
     """What a checkpoint of this table was trained with; a saved one is reused only if it matches."""
     c = open_cache(cache)
     return {"format": GENERATOR_FORMAT, "seed": seed, "max_epochs": max_epochs, "batch_size": batch_size, "lr": lr,
-            "lr_schedule": lr_schedule,
+            "lr_schedule": lr_schedule, "motion_map": motion_map,
             "cache_config_hash": c.attrs.get("config_hash"),
             "fused_checkpoint": c.fused.attrs.get("checkpoint_sha256") if c.fused is not None else None,
             "fusion": c.fused.attrs.get("fusion") if c.fused is not None else None}
 
 
 def train_or_load(name: str, cache: str, seed: int, out: Path, max_epochs: int, batch_size: int,
-                  progress: bool, lr: float = DEFAULT_LR, lr_schedule: str = "constant") -> TrajectoryGenerator:
+                  progress: bool, lr: float = DEFAULT_LR, lr_schedule: str = "constant",
+                  motion_map: str = "observed") -> TrajectoryGenerator:
     """The model of `name` for `seed`: loaded from OUT/checkpoints when it was trained with the
     same settings on the same cache (and fused map), else trained and saved there."""
     cls, cond, _ = MODELS[name]
     ckpt = out / "checkpoints" / f"{name}-seed{seed}.ckpt"
-    record = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule)
+    record = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule, motion_map)
     if ckpt.is_file():
         saved = torch.load(str(ckpt), map_location="cpu", weights_only=False).get("hyper_parameters", {})
         if saved.get("_trained_with") == record:
             return cls.load_from_checkpoint(str(ckpt), map_location="cpu")
     L.seed_everything(seed, workers=True, verbose=False)
-    model = cls(lr=lr, lr_schedule=lr_schedule)
+    model = cls(lr=lr, lr_schedule=lr_schedule, motion_map=motion_map)
     dm = GeneratorDataModule(cache, batch_size=batch_size, conditioning=cond, seed=seed)
     trainer = L.Trainer(max_epochs=max_epochs, accelerator="cpu", devices=1, logger=L.pytorch.loggers.CSVLogger(
         str(out / "runs"), name=f"{name}-seed{seed}"), enable_checkpointing=False, enable_progress_bar=progress,
@@ -93,7 +94,8 @@ def train_or_load(name: str, cache: str, seed: int, out: Path, max_epochs: int, 
 
 def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...] = (0, 1, 2), max_epochs: int = 5,
                   batch_size: int = 128, models: tuple[str, ...] = tuple(MODELS), progress: bool = True,
-                  eval_split: str = "test", lr: float = DEFAULT_LR, lr_schedule: str = "constant") -> dict:
+                  eval_split: str = "test", lr: float = DEFAULT_LR, lr_schedule: str = "constant",
+                  motion_map: str = "observed") -> dict:
     """Trains or loads each model per seed, computes Table I; returns the results dict.
 
     The "test" column is computed on `eval_split` (the DataModules' test split by default).
@@ -111,7 +113,8 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
     trained: dict[str, TrajectoryGenerator] = {}
     for name in models:
         for seed in seeds:
-            model = train_or_load(name, str(cache), seed, out, max_epochs, batch_size, progress, lr, lr_schedule)
+            model = train_or_load(name, str(cache), seed, out, max_epochs, batch_size, progress, lr, lr_schedule,
+                                  motion_map)
             dm = GeneratorDataModule(str(cache), batch_size=256, conditioning=MODELS[name][1], seed=seed)
             dm.setup("fit")
             per[name]["train"].append(_mean_neg_elbo(model, dm.loader("train"))[0])
@@ -128,7 +131,8 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
                           "per_seed": v.tolist()}
         table[name] = row
     results = {"cache": str(cache), "seeds": list(seeds), "max_epochs": max_epochs, "lr": lr,
-               "lr_schedule": lr_schedule, "batch_size": batch_size,
+               "gaps": paired_gaps(table),
+               "lr_schedule": lr_schedule, "motion_map": motion_map, "batch_size": batch_size,
                "unit": "nats per trajectory",
                "test_split": eval_split, "table": table}
     (out / "elbo.json").write_text(json.dumps(results, indent=2))
@@ -143,6 +147,28 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
     return results
 
 
+#: The gaps Table I is read for: each model against the next, in the paper's order.
+GAPS = (("generator", "traj-cvae"), ("traj-cvae", "simple-cvae"))
+
+
+def paired_gaps(table: dict) -> dict:
+    """Per pair of `GAPS` present in `table`: mean and standard error of the per-seed difference
+    of the test bound (and of its start term). Every model is trained with the same seeds (same
+    initial weights where the shapes agree, same batches), so the difference is paired by seed."""
+    out = {}
+    for a, b in GAPS:
+        if a not in table or b not in table:
+            continue
+        row = {}
+        for split in ("test", "test_start"):
+            d = np.subtract(table[a][split]["per_seed"], table[b][split]["per_seed"])
+            row[split] = {"mean": float(d.mean()),
+                          "se": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0,
+                          "per_seed": d.tolist()}
+        out[f"{a} - {b}"] = row
+    return out
+
+
 def format_table(results: dict) -> str:
     """Table I as text; "of which where" is the test bound's start term (-log p(start cell))."""
     lines = [f"-ELBO ({results['unit']}; mean ± s.e. over seeds {results['seeds']}; lower is better)",
@@ -150,6 +176,13 @@ def format_table(results: dict) -> str:
     for name, row in results["table"].items():
         cells = [f"{row[k]['mean']:>10.2f} ± {row[k]['se']:<5.2f}" for k in ("train", "test", "test_start") if k in row]
         lines.append(f"{MODELS[name][2]:<18}{''.join(cells)}")
+    gaps = results.get("gaps") or {}
+    if gaps:
+        lines.append("gaps (test; mean ± s.e. of the per-seed differences: the seeds are shared)")
+        for pair, row in gaps.items():
+            a, b = (MODELS[m][2] for m in pair.split(" - "))
+            cells = [f"{row[k]['mean']:>10.2f} ± {row[k]['se']:<5.2f}" for k in ("test", "test_start")]
+            lines.append(f"{a + ' - ' + b:<36}{cells[0]}{cells[1]}")
     return "\n".join(lines)
 
 

@@ -90,6 +90,11 @@ Masses = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 FREE, OCCUPIED, OCCLUDED = 0, 1, 2
 
 
+#: Fused probabilities of occluded cells lie in [FUSED_MIN, 1 - FUSED_MIN]: never exactly 0 or 1,
+#: which only the ego's own seen cells are.
+FUSED_MIN = 1e-6
+
+
 @dataclass(frozen=True)
 class FusionConfig:
     """How driver predictions become evidence in the ego grid.
@@ -436,7 +441,9 @@ def fuse(
         out = torch.where(obs == OCCLUDED, torch.full_like(seen, 0.5), seen)
     else:
         out = _fuse_drivers(probs, pose, index, b, ego_grid, driver_grid, cfg)
-        out = torch.where(obs == OCCLUDED, out.to(torch.float32), seen)
+        # Kept inside (0, 1): float32 rounds P within 6e-8 of 1 to exactly 1, and an occluded cell
+        # must never read as a seen one (the generators tell them apart by 0 < M < 1).
+        out = torch.where(obs == OCCLUDED, out.to(torch.float32).clamp(FUSED_MIN, 1.0 - FUSED_MIN), seen)
     return out[0] if unbatched else out
 
 

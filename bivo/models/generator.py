@@ -14,13 +14,17 @@ filled), "covered" (unknown cells a driver informs) and the log-odds of M there,
 convolutions need not learn thresholds from a single channel.
 
 The model is a VQ-VAE (van den Oord et al., 2017) with a learned conditional prior, in two
-levels, "where" and "how":
+levels, "where" and "how", which share no parameter:
 
-- context encoder: strided convolutions over [R, M] -> a 256-d global feature c, and feature
-  maps at strides 2 and 4 that give each cell a local feature h(cell);
-- start: a categorical over the H x W ego cells, p(cell | R, M) (log-linear over the rasters
-  and the feature maps, see `ContextEncoder`), and a uniform position inside the cell, so the
-  start density is p(cell) / cell area (m^-2);
+- start ("where", `StartHead`): a categorical over the H x W ego cells, p(cell | R, M)
+  (log-linear over the rasters and its own stride-2 and stride-4 feature maps), and a uniform
+  position inside the cell, so the start density is p(cell) / cell area (m^-2);
+- context encoder ("how", `ContextEncoder`): strided convolutions over [R, M_seen] -> a 256-d
+  global feature c, and feature maps at strides 2 and 4 that give each cell a local feature
+  h(cell). M_seen (`observed_map`) is what the ego itself sees in M, unknown cells at 0.5: for
+  both map models it is M_obs, so the drivers' evidence in M_ego informs where a hidden agent
+  is, not how it moves (`motion_map="full"` feeds the whole M here too; docs/models.md says
+  why the default is "observed");
 - trajectory encoder q: four linear layers over [x, h(start), c] -> z_e; the posterior is the
   one-hot nearest codebook entry k* (straight-through gradients, codebook and commitment losses);
 - prior p(k | c, h(start), start): a categorical over the K codebook entries;
@@ -115,15 +119,22 @@ def map_channels(cond: Tensor) -> Tensor:
     return torch.cat([cond, unknown.to(cond.dtype), covered.to(cond.dtype), log_odds], 1)
 
 
-class ContextEncoder(nn.Module):
-    """[B, C, H, W] rasters -> the context of a frame.
+def observed_map(cond: Tensor) -> Tensor:
+    """The ego's own observation in a map M [B, 1, H, W]: seen cells keep 0 or 1, unknown cells
+    (0 < M < 1) become 0.5. For M_obs this is M_obs itself; for M_ego it is M_obs too (fusion
+    changes only the cells the ego does not see), so both map models' motion levels read the
+    same input."""
+    return torch.where((cond > 0) & (cond < 1), torch.full_like(cond, 0.5), cond)
 
-    Returns (c [B, feat], maps, start_logits [B, H*W]): c is a global feature (strided
-    convolutions keep where things are); maps are the stride-2 and stride-4 feature maps, which
-    give each start cell its local feature (`cell_features`); the start logits are a sum of a
-    3x3 convolution of the rasters themselves (is this cell occluded, on a road) and of the two
-    feature maps upsampled (behind which car, along which lane): log-linear, so "occluded and on
-    a road" is a product of factors, learnt in a few steps.
+
+MOTION_MAPS = ("observed", "full")
+
+
+class ContextEncoder(nn.Module):
+    """The "how" level's context: [B, C, H, W] rasters -> (c [B, feat], maps).
+
+    c is a global feature (strided convolutions keep where things are); maps are the stride-2
+    and stride-4 feature maps, which give each start cell its local feature (`cell_features`).
     """
 
     def __init__(self, in_channels: int, feat: int = 256, grid_shape: tuple[int, int] = (80, 80)):
@@ -134,22 +145,43 @@ class ContextEncoder(nn.Module):
         for _ in self.down:
             h, w = (h + 1) // 2, (w + 1) // 2
         self.fc = nn.Sequential(nn.Linear(64 * h * w, feat), nn.ReLU())
+
+    def forward(self, x: Tensor) -> tuple[Tensor, list[Tensor]]:
+        f = [x]
+        for conv in self.down:
+            f.append(F.relu(conv(f[-1])))
+        return self.fc(f[-1].flatten(1)), f[1:3]
+
+
+class StartHead(nn.Module):
+    """The "where" level: [B, C, H, W] rasters -> start logits [B, H*W] (row-major cells).
+
+    A sum of a 3x3 convolution of the rasters themselves (is this cell occluded, on a road, how
+    likely occupied) and of 1x1 convolutions of its own stride-2 and stride-4 feature maps,
+    upsampled (behind which car, along which lane): log-linear, so "occluded and on a road" is
+    a product of factors, learnt in a few steps. Its weights start at zero (a uniform start).
+    It shares no parameter with the "how" level, so what it learns from the map's occluded
+    cells cannot disturb the motion model (docs/models.md, "Two levels, two inputs").
+    """
+
+    def __init__(self, in_channels: int):
+        super().__init__()
+        self.down = nn.ModuleList([nn.Conv2d(in_channels, 16, 3, stride=2, padding=1),
+                                   nn.Conv2d(16, 32, 3, stride=2, padding=1)])
         self.start_local = nn.Conv2d(in_channels, 1, 3, padding=1)
         self.start_maps = nn.ModuleList([nn.Conv2d(16, 1, 1), nn.Conv2d(32, 1, 1)])
         for conv in (self.start_local, *self.start_maps):
             nn.init.zeros_(conv.weight)
             nn.init.zeros_(conv.bias)
 
-    def forward(self, x: Tensor) -> tuple[Tensor, list[Tensor], Tensor]:
+    def forward(self, x: Tensor) -> Tensor:
         size = x.shape[-2:]
-        f = [x]
-        for conv in self.down:
-            f.append(F.relu(conv(f[-1])))
-        c = self.fc(f[-1].flatten(1))
         logits = self.start_local(x)
-        for head, m in zip(self.start_maps, f[1:3]):
-            logits = logits + F.interpolate(head(m), size=size, mode="nearest")
-        return c, f[1:3], START_LOGIT_SCALE * logits.flatten(1)
+        f = x
+        for conv, head in zip(self.down, self.start_maps):
+            f = F.relu(conv(f))
+            logits = logits + F.interpolate(head(f), size=size, mode="nearest")
+        return START_LOGIT_SCALE * logits.flatten(1)
 
 
 class GeneratorNet(nn.Module):
@@ -161,11 +193,17 @@ class GeneratorNet(nn.Module):
     CELL_CHANNELS = 16 + 32  # the stride-2 and stride-4 feature maps at a start cell
 
     def __init__(self, road_channels: int = 8, use_map: bool = True, codes: int = 64, code_dim: int = 16,
-                 hidden: int = 256, feat: int = 256, grid: GridSpec | None = None):
+                 hidden: int = 256, feat: int = 256, grid: GridSpec | None = None, motion_map: str = "observed"):
         super().__init__()
+        if motion_map not in MOTION_MAPS:
+            raise ValueError(f"motion_map must be one of {', '.join(MOTION_MAPS)}, got {motion_map!r}")
         self.use_map = use_map
+        self.motion_map = motion_map
         self.grid = grid or default_ego_grid()
-        self.context = ContextEncoder(road_channels + (MAP_CHANNELS if use_map else 0), feat, self.grid.shape)
+        in_channels = road_channels + (MAP_CHANNELS if use_map else 0)
+        # The "how" level first, so that its initial weights depend on the seed and the shapes
+        # alone (the same for BiVO and the Trajectory CVAE), then the "where" level.
+        self.context = ContextEncoder(in_channels, feat, self.grid.shape)
         d = TRAJ_STEPS * 2
         cell = self.CELL_CHANNELS
         local = cell + 2  # h(start), start / POS_SCALE; with c [feat] per context
@@ -174,12 +212,24 @@ class GeneratorNet(nn.Module):
         self.decoder = SplitMLP(code_dim + local, feat, [hidden, hidden, hidden, 2 * 2 * (TRAJ_STEPS - 1)])
         self.prior = SplitMLP(local, feat, [hidden, codes])
         self.codebook = nn.Parameter(torch.randn(codes, code_dim) * 0.5)
+        self.start = StartHead(in_channels)
 
     def features(self, road: Tensor, cond: Tensor | None) -> tuple[Tensor, list[Tensor], Tensor]:
         """(c [B, feat], feature maps, start logits [B, H*W], row-major cells) of a context:
-        road [B, C, H, W], cond [B, 1, H, W] (ignored without a map)."""
-        x = torch.cat([road, map_channels(cond)], 1) if self.use_map else road
-        return self.context(x)
+        road [B, C, H, W], cond [B, 1, H, W] (ignored without a map).
+
+        The start logits ("where") read the road and the whole map M; c and the feature maps
+        ("how": the code prior, the encoder and the decoder) read the road and, with
+        `motion_map="observed"` (default), only the ego's own observation in M
+        (`observed_map`), or with "full" the whole map too.
+        """
+        if not self.use_map:
+            c, maps = self.context(road)
+            return c, maps, self.start(road)
+        where = torch.cat([road, map_channels(cond)], 1)
+        how = where if self.motion_map == "full" else torch.cat([road, map_channels(observed_map(cond))], 1)
+        c, maps = self.context(how)
+        return c, maps, self.start(where)
 
     def cells_of(self, xy: Tensor) -> Tensor:
         """Row-major ego cell index [...] of points xy [..., 2] (metres), clamped onto the grid."""
@@ -295,12 +345,15 @@ class TrajectoryGenerator(L.LightningModule):
             cache's (checked when fitting). Default: `bivo.data.grid.ego_grid()`.
         motion_likelihood: "laplace" or "gaussian": the family of each step displacement's density.
         lr_schedule: "constant" (the paper's Adam) or "cosine" (annealed to 0 over the fit, per step).
+        motion_map: what of the map the "how" level (code prior, encoder, decoder) reads:
+            "observed" (default: the ego's own observation in it, `observed_map`; the drivers'
+            evidence then informs where a hidden agent starts, not how it moves) or "full".
     """
 
     def __init__(self, conditioning: str = "fused", codes: int = 64, code_dim: int = 16, hidden: int = 256,
                  feat: int = 256, lr: float = 3e-4, commitment: float = 0.25, road_channels: int = 8,
                  ego_grid: dict[str, float] | None = None, motion_likelihood: str = "laplace",
-                 lr_schedule: str = "constant"):
+                 lr_schedule: str = "constant", motion_map: str = "observed"):
         super().__init__()
         if conditioning not in ("fused", "obs", "none"):
             raise ValueError(f"conditioning must be fused, obs or none, got {conditioning!r}")
@@ -308,11 +361,13 @@ class TrajectoryGenerator(L.LightningModule):
             raise ValueError(f"motion_likelihood must be one of {', '.join(MOTION_NLL)}, got {motion_likelihood!r}")
         if lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {lr_schedule!r}")
+        if motion_map not in MOTION_MAPS:
+            raise ValueError(f"motion_map must be one of {', '.join(MOTION_MAPS)}, got {motion_map!r}")
         grid = GridSpec(**ego_grid) if ego_grid else default_ego_grid()
         self.save_hyperparameters()
         self.hparams["ego_grid"] = grid_dict(grid)  # recorded in full in every checkpoint
         self.net = GeneratorNet(road_channels, use_map=conditioning != "none", codes=codes, code_dim=code_dim,
-                                hidden=hidden, feat=feat, grid=grid)
+                                hidden=hidden, feat=feat, grid=grid, motion_map=motion_map)
 
     # -- the math -------------------------------------------------------------------------
     def losses(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -427,9 +482,9 @@ class BiVOGenerator(TrajectoryGenerator):
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
                  commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace", lr_schedule: str = "constant"):
+                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "observed"):
         super().__init__("fused", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
-                         motion_likelihood, lr_schedule)
+                         motion_likelihood, lr_schedule, motion_map)
 
 
 class TrajectoryCVAE(TrajectoryGenerator):
@@ -437,9 +492,9 @@ class TrajectoryCVAE(TrajectoryGenerator):
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
                  commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace", lr_schedule: str = "constant"):
+                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "observed"):
         super().__init__("obs", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
-                         motion_likelihood, lr_schedule)
+                         motion_likelihood, lr_schedule, motion_map)
 
 
 class SimpleCVAE(TrajectoryGenerator):
@@ -447,9 +502,9 @@ class SimpleCVAE(TrajectoryGenerator):
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
                  commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace", lr_schedule: str = "constant"):
+                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "observed"):
         super().__init__("none", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
-                         motion_likelihood, lr_schedule)
+                         motion_likelihood, lr_schedule, motion_map)
 
 
 def sample_from_model(model: TrajectoryGenerator, road: Tensor, cond: Tensor, obs: Tensor, cell_to_frame: Tensor,
