@@ -15,6 +15,9 @@ training rows (`--only driver` or `--only generator` to run one), it measures:
     `fused/ego_ogm` when conditioning on it) over its frames. The small per-row arrays the
     DataModules hold from setup (DriverSensor: `past_mask`, `pose_in_ego`, `frame`; generator:
     agent, frame, category, state) are not read by either side per epoch.
+(a') for reference, the same reads a window's worth at once (`bivo.data.blocks.read_all`, as
+    the loader issues them): the speed of the reading alone, with zarr decoding the chunks of
+    several reads concurrently;
 (b) the DataModule's train loader, as the Trainer gets it (shuffled compact batches: stored
     dtypes, the generator's grids once per frame; `on_after_batch_transfer` finishes them on
     the device), with each of `--workers`, and in memory (DriverSensor only); (b') the same
@@ -24,10 +27,10 @@ training rows (`--only driver` or `--only generator` to run one), it measures:
     in memory and fed by the loader, in steps/s: if the loader were the bottleneck, the fed
     rate would fall.
 
-(a) and (b) run whole epochs in interleaved rounds (one epoch of each per round, after a
+(a), (a') and (b) run whole epochs in interleaved rounds (one epoch of each per round, after a
 warm-up round that also starts the persistent workers) and report the median epoch, so that
 other load on the machine hits them alike. The target is a loader rate of at least 80% of
-the raw rate. A cache whose training rows fit in one shuffle window (a few blocks) cannot
+the raw rate (a). A cache whose training rows fit in one shuffle window (a few blocks) cannot
 overlap reading with batching, nor split reading between workers.
 """
 
@@ -45,6 +48,7 @@ import numpy as np
 import torch
 import zarr
 
+from bivo.data.blocks import read_all
 from bivo.data.datamodules import DriverSensorDataModule, GeneratorDataModule
 
 Reads = list[tuple[zarr.Array, int, int]]
@@ -93,6 +97,17 @@ def raw_epoch(reads: Reads, n: int) -> Callable[[int], int]:
     return run
 
 
+def raw_concurrent_epoch(reads: Reads, n: int, per_window: int) -> Callable[[int], int]:
+    """(a'): the reads of (a), `per_window` of them issued at once (`read_all`), as the loader
+    issues those of a shuffle window: how fast the reading alone can go, for reference."""
+    def run(_: int) -> int:
+        for i in range(0, len(reads), per_window):
+            read_all([(a, s, e, np.empty((e - s, *a.shape[1:]), a.dtype)) for a, s, e in reads[i : i + per_window]])
+        return n
+
+    return run
+
+
 def loader_epoch(dm: DriverSensorDataModule | GeneratorDataModule, finished: bool = False) -> Callable[[int], int]:
     """One epoch of the Trainer's loader (compact batches), or with `finished` of `dm.loader`
     (batches finished on the CPU, as a CPU-only fit pays it in `on_after_batch_transfer`)."""
@@ -121,7 +136,7 @@ def report(result: dict[str, tuple[float, float]]) -> None:
     raw = next(v[0] for k, v in result.items() if k.startswith("(a)"))
     print(f"{'read (median epoch)':<32}{'samples/s':>12}{'/ raw':>8}{'warm-up epoch':>15}   target >= 80%")
     for name, (rate, warm) in result.items():
-        verdict = "" if name.startswith(("(a)", "(b')")) else ("met" if rate >= 0.8 * raw else "not met")
+        verdict = "" if name.startswith(("(a", "(b')")) else ("met" if rate >= 0.8 * raw else "not met")
         print(f"{name:<32}{rate:>12,.0f}{rate / raw:>8.0%}{warm:>14.2f}s   {verdict}")
 
 
@@ -172,7 +187,9 @@ def bench_driver(path: str, args: argparse.Namespace) -> None:
         f"\nDriverSensorDataModule: {len(rows):,} training samples (drivers rows) in {len(spans)} block(s) of "
         f"{base.source.block_rows} rows; batch {bs}; shuffle buffer {base.shuffle_buffer_blocks} blocks"
     )
-    runs = {"(a) raw zarr, same blocks": raw_epoch(driver_reads(path, base), len(rows))}
+    reads = driver_reads(path, base)
+    runs = {"(a) raw zarr, same blocks": raw_epoch(reads, len(rows)),
+            "(a') raw, a window at once": raw_concurrent_epoch(reads, len(rows), 2 * base.shuffle_buffer_blocks)}
     for w in args.workers:
         runs[f"(b) DataModule workers={w}"] = loader_epoch(DriverSensorDataModule(path, batch_size=bs, num_workers=w))
     runs["(b) DataModule in_memory"] = loader_epoch(DriverSensorDataModule(path, batch_size=bs, in_memory=True))
@@ -203,7 +220,10 @@ def bench_generator(path: str, args: argparse.Namespace) -> None:
         f"\nGeneratorDataModule (conditioning {cond!r}): {len(rows):,} training samples (occluded rows) in "
         f"{len(spans)} block(s); batch {bs}; shuffle buffer {base.shuffle_buffer_blocks} blocks"
     )
-    runs = {"(a) raw zarr, same blocks": raw_epoch(generator_reads(path, base), len(rows))}
+    reads = generator_reads(path, base)
+    per_window = len(reads) // max(len(spans), 1) * base.shuffle_buffer_blocks
+    runs = {"(a) raw zarr, same blocks": raw_epoch(reads, len(rows)),
+            "(a') raw, a window at once": raw_concurrent_epoch(reads, len(rows), per_window)}
     for w in args.workers:
         dm = GeneratorDataModule(path, batch_size=bs, num_workers=w, conditioning=cond)
         runs[f"(b) DataModule workers={w}"] = loader_epoch(dm)

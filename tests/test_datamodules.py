@@ -312,6 +312,35 @@ def test_samples_mode_and_rank_shares(cache_path, drivers_dm):
         np.testing.assert_array_equal(np.sort(seen), rows)  # disjoint, and nothing else missing
 
 
+def test_the_next_epochs_first_window_read_ahead_changes_no_batch(cache_path, drivers_dm):
+    rows = drivers_dm.split_rows["train"]
+
+    def make(shuffle=True):
+        source = ArraySource(str(cache_path), "drivers", ["frame", "past", "gt_ogm"], block_rows=128, hold=["frame"])
+        return BlockDataset(source, rows, batch_size=40, buffer_blocks=3, seed=2, shuffle=shuffle)
+
+    def batches(ds, epoch):
+        ds.set_epoch(epoch)
+        return list(ds)
+
+    for shuffle in (True, False):
+        ds = make(shuffle)
+        batches(ds, 0)  # ends by reading the first window of epoch 1
+        assert ds._ahead is not None and ds._ahead[0][0] == (1 if shuffle else None)
+        first = tuple(ds._ahead[1].windows[ds._ahead[2]])
+        reads, read = [], ds._read
+        ds._read = lambda lay, u, reads=reads, read=read: reads.append(tuple(lay.windows[u])) or read(lay, u)
+        assert batches(ds, 1) and first not in reads[:-1]  # taken up, not read again
+        assert len(reads) == len(ds.layout(1).windows)  # the others, then epoch 2's first one
+        for epoch in (1, 4):  # 1 takes the window read ahead; 4 (not the one read ahead) drops it
+            got, want = batches(ds, epoch), batches(make(shuffle), epoch)
+            assert len(got) == len(want)
+            for x, y in zip(got, want):
+                assert x.keys() == y.keys()
+                for k in x:
+                    torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
+
+
 def test_pack_round_trip():
     batch = {
         "a": torch.arange(6, dtype=torch.float32).view(2, 3),

@@ -16,7 +16,8 @@ The pieces:
   opens the cache itself on first use. `ArraySource` is the generic one (any group, any
   arrays). Batches come in two stages: `collate` keeps the stored dtypes (uint8 grids: a
   quarter of float32's bytes to move from a worker to the main process), `finish` makes
-  the final tensors (float32 grids, ...).
+  the final tensors (float32 grids, ...). Small per-row arrays a source holds in RAM come
+  through `row_arrays` instead: looked up by global row once per epoch, sliced per batch.
 - `BlockDataset`: an `IterableDataset` over a set of allowed rows of a source; it yields
   collated batches. `EpochLoader`: the DataLoader for it, which finishes each batch in the
   main process and sets the epoch. Its workers send batches packed into one buffer per
@@ -58,11 +59,15 @@ memory, so DataLoader workers see it, persistent ones included. `EpochLoader` ca
 `set_epoch` itself before each pass. Rank and world size must be fixed before a loader's
 workers start.
 
-Memory: a worker holds the window it is batching plus the next one, read ahead in a
+Reading: a worker holds the window it is batching plus the next one, read ahead in a
 background thread (`read_ahead`; decompression releases the GIL, so reading overlaps
-batching), i.e. up to `2 * buffer_blocks` blocks. A window's arrays are decoded into the
-buffers of a window already batched (`Buffers`: no fresh pages to fault in per window), so
-those buffers stay allocated between epochs.
+batching), i.e. up to `2 * buffer_blocks` blocks. The first window's read starts before the
+epoch's rows are sorted into batches, and all the zarr reads of a window are issued at once
+(`read_all`), so that zarr decodes their chunks concurrently.
+
+Memory: a window's arrays are decoded into the buffers of a window already batched
+(`Buffers`: no fresh pages to fault in per window), so those buffers stay allocated between
+epochs.
 """
 
 from __future__ import annotations
@@ -204,7 +209,9 @@ class BlockSource(ABC):
         if self.n_rows == 0:
             return 0
         block = self.memory if self.memory is not None else self.read(0, 1)
-        return sum(t.numel() * t.element_size() for t in self.collate([(block, np.zeros(1, np.int64))]).values())
+        batch = self.collate([(block, np.zeros(1, np.int64))])
+        extra = self.row_arrays(np.zeros(1, np.int64))
+        return sum(t.numel() * t.element_size() for t in batch.values()) + sum(a.nbytes for a in extra.values())
 
     @abstractmethod
     def collate(self, parts: Parts) -> Batch:
@@ -212,6 +219,15 @@ class BlockSource(ABC):
 
         Tensors keep compact dtypes where `finish` will widen them.
         """
+
+    def row_arrays(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-row arrays of the batches looked up by global row instead of read per window.
+
+        `BlockDataset` calls it once per epoch with all of a worker's rows in batch order and
+        gives each batch its slice (no gather per batch); `collate` leaves these names out.
+        Default: none.
+        """
+        return {}
 
     def finish(self, batch: Batch) -> Batch:
         """The final batch from a collated one (e.g. uint8 grids to float32); in place, returned.
@@ -235,6 +251,31 @@ def read_into(array: zarr.Array, start: int, stop: int, out: np.ndarray) -> None
         out[...] = array[start:stop]
 
 
+#: Threads that issue a window's zarr reads at once (`read_all`); they mostly wait on zarr's own
+#: event loop and decoding threads, so a few suffice whatever the number of cores.
+READ_THREADS = 4
+
+_read_pool: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def read_all(jobs: Sequence[tuple[zarr.Array, int, int, np.ndarray]]) -> None:
+    """`read_into(array, start, stop, out)` for every job, all issued at once.
+
+    zarr then decodes the chunks of all of them concurrently; one call after another leaves
+    cores idle between calls and while an array with a single chunk in the span decodes (on
+    the 850-scene cache a DriverSensor window reads about 20 % faster this way).
+    """
+    global _read_pool
+    if len(jobs) < 2:
+        for job in jobs:
+            read_into(*job)
+        return
+    if _read_pool is None or _read_pool[0] != os.getpid():  # a forked worker needs its own threads
+        _read_pool = (os.getpid(), ThreadPoolExecutor(READ_THREADS, thread_name_prefix="bivo-read"))
+    for fut in [_read_pool[1].submit(read_into, *job) for job in jobs]:
+        fut.result()
+
+
 def aligned_bounds(n_rows: int, block_rows: int) -> np.ndarray:
     """Offsets of blocks of `block_rows` rows starting at multiples of it, last one short."""
     if block_rows < 1:
@@ -246,7 +287,8 @@ class ArraySource(BlockSource):
     """Any group, any of its arrays: each batch maps array name -> tensor of the rows, + `row`.
 
     Arrays named in `hold` (small ones: a few bytes per row) are read whole into RAM here,
-    once, and sliced per block; the others are read per block. Blocks are `block_rows` rows,
+    once, and given to batches by global row (`row_arrays`, with `row` itself), never read
+    or gathered per window; the others are read per block. Blocks are `block_rows` rows,
     by default the largest chunk of the arrays read per block: chunk-aligned for each of
     them (chunk lengths are powers of two), and so is any multiple of it (a larger shuffle
     unit). So a tiny array with long chunks does not force long blocks on the large ones.
@@ -291,18 +333,18 @@ class ArraySource(BlockSource):
 
     def read_window(self, spans: Sequence[tuple[int, int]], empty: Empty = np.empty) -> Block:
         n = sum(e - s for s, e in spans)
-        rows = {}
+        rows, jobs = {}, []
         for a in self.arrays:
-            if a in self.held:
-                rows[a] = np.concatenate([self.held[a][s:e] for s, e in spans])
+            if a in self.held:  # given by row_arrays
                 continue
             array = self.array(f"{self.group}/{a}")
             out = (empty if array.dtype.kind in "biufc" else np.empty)((n, *array.shape[1:]), array.dtype)
             o = 0
             for s, e in spans:
-                read_into(array, s, e, out[o : o + e - s])
+                jobs.append((array, s, e, out[o : o + e - s]))
                 o += e - s
             rows[a] = out
+        read_all(jobs)
         rows["row"] = np.concatenate([np.arange(s, e, dtype=np.int64) for s, e in spans])
         return Block(rows)
 
@@ -310,8 +352,12 @@ class ArraySource(BlockSource):
         arrays = [self.array(f"{self.group}/{a}") for a in self.arrays]
         return 8 + sum(int(np.prod(a.shape[1:], dtype=np.int64)) * a.dtype.itemsize for a in arrays)
 
+    def row_arrays(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        return {"row": rows, **{a: np.take(h, rows, axis=0) for a, h in self.held.items()}}
+
     def collate(self, parts: Parts) -> Batch:
-        return {name: torch.from_numpy(take([(b.rows[name], i) for b, i in parts])) for name in parts[0][0].rows}
+        names = [n for n in parts[0][0].rows if n != "row"]
+        return {name: torch.from_numpy(take([(b.rows[name], i) for b, i in parts])) for name in names}
 
     def finish(self, batch: Batch) -> Batch:
         for name in self.as_float:
@@ -490,27 +536,32 @@ class Buffers:
 
 class _WindowReader:
     """The windows a worker needs, in order, each read once (`source.read_window`: one Block
-    per window); with `read_ahead` the next one is read in a background thread while the
-    current one is being batched."""
+    per window); with `read_ahead` the next one is read in the dataset's background thread
+    while the current one is being batched, and once the last one is fetched, the first
+    window of the next epoch (`BlockDataset._read_next_epoch`)."""
 
     def __init__(self, ds: BlockDataset, lay: EpochLayout, needed: list[int], read_ahead: bool) -> None:
         self.ds, self.lay = ds, lay
         self.next = dict(zip(needed, needed[1:]))
+        self.last = needed[-1]
         self.ready: dict[int, Block] = {}
         self.pending: dict[int, Future] = {}
-        self.pool = ThreadPoolExecutor(1, thread_name_prefix="bivo-read-ahead") if read_ahead else None
+        self.pool = ds._read_pool() if read_ahead else None
 
-    def _load(self, u: int) -> Block:
-        spans = self.ds._spans
-        return self.ds.source.read_window([spans[int(k)] for k in self.lay.windows[u]], self.ds.buffers.empty)
+    def prefetch(self, u: int) -> None:
+        """Start reading window u in the background (with `read_ahead`; else `get` reads it)."""
+        if self.pool is not None and u not in self.ready and u not in self.pending:
+            self.pending[u] = self.pool.submit(self.ds._read, self.lay, u)
 
     def get(self, u: int) -> Block:
         if u not in self.ready:
             fut = self.pending.pop(u, None)
-            self.ready[u] = fut.result() if fut is not None else self._load(u)
+            self.ready[u] = fut.result() if fut is not None else self.ds._read(self.lay, u)
             nxt = self.next.get(u)
-            if self.pool is not None and nxt is not None and nxt not in self.ready and nxt not in self.pending:
-                self.pending[nxt] = self.pool.submit(self._load, nxt)
+            if nxt is not None:
+                self.prefetch(nxt)
+            elif u == self.last and self.pool is not None:
+                self.ds._read_next_epoch(self.pool)
         return self.ready[u]
 
     def release_before(self, u: int) -> None:
@@ -519,8 +570,11 @@ class _WindowReader:
             self.ds.buffers.recycle(self.ready.pop(k))
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        # Reads still running write into buffers: wait for them before handing buffers back.
+        for fut in self.pending.values():
+            if not fut.cancel() and fut.exception() is None:
+                self.ds.buffers.recycle(fut.result())
+        self.pending.clear()
         for k in list(self.ready):
             self.ds.buffers.recycle(self.ready.pop(k))
 
@@ -582,8 +636,63 @@ class BlockDataset(IterableDataset):
         self._group: int | None = None
         #: This process's reusable window buffers (see `Buffers`; fresh in each worker).
         self.buffers = Buffers()
+        self._pool: tuple[int, ThreadPoolExecutor] | None = None
+        #: The next epoch's first window, read at the end of this one: (key, layout, window, Future).
+        self._ahead: tuple[tuple, EpochLayout, int, Future] | None = None
         if in_memory:
             source.load()
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Threads and pending reads stay in their process; a worker starts its own.
+        state = self.__dict__.copy()
+        state["_pool"], state["_ahead"] = None, None
+        return state
+
+    # --- background reading ----------------------------------------------------------------
+    def _read_pool(self) -> ThreadPoolExecutor:
+        """This process's read-ahead thread (one; kept across epochs)."""
+        if self._pool is None or self._pool[0] != os.getpid():
+            self._pool = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="bivo-read-ahead"))
+            self._ahead = None
+        return self._pool[1]
+
+    def _read(self, lay: EpochLayout, u: int) -> Block:
+        """Window u of an epoch's layout, read from the cache into reusable buffers."""
+        return self.source.read_window([self._spans[int(k)] for k in lay.windows[u]], self.buffers.empty)
+
+    def _needed(self, lay: EpochLayout, batches: list[tuple[int, int]]) -> list[int]:
+        """The windows that batches (contiguous runs `[a, b)` of the epoch order) touch, ascending."""
+        first = np.searchsorted(lay.offsets, [a for a, _ in batches], side="right") - 1
+        last = np.searchsorted(lay.offsets, [b - 1 for _, b in batches], side="right") - 1
+        return np.unique(np.concatenate([np.arange(f, e + 1) for f, e in zip(first, last)])).tolist()
+
+    def _ahead_key(self, epoch: int) -> tuple:
+        info = get_worker_info()
+        worker = (info.id, info.num_workers) if info is not None else (0, 1)
+        # Without shuffling every epoch has the same order.
+        return (epoch if self.shuffle else None, self.rank, self.world_size, self.batch_size, *worker)
+
+    def _read_next_epoch(self, pool: ThreadPoolExecutor) -> None:
+        """Start reading the first window of epoch + 1 (what the next pass needs first, unless
+        the epoch is set otherwise); `iter_batches` takes it up if its epoch matches."""
+        batches = self._my_batches()
+        if self._ahead is not None or not batches:
+            return
+        lay = self.layout(self.epoch + 1)
+        u = self._needed(lay, batches)[0]
+        self._ahead = (self._ahead_key(self.epoch + 1), lay, u, pool.submit(self._read, lay, u))
+
+    def _take_ahead(self) -> tuple[EpochLayout, int, Future] | None:
+        """The read started by `_read_next_epoch` if it is this pass's (else its buffers are freed)."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is None:
+            return None
+        key, lay, u, fut = ahead
+        if key == self._ahead_key(self.epoch) and (self._pool is not None and self._pool[0] == os.getpid()):
+            return lay, u, fut
+        if not fut.cancel() and fut.exception() is None:
+            self.buffers.recycle(fut.result())
+        return None
 
     def _block_spans(self) -> dict[int, tuple[int, int]]:
         # Read only from the first to the last allowed row of each block: chunks wholly
@@ -692,7 +801,18 @@ class BlockDataset(IterableDataset):
         batches = self._my_batches()
         if not batches:
             return
-        lay = self.layout()
+        memory = self.source.memory
+        ahead = self._take_ahead() if memory is None else None
+        lay = ahead[0] if ahead is not None else self.layout()
+        reader = None
+        if memory is None:
+            # The first window is decoding in the background (since the end of the previous
+            # pass, or from here on) while the rows are sorted below.
+            needed = self._needed(lay, batches)
+            reader = _WindowReader(self, lay, needed, self.read_ahead)
+            if ahead is not None:
+                reader.pending[ahead[1]] = ahead[2]
+            reader.prefetch(needed[0])
         # All of this worker's rows at once (vectorised, once per epoch): the window of each
         # row and its position in the window's Block; each batch's rows sorted by (window,
         # position), so a batch gathers each array in one ascending pass per window it touches.
@@ -702,18 +822,15 @@ class BlockDataset(IterableDataset):
         block_of = np.searchsorted(self._bounds, rows, side="right") - 1
         window_of, pos = lay.window_of[block_of], rows + self._window_base(lay)[block_of]
         by = _batch_order(batch_of, window_of, pos)
-        window_of, pos = window_of[by], pos[by]
-        memory = self.source.memory
+        window_of, pos, rows = window_of[by], pos[by], rows[by]
         if memory is not None:  # one Block for everything, its positions are the rows: same order
-            pos = rows[by]
+            pos = rows
+        # Arrays looked up by row: gathered for the whole epoch here, sliced per batch below.
+        by_row = self.source.row_arrays(rows)
         batch_starts = np.append(0, np.cumsum(sizes))
         runs = np.union1d(np.flatnonzero(np.diff(window_of) != 0) + 1, batch_starts[:-1])  # never across batches
         run_stops = np.append(runs[1:], len(pos))
         first_run = np.searchsorted(runs, batch_starts)
-        reader = None
-        if memory is None:
-            needed = list(dict.fromkeys(window_of[runs].tolist()))  # ascending: batches follow the order
-            reader = _WindowReader(self, lay, needed, self.read_ahead)
         try:
             for i in range(len(batches)):
                 parts = []
@@ -721,6 +838,9 @@ class BlockDataset(IterableDataset):
                     u = int(window_of[runs[r]])
                     parts.append((memory if reader is None else reader.get(u), pos[runs[r] : run_stops[r]]))
                 batch = self.source.collate(parts)  # copies: the window's buffers may be reused now
+                s, e = batch_starts[i], batch_starts[i + 1]
+                # Views of this epoch's own arrays (never reused): nothing to copy.
+                batch.update({k: torch.from_numpy(v[s:e]) for k, v in by_row.items()})
                 if reader is not None:
                     reader.release_before(u)
                 yield batch
@@ -748,6 +868,11 @@ class BlockDataset(IterableDataset):
                 yield {k: v[i] for k, v in batch.items()}
 
 
+def as_is(item: Any) -> Any:
+    """The identity, as a picklable `collate_fn` (DataLoader workers pickle it)."""
+    return item
+
+
 class EpochLoader(DataLoader):
     """A DataLoader over a `BlockDataset`: sets its epoch before every pass, finishes batches.
 
@@ -763,6 +888,9 @@ class EpochLoader(DataLoader):
                  **kwargs: Any) -> None:
         if dataset.batch_size is None or kwargs.setdefault("batch_size", None) is not None:
             raise ValueError("EpochLoader batches in the dataset: give BlockDataset a batch_size, not the loader")
+        # The dataset's items are batches of tensors already: DataLoader's default_convert would
+        # only walk them (about a tenth of the main process's time per DriverSensor batch).
+        kwargs.setdefault("collate_fn", as_is)
         dataset.pack_batches = kwargs.get("num_workers", 0) > 0
         super().__init__(dataset, **kwargs)
         self.epoch_fn = epoch_fn

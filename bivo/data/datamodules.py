@@ -69,7 +69,7 @@ from bivo.data.blocks import (
     Parts,
     as_float32,
     empty_like_on,
-    read_into,
+    read_all,
     take,
 )
 from bivo.data.cache import Cache, open_cache
@@ -364,13 +364,13 @@ class OccludedSource(BlockSource):
         names = {"road": "frames/road", "obs_ogm": "frames/obs_ogm"}
         if self.conditioning == "fused":
             names["ego_ogm"] = "fused/ego_ogm"
-        shared = {}
+        shared, jobs = {}, []
         for name, path in names.items():
             array = self.array(path)
             out = empty((int(f_off[-1]), *array.shape[1:]), array.dtype)
-            for (f0, f1), off in zip(frames, f_off):
-                read_into(array, f0, f1, out[off : off + f1 - f0])
+            jobs += [(array, f0, f1, out[off : off + f1 - f0]) for (f0, f1), off in zip(frames, f_off)]
             shared[name] = out
+        read_all(jobs)
         return Block(rows, shared)  # rows["frame_local"] indexes the shared frame grids
 
     def row_nbytes(self) -> int:
