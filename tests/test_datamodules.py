@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -330,7 +331,9 @@ def test_the_next_epochs_first_window_read_ahead_changes_no_batch(cache_path, dr
         first = tuple(ds._ahead[1].windows[ds._ahead[2]])
         reads, read = [], ds._read
         ds._read = lambda lay, u, reads=reads, read=read: reads.append(tuple(lay.windows[u])) or read(lay, u)
-        assert batches(ds, 1) and first not in reads[:-1]  # taken up, not read again
+        assert batches(ds, 1)
+        ds._ahead[3].result()  # epoch 2's first window, read in the background
+        assert first not in reads[:-1]  # taken up, not read again
         assert len(reads) == len(ds.layout(1).windows)  # the others, then epoch 2's first one
         for epoch in (1, 4):  # 1 takes the window read ahead; 4 (not the one read ahead) drops it
             got, want = batches(ds, epoch), batches(make(shuffle), epoch)
@@ -461,3 +464,24 @@ def test_held_arrays_give_the_same_batches_and_blocks_of_the_streamed_chunks(cac
             torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
     with pytest.raises(ValueError, match="hold"):
         ArraySource(str(cache_path), "drivers", ["frame"], hold=["past"])
+
+
+def test_a_fork_waits_for_the_background_reads():
+    # A thread inside zarr at the moment of a fork leaves its locks held in the child (a
+    # DataLoader worker), which hangs: the fork hook lets tracked background reads finish first.
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from bivo.data import blocks
+
+    release = threading.Event()
+    pool = ThreadPoolExecutor(1)
+    fut = blocks._submit(pool, release.wait)
+    threading.Timer(0.2, release.set).start()  # lets the read end; nothing here is timed
+    pid = os.fork()
+    if pid == 0:
+        os._exit(0)
+    done_at_fork = fut.done()
+    os.waitpid(pid, 0)
+    pool.shutdown()
+    assert done_at_fork and not blocks._in_flight

@@ -40,10 +40,11 @@ The pieces:
    ranks. `BlockDataset.dropped(epoch)` names the dropped rows.
 3. **Batches**: the rank's rows are cut into batches of `batch_size` in order (the last one
    may be smaller, on every rank alike), so batch contents do not depend on the number of
-   workers. A window is read into one array per name (`BlockSource.read_window`), and
-   inside a batch the rows are sorted by their position in it (blocks in window order, rows
-   ascending), so that a batch gathers each array in one forward pass per window it
-   touches; the order inside a batch carries no meaning.
+   workers. A window is read into one array per name (`BlockSource.read_window`); inside
+   a batch the rows are sorted by their position in it (blocks in window order, rows
+   ascending; the order inside a batch carries no meaning). The window's rows are then
+   permuted once, in the background, into the order the batches take them, so that a
+   batch is a slice of each array (a view) per window it touches, not a gather.
 4. **Workers**: DataLoader worker w of n takes the w-th contiguous share of the rank's
    batches; a worker reads only the windows its batches touch (a window at a share border
    is read by both neighbours).
@@ -77,7 +78,7 @@ import threading
 import weakref
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -117,22 +118,31 @@ class Block:
 #: `np.empty`-like allocator of a window's arrays: (shape, dtype) -> uninitialised array.
 Empty = Callable[[tuple[int, ...], Any], np.ndarray]
 
-#: The rows of a batch, block by block: (block, positions in that block), concatenated in turn.
-Parts = Sequence[tuple[Block, np.ndarray]]
+#: The rows of a batch, block by block: (block, positions in that block: an index array, or a
+#: slice of rows already in batch order), concatenated in turn.
+Parts = Sequence[tuple[Block, np.ndarray | slice]]
 
 
-def take(pieces: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+def take(pieces: Sequence[tuple[np.ndarray, np.ndarray | slice]]) -> np.ndarray:
     """`concatenate([arr[idx] for arr, idx in pieces])`, written once into one output array.
 
     `np.take` along axis 0 into the output slice is several times faster than fancy indexing
-    of multi-dimensional uint8 arrays, and makes no intermediate copies.
+    of multi-dimensional uint8 arrays, and makes no intermediate copies. A slice (rows of a
+    window already in batch order, see `_WindowReader`) is copied as it is, or, when it is the
+    only piece, returned as a view.
     """
+    if len(pieces) == 1 and isinstance(pieces[0][1], slice):
+        return pieces[0][0][pieces[0][1]]
     first = pieces[0][0]
-    out = np.empty((sum(len(i) for _, i in pieces), *first.shape[1:]), first.dtype)
+    sizes = [len(range(*i.indices(len(a)))) if isinstance(i, slice) else len(i) for a, i in pieces]
+    out = np.empty((sum(sizes), *first.shape[1:]), first.dtype)
     s = 0
-    for arr, idx in pieces:
-        np.take(arr, idx, axis=0, out=out[s : s + len(idx)], mode="clip")  # "clip": unbuffered; idx are valid
-        s += len(idx)
+    for (arr, idx), n in zip(pieces, sizes):
+        if isinstance(idx, slice):
+            out[s : s + n] = arr[idx]
+        else:
+            np.take(arr, idx, axis=0, out=out[s : s + n], mode="clip")  # "clip": unbuffered; idx are valid
+        s += n
     return out
 
 
@@ -193,7 +203,9 @@ class BlockSource(ABC):
         in the order given: one shuffle window, so that a batch gathers each array in one pass.
 
         `empty(shape, dtype)` allocates the window's large arrays (`Buffers.empty` reuses those
-        of windows already batched, so `collate` must copy, never return views of a block).
+        of windows already batched). The loader hands `collate` the window's rows permuted into
+        fresh arrays (slices of them may be returned as views), but its `shared` arrays as read:
+        `collate` must copy from those, never return views of them.
         The default reads each span and concatenates the rows; a source whose blocks carry
         `shared` arrays must override it (only it knows how to shift its index column).
         """
@@ -534,29 +546,87 @@ class Buffers:
                     del free[self.keep :]
 
 
+#: Background reads of this process not yet finished. A fork waits for them: a thread inside
+#: zarr at the moment of a fork leaves its locks held in the child (a DataLoader worker), which
+#: then hangs (seen when the next epoch's first window was still being read).
+_in_flight: set[Future] = set()
+_in_flight_lock = threading.Lock()
+
+
+def _submit(pool: ThreadPoolExecutor, fn: Callable[..., Block], *args: Any) -> Future:
+    """`pool.submit(fn, *args)`, tracked until done (see `_in_flight`)."""
+    fut = pool.submit(fn, *args)
+    with _in_flight_lock:
+        _in_flight.add(fut)
+    fut.add_done_callback(_untrack)
+    return fut
+
+
+def _untrack(fut: Future) -> None:
+    with _in_flight_lock:
+        _in_flight.discard(fut)
+
+
+def _finish_reads_before_fork() -> None:
+    with _in_flight_lock:
+        pending = list(_in_flight)
+    wait(pending)
+
+
+def _forget_reads_in_child() -> None:
+    global _in_flight_lock
+    _in_flight.clear()
+    _in_flight_lock = threading.Lock()
+
+
+os.register_at_fork(before=_finish_reads_before_fork, after_in_child=_forget_reads_in_child)
+
+
 class _WindowReader:
-    """The windows a worker needs, in order, each read once (`source.read_window`: one Block
-    per window); with `read_ahead` the next one is read in the dataset's background thread
-    while the current one is being batched, and once the last one is fetched, the first
-    window of the next epoch (`BlockDataset._read_next_epoch`)."""
+    """The windows a worker needs, in order, each read once and put in batch order.
+
+    A window is read (`source.read_window`: one Block) and then permuted once (`permute`): its
+    rows in the order this worker's batches take them (`set_orders`), in fresh arrays, so that
+    each batch is a slice of them. With `read_ahead` both happen in the dataset's background
+    thread while the previous window is being batched, and once the last window is fetched
+    the first one of the next epoch is read (`BlockDataset._read_next_epoch`). Reads may start
+    before the orders are known (`start`); they are permuted once they are (`set_orders`).
+    """
 
     def __init__(self, ds: BlockDataset, lay: EpochLayout, needed: list[int], read_ahead: bool) -> None:
         self.ds, self.lay = ds, lay
         self.next = dict(zip(needed, needed[1:]))
         self.last = needed[-1]
+        self.orders: dict[int, np.ndarray] | None = None
+        self.raw: dict[int, Future] = {}  # reads started before the orders were known
         self.ready: dict[int, Block] = {}
         self.pending: dict[int, Future] = {}
         self.pool = ds._read_pool() if read_ahead else None
 
+    def start(self, u: int, read: Future | None = None) -> None:
+        """Start reading window u now (or adopt `read`, a read of it already running)."""
+        if self.pool is not None and u not in self.raw:
+            self.raw[u] = read if read is not None else _submit(self.pool, self.ds._read, self.lay, u)
+
+    def set_orders(self, orders: dict[int, np.ndarray]) -> None:
+        """Window u's positions in batch order; reads already started get permuted by them."""
+        self.orders = orders
+        for u, read in self.raw.items():
+            self.pending[u] = _submit(self.pool, self._load, u, read)
+        self.raw = {}
+
+    def _load(self, u: int, read: Future | None = None) -> Block:
+        block = read.result() if read is not None else self.ds._read(self.lay, u)
+        return self.ds._permute(block, self.orders[u])
+
     def prefetch(self, u: int) -> None:
-        """Start reading window u in the background (with `read_ahead`; else `get` reads it)."""
         if self.pool is not None and u not in self.ready and u not in self.pending:
-            self.pending[u] = self.pool.submit(self.ds._read, self.lay, u)
+            self.pending[u] = _submit(self.pool, self._load, u)
 
     def get(self, u: int) -> Block:
         if u not in self.ready:
             fut = self.pending.pop(u, None)
-            self.ready[u] = fut.result() if fut is not None else self.ds._read(self.lay, u)
+            self.ready[u] = fut.result() if fut is not None else self._load(u)
             nxt = self.next.get(u)
             if nxt is not None:
                 self.prefetch(nxt)
@@ -571,10 +641,10 @@ class _WindowReader:
 
     def close(self) -> None:
         # Reads still running write into buffers: wait for them before handing buffers back.
-        for fut in self.pending.values():
+        for fut in (*self.raw.values(), *self.pending.values()):
             if not fut.cancel() and fut.exception() is None:
                 self.ds.buffers.recycle(fut.result())
-        self.pending.clear()
+        self.raw, self.pending = {}, {}
         for k in list(self.ready):
             self.ds.buffers.recycle(self.ready.pop(k))
 
@@ -660,6 +730,13 @@ class BlockDataset(IterableDataset):
         """Window u of an epoch's layout, read from the cache into reusable buffers."""
         return self.source.read_window([self._spans[int(k)] for k in lay.windows[u]], self.buffers.empty)
 
+    def _permute(self, block: Block, order: np.ndarray) -> Block:
+        """`block`'s rows `order` in fresh arrays (batches may be views of them); its shared arrays
+        as they are. The decoded row buffers go back to `buffers` for the next window."""
+        out = Block({k: np.take(v, order, axis=0) for k, v in block.rows.items()}, block.shared)
+        self.buffers.recycle(Block(block.rows))
+        return out
+
     def _needed(self, lay: EpochLayout, batches: list[tuple[int, int]]) -> list[int]:
         """The windows that batches (contiguous runs `[a, b)` of the epoch order) touch, ascending."""
         first = np.searchsorted(lay.offsets, [a for a, _ in batches], side="right") - 1
@@ -680,7 +757,7 @@ class BlockDataset(IterableDataset):
             return
         lay = self.layout(self.epoch + 1)
         u = self._needed(lay, batches)[0]
-        self._ahead = (self._ahead_key(self.epoch + 1), lay, u, pool.submit(self._read, lay, u))
+        self._ahead = (self._ahead_key(self.epoch + 1), lay, u, _submit(pool, self._read, lay, u))
 
     def _take_ahead(self) -> tuple[EpochLayout, int, Future] | None:
         """The read started by `_read_next_epoch` if it is this pass's (else its buffers are freed)."""
@@ -811,11 +888,19 @@ class BlockDataset(IterableDataset):
             needed = self._needed(lay, batches)
             reader = _WindowReader(self, lay, needed, self.read_ahead)
             if ahead is not None:
-                reader.pending[ahead[1]] = ahead[2]
-            reader.prefetch(needed[0])
+                reader.start(ahead[1], ahead[2])
+            reader.start(needed[0])
+        try:
+            yield from self._batches(batches, lay, memory, reader)
+        finally:
+            if reader is not None:
+                reader.close()
+
+    def _batches(self, batches: list[tuple[int, int]], lay: EpochLayout, memory: Block | None,
+                 reader: _WindowReader | None) -> Iterator[Batch]:
         # All of this worker's rows at once (vectorised, once per epoch): the window of each
         # row and its position in the window's Block; each batch's rows sorted by (window,
-        # position), so a batch gathers each array in one ascending pass per window it touches.
+        # position), so that a batch is a run of rows per window it touches, in ascending order.
         sizes = np.array([b - a for a, b in batches])
         rows = np.concatenate([lay.order[a:b] for a, b in batches])
         batch_of = np.repeat(np.arange(len(batches)), sizes)
@@ -823,30 +908,36 @@ class BlockDataset(IterableDataset):
         window_of, pos = lay.window_of[block_of], rows + self._window_base(lay)[block_of]
         by = _batch_order(batch_of, window_of, pos)
         window_of, pos, rows = window_of[by], pos[by], rows[by]
-        if memory is not None:  # one Block for everything, its positions are the rows: same order
-            pos = rows
         # Arrays looked up by row: gathered for the whole epoch here, sliced per batch below.
         by_row = self.source.row_arrays(rows)
         batch_starts = np.append(0, np.cumsum(sizes))
         runs = np.union1d(np.flatnonzero(np.diff(window_of) != 0) + 1, batch_starts[:-1])  # never across batches
         run_stops = np.append(runs[1:], len(pos))
         first_run = np.searchsorted(runs, batch_starts)
-        try:
-            for i in range(len(batches)):
-                parts = []
-                for r in range(first_run[i], first_run[i + 1]):
-                    u = int(window_of[runs[r]])
-                    parts.append((memory if reader is None else reader.get(u), pos[runs[r] : run_stops[r]]))
-                batch = self.source.collate(parts)  # copies: the window's buffers may be reused now
-                s, e = batch_starts[i], batch_starts[i + 1]
-                # Views of this epoch's own arrays (never reused): nothing to copy.
-                batch.update({k: torch.from_numpy(v[s:e]) for k, v in by_row.items()})
-                if reader is not None:
-                    reader.release_before(u)
-                yield batch
-        finally:
+        if reader is None:  # one Block for everything, its positions are the rows: gather from it
+            where = [(memory, rows[a:b]) for a, b in zip(runs, run_stops)]
+        else:
+            # Each window's rows in batch order (permuted once, in the background): a run of
+            # window u is then the slice of them from its offset among u's rows.
+            by_window = np.argsort(window_of, kind="stable")
+            windows, w_first = np.unique(window_of[by_window], return_index=True)
+            w_stop = np.append(w_first[1:], len(by_window))
+            reader.set_orders({int(u): pos[by_window[a:b]] for u, a, b in zip(windows, w_first, w_stop)})
+            offset = np.empty(len(pos), np.int64)
+            offset[by_window] = np.arange(len(pos)) - np.repeat(w_first, w_stop - w_first)
+            where = [slice(int(offset[a]), int(offset[a]) + int(b - a)) for a, b in zip(runs, run_stops)]
+        for i in range(len(batches)):
+            parts = []
+            for r in range(first_run[i], first_run[i + 1]):
+                u = int(window_of[runs[r]])
+                parts.append(where[r] if reader is None else (reader.get(u), where[r]))
+            batch = self.source.collate(parts)
+            s, e = batch_starts[i], batch_starts[i + 1]
+            # Views of this epoch's own arrays (never reused): nothing to copy.
+            batch.update({k: torch.from_numpy(v[s:e]) for k, v in by_row.items()})
             if reader is not None:
-                reader.close()
+                reader.release_before(u)
+            yield batch
 
     def __iter__(self) -> Iterator[Batch | Packed]:
         if self.batch_size is not None:
