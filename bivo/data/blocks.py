@@ -585,9 +585,9 @@ os.register_at_fork(before=_finish_reads_before_fork, after_in_child=_forget_rea
 class _WindowReader:
     """The windows a worker needs, in order, each read once and put in batch order.
 
-    A window is read (`source.read_window`: one Block) and then permuted once (`permute`): its
-    rows in the order this worker's batches take them (`set_orders`), in fresh arrays, so that
-    each batch is a slice of them. With `read_ahead` both happen in the dataset's background
+    A window is read (`source.read_window`: one Block) and then permuted once
+    (`BlockDataset._permute`): its rows in the order this worker's batches take them
+    (`set_orders`), in fresh arrays, so that each batch is a slice of them. With `read_ahead` both happen in the dataset's background
     thread while the previous window is being batched, and once the last window is fetched
     the first one of the next epoch is read (`BlockDataset._read_next_epoch`). Reads may start
     before the orders are known (`start`); they are permuted once they are (`set_orders`).
@@ -642,8 +642,7 @@ class _WindowReader:
     def close(self) -> None:
         # Reads still running write into buffers: wait for them before handing buffers back.
         for fut in (*self.raw.values(), *self.pending.values()):
-            if not fut.cancel() and fut.exception() is None:
-                self.ds.buffers.recycle(fut.result())
+            self.ds._drop_read(fut)
         self.raw, self.pending = {}, {}
         for k in list(self.ready):
             self.ds.buffers.recycle(self.ready.pop(k))
@@ -767,9 +766,13 @@ class BlockDataset(IterableDataset):
         key, lay, u, fut = ahead
         if key == self._ahead_key(self.epoch) and (self._pool is not None and self._pool[0] == os.getpid()):
             return lay, u, fut
+        self._drop_read(fut)
+        return None
+
+    def _drop_read(self, fut: Future) -> None:
+        """Cancel a background read, or wait for it and take back its buffers."""
         if not fut.cancel() and fut.exception() is None:
             self.buffers.recycle(fut.result())
-        return None
 
     def _block_spans(self) -> dict[int, tuple[int, int]]:
         # Read only from the first to the last allowed row of each block: chunks wholly
