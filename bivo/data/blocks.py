@@ -587,10 +587,11 @@ class _WindowReader:
 
     A window is read (`source.read_window`: one Block) and then permuted once
     (`BlockDataset._permute`): its rows in the order this worker's batches take them
-    (`set_orders`), in fresh arrays, so that each batch is a slice of them. With `read_ahead` both happen in the dataset's background
-    thread while the previous window is being batched, and once the last window is fetched
-    the first one of the next epoch is read (`BlockDataset._read_next_epoch`). Reads may start
-    before the orders are known (`start`); they are permuted once they are (`set_orders`).
+    (`set_orders`), in fresh arrays, so that each batch is a slice of them. With `read_ahead`
+    both happen in the dataset's background thread while the previous window is being
+    batched, and once the last window is fetched the first one of the next epoch is read
+    (`BlockDataset._read_next_epoch`). Reads may start before the orders are known (`start`);
+    they are permuted once they are (`set_orders`).
     """
 
     def __init__(self, ds: BlockDataset, lay: EpochLayout, needed: list[int], read_ahead: bool) -> None:

@@ -361,8 +361,6 @@ class TrajectoryGenerator(L.LightningModule):
             raise ValueError(f"motion_likelihood must be one of {', '.join(MOTION_NLL)}, got {motion_likelihood!r}")
         if lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {lr_schedule!r}")
-        if motion_map not in MOTION_MAPS:
-            raise ValueError(f"motion_map must be one of {', '.join(MOTION_MAPS)}, got {motion_map!r}")
         grid = GridSpec(**ego_grid) if ego_grid else default_ego_grid()
         self.save_hyperparameters()
         self.hparams["ego_grid"] = grid_dict(grid)  # recorded in full in every checkpoint
