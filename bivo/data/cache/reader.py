@@ -1,6 +1,8 @@
-"""Open a bivo cache (local path or any fsspec URL that Zarr opens) and read it by scene/frame.
+"""Open a bivo cache (a folder, a `.zip`, an fsspec URL or a zarr store) and read it by scene/frame.
 
-`open_cache` refuses anything that is not a complete cache of a known schema version. The
+`open_cache` refuses anything that is not a complete cache of a known schema version, or
+whose arrays lack chunks (`bivo.data.cache.integrity`); a damaged `fused/` group is refused
+when it is used. The
 `Cache` it returns exposes the Zarr groups directly (`cache.frames["obs_ogm"]` is a
 `zarr.Array`; slice it to read) plus a few index helpers that use the CSR intervals. The
 helpers read whole chunks; DataModules should read chunk-aligned blocks instead.
@@ -17,32 +19,64 @@ from typing import Any
 import numpy as np
 import zarr
 import zarr.errors
+from zarr.abc.store import Store
+from zarr.storage import StorePath, ZipStore
 
 from bivo.data.grid import GridSpec
 from bivo.errors import BivoError
 
-from .schema import COUNT_ATTRS, SCHEMA_VERSION, SPECS
+from .integrity import (
+    comparable_metadata,
+    consolidated_entries,
+    missing_chunk_faults,
+    read_json,
+    store_name,
+    stored_keys,
+)
+from .schema import COUNT_ATTRS, GROUP_DIMS, SCHEMA_VERSION, SPECS
+
+#: What `open_cache` reads: a folder, a `.zip` file, an fsspec URL, or a zarr store object.
+CacheSource = str | Path | Store | StorePath
 
 
-def _location(path_or_url: str | Path) -> str:
-    return str(path_or_url)
+def _location(source: CacheSource) -> str:
+    if isinstance(source, Store):
+        return store_name(source)
+    if isinstance(source, StorePath):
+        return f"{store_name(source.store)}/{source.path}".rstrip("/")
+    return str(source)
 
 
-def open_root(path_or_url: str | Path, storage_options: dict | None = None) -> zarr.Group:
+def _store_arg(source: CacheSource, storage_options: dict | None) -> tuple[Any, dict]:
+    """What to hand `zarr.open_group` for `source`: a store object, a `.zip` file, a URL or a path."""
+    if isinstance(source, (Store, StorePath)):
+        return source, {}
+    loc = str(source)
+    if "://" in loc:
+        return loc, {"storage_options": storage_options}
+    if not Path(loc).exists():
+        raise BivoError(f"{loc}: no such cache (path does not exist)")
+    if Path(loc).is_file() and loc.lower().endswith(".zip"):
+        return ZipStore(loc, mode="r"), {}
+    return loc, {}
+
+
+def open_root(path_or_url: CacheSource, storage_options: dict | None = None,
+              use_consolidated: bool | None = None) -> zarr.Group:
     """The root group of a bivo cache, read-only, whatever its state (complete or not).
 
-    Raises `BivoError` when there is no Zarr v3 group there, or its root has no
-    `schema_version` attribute (then it is not a bivo cache).
+    `path_or_url`: a folder, a `.zip` file, an fsspec URL, or a zarr store object. Raises
+    `BivoError` when there is no Zarr v3 group there, or its root has no `schema_version`
+    attribute (then it is not a bivo cache). `use_consolidated=False` reads each node's own
+    metadata instead of the root's consolidated copy.
     """
     loc = _location(path_or_url)
-    is_url = "://" in loc
-    if not is_url and not Path(loc).exists():
-        raise BivoError(f"{loc}: no such cache (path does not exist)")
+    store, kwargs = _store_arg(path_or_url, storage_options)
     try:
         with warnings.catch_warnings():
             # Zarr warns that consolidated metadata is not yet in the v3 spec; it is optional here.
             warnings.simplefilter("ignore")
-            root = zarr.open_group(loc, mode="r", zarr_format=3, storage_options=storage_options if is_url else None)
+            root = zarr.open_group(store, mode="r", zarr_format=3, use_consolidated=use_consolidated, **kwargs)
     except (zarr.errors.NodeNotFoundError, zarr.errors.ContainsArrayError, FileNotFoundError):
         raise BivoError(f"{loc}: not a bivo cache (no Zarr v3 group there)") from None
     except Exception as err:  # noqa: BLE001 - zarr/fsspec raise many kinds; all mean "cannot open"
@@ -52,11 +86,17 @@ def open_root(path_or_url: str | Path, storage_options: dict | None = None) -> z
     return root
 
 
-def open_cache(path_or_url: str | Path, storage_options: dict | None = None) -> Cache:
+def open_cache(path_or_url: CacheSource, storage_options: dict | None = None, check_chunks: bool = True) -> Cache:
     """Open a complete bivo cache for reading.
 
-    `path_or_url` is a local path or an fsspec URL (`file://`, `s3://`, `memory://`, ...);
-    `storage_options` are passed to fsspec for URLs.
+    `path_or_url` is a local folder, a `.zip` file of one, an fsspec URL (`file://`,
+    `s3://`, `memory://`, ...) or a zarr store object; `storage_options` are passed to fsspec
+    for URLs. The cache is refused (`BivoError`, one line) when it is incomplete, of another
+    schema version, lacks a group or array of the schema, or when an array that must be full
+    has chunks missing from the store (they would read as fill values): one listing of the
+    store's keys, no data read. `check_chunks=False` skips that listing, for a process that
+    reopens a cache its parent already checked. A damaged `fused/` group is refused when it
+    is used (`Cache.fused`), so that `bivo fuse` can still write it again.
     """
     root = open_root(path_or_url, storage_options)
     loc = _location(path_or_url)
@@ -68,7 +108,54 @@ def open_cache(path_or_url: str | Path, storage_options: dict | None = None) -> 
         )
     if root.attrs.get("complete") is not True:
         raise BivoError(f"{loc}: incomplete cache (its build did not finish); rerun bivo preprocess")
-    return Cache(root, loc)
+    missing = [g for g in GROUP_DIMS if g not in root] or [p for p in SPECS if p not in root]
+    if missing:
+        raise BivoError(f"{loc}: not a whole bivo cache (no {', '.join(missing[:5])}"
+                        f"{', ...' if len(missing) > 5 else ''}); run bivo cache verify {loc}")
+    keys = stored_keys(root) if check_chunks else None
+    if keys is not None:
+        faults = missing_chunk_faults(root, SPECS, keys)
+        if faults:
+            more = f" (and {len(faults) - 1} more arrays)" if len(faults) > 1 else ""
+            raise BivoError(f"{loc}: {faults[0]}{more}; run bivo cache verify {loc}")
+    root, fused, problem = _open_fused(root, path_or_url, storage_options, loc, keys)
+    return Cache(root, loc, fused=fused, fused_problem=problem)
+
+
+def _open_fused(root: zarr.Group, source: CacheSource, storage_options: dict | None, loc: str,
+                keys: set[str] | None) -> tuple[zarr.Group, zarr.Group | None, str | None]:
+    """(root, fused group or None, why the fused group must not be used or None).
+
+    `bivo fuse` publishes `fused/` with one rename and then rewrites the consolidated
+    metadata, so the group's own metadata on disk is the truth: when the consolidated copy
+    disagrees with it (a run killed between the two), the root is reopened without it.
+    """
+    listed = consolidated_entries(root) or {}
+    own = read_json(root, "fused/zarr.json")
+    if own is None:
+        if "fused" in listed:
+            return root, None, (f"{loc}: fused/ (M_ego) is listed in the cache's metadata but missing on disk (a bivo "
+                                "fuse interrupted while publishing?); run bivo fuse again to write it")
+        return root, None, None
+    own_arr = read_json(root, "fused/ego_ogm/zarr.json")
+    stale = ("fused" not in listed or comparable_metadata(listed["fused"]) != comparable_metadata(own)
+             or own_arr != listed.get("fused/ego_ogm"))
+    if stale:
+        root = open_root(source, storage_options, use_consolidated=False)
+    fused = root["fused"]
+    where = f"{loc}: fused/ (M_ego)"
+    if fused.attrs.get("complete") is not True:
+        return root, None, f"{where} is incomplete (its complete flag is not true); run bivo fuse again to finish it"
+    if "ego_ogm" not in fused:
+        return root, None, f"{where} has no ego_ogm array; run bivo fuse again"
+    n = int(root.attrs["n_frames"])
+    if fused["ego_ogm"].shape[0] != n:
+        return root, None, f"{where}: ego_ogm has {fused['ego_ogm'].shape[0]} rows for {n} frames; run bivo fuse again"
+    if keys is not None:
+        faults = missing_chunk_faults(root, ["fused/ego_ogm"], keys)
+        if faults:
+            return root, None, f"{loc}: {faults[0]}; run bivo cache verify {loc}, then bivo fuse --overwrite"
+    return root, fused, None
 
 
 FrameSelection = int | range | slice | Iterable[int] | np.ndarray | None
@@ -83,7 +170,8 @@ class Cache:
     global row numbers of the returned rows.
     """
 
-    def __init__(self, root: zarr.Group, location: str) -> None:
+    def __init__(self, root: zarr.Group, location: str, fused: zarr.Group | None = None,
+                 fused_problem: str | None = None) -> None:
         self.root = root
         self.location = location
         self.attrs: dict[str, Any] = dict(root.attrs)
@@ -93,7 +181,20 @@ class Cache:
         self.agents = root["agents"]
         self.occluded = root["occluded"]
         self.drivers = root["drivers"]
-        self.fused = root["fused"] if "fused" in root else None
+        self._fused = fused
+        #: Why the cache's `fused/` group must not be used (one line), or None.
+        self.fused_problem = fused_problem
+
+    @property
+    def fused(self) -> zarr.Group | None:
+        """The `fused` group (complete, every chunk present), None when `bivo fuse` has not written one.
+
+        Raises `BivoError` when a `fused/` group is there but unusable (`fused_problem`):
+        missing on disk while listed, incomplete, or with chunks missing.
+        """
+        if self.fused_problem is not None:
+            raise BivoError(self.fused_problem)
+        return self._fused
 
     def __repr__(self) -> str:
         counts = ", ".join(f"{k}={self.attrs.get(v)}" for k, v in COUNT_ATTRS.items())

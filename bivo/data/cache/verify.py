@@ -1,8 +1,9 @@
 """Read a whole cache back and check it against the schema.
 
-`verify_cache` decodes every chunk of every array (the crc32c codec checks each chunk on
-decode), then checks the index structure: CSR intervals, cross-table pointers, code values
-and counts. The pure checks (`index_faults`, `value_faults`) are also what the builder runs
+`verify_cache` compares each group's and array's own metadata with the root's consolidated
+copy, lists missing chunks, decodes every chunk of every array (the crc32c codec checks each
+chunk on decode), then checks the index structure: CSR intervals, cross-table pointers, code
+values and counts. The pure checks (`index_faults`, `value_faults`) are also what the builder runs
 on each scene before staging it, so a bad scene fails early, by name.
 """
 
@@ -20,6 +21,7 @@ import zarr
 
 from bivo.errors import BivoError
 
+from .integrity import metadata_faults, missing_chunks, stored_keys
 from .schema import ARRAYS, COUNT_ATTRS, SCHEMA_VERSION, SPECS, ArraySpec, sizes_from_attrs
 
 # Chunks along dim 0 decoded per read call: one call lets zarr fetch and decode them
@@ -341,6 +343,9 @@ def verify_cache(path: str | Path, storage_options: dict | None = None) -> Verif
     )
     if attrs.get("complete") is not True:
         report.faults.append("root attrs: complete is not true (interrupted build); rerun bivo preprocess")
+    keys = stored_keys(root)
+    # Each node's own metadata, not only the consolidated copy the arrays below are opened from.
+    report.faults += metadata_faults(root, keys)
     report.faults += _structure_faults(root, attrs)
 
     keep = _index_arrays()
@@ -350,10 +355,11 @@ def verify_cache(path: str | Path, storage_options: dict | None = None) -> Verif
         members = sorted((p, a) for p, a in root.members(max_depth=None) if isinstance(a, zarr.Array))
     for p, arr in members:
         report.summary["arrays"] += 1
-        if arr.nchunks_initialized < arr.nchunks:
+        n_missing, first = missing_chunks(arr, p, keys)
+        if n_missing:
             report.faults.append(
-                f"{p}: {arr.nchunks - arr.nchunks_initialized} of {arr.nchunks} chunks missing "
-                "(would read as fill value)"
+                f"{p}: {n_missing} of {arr.nchunks} chunks missing (first: chunk {list(first)}; "
+                "would read as fill value)"
             )
         got = _read_all(p, arr, SPECS.get(p), report, keep=p in keep)
         if got is not None:
@@ -370,9 +376,11 @@ def verify_cache(path: str | Path, storage_options: dict | None = None) -> Verif
 
 
 def _check_fused(root: zarr.Group, attrs: Mapping, report: VerifyReport) -> None:
-    """The optional `fused` group (written by `bivo fuse`) must have one row per frame."""
+    """The optional `fused` group (written by `bivo fuse`) must be complete, with one row per frame."""
     if "fused" not in root:
         return
+    if root["fused"].attrs.get("complete") is not True:
+        report.faults.append("fused: complete is not true (an unfinished bivo fuse); run bivo fuse again")
     for name, arr in root["fused"].arrays():
         if arr.ndim and arr.shape[0] != attrs.get("n_frames"):
             report.faults.append(
