@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 from pathlib import Path
 
 import lightning as L
@@ -25,6 +26,7 @@ import torch
 from bivo.data.cache import open_cache
 from bivo.data.datamodules import GeneratorDataModule
 from bivo.errors import BivoError
+from bivo.models.checkpoints import load_module, read_checkpoint
 from bivo.models.generator import BiVOGenerator, SimpleCVAE, TrajectoryCVAE, TrajectoryGenerator
 
 #: Adam learning rate of Table I's trainings. The paper's 3e-4 (the LightningModules' default)
@@ -74,9 +76,13 @@ def train_or_load(name: str, cache: str, seed: int, out: Path, max_epochs: int, 
     ckpt = out / "checkpoints" / f"{name}-seed{seed}.ckpt"
     record = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule, motion_map)
     if ckpt.is_file():
-        saved = torch.load(str(ckpt), map_location="cpu", weights_only=False).get("hyper_parameters", {})
+        try:
+            saved = read_checkpoint(ckpt, "saved checkpoint").get("hyper_parameters", {})  # data only: no code runs
+        except BivoError as err:  # e.g. truncated by a killed run: trained again, and replaced
+            print(f"bivo evaluate elbo: note: {err}; training it again", file=sys.stderr)
+            saved = {}
         if saved.get("_trained_with") == record:
-            return cls.load_from_checkpoint(str(ckpt), map_location="cpu")
+            return load_module(cls, ckpt, "saved checkpoint")
     L.seed_everything(seed, workers=True, verbose=False)
     model = cls(lr=lr, lr_schedule=lr_schedule, motion_map=motion_map)
     dm = GeneratorDataModule(cache, batch_size=batch_size, conditioning=cond, seed=seed)

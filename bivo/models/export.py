@@ -85,7 +85,9 @@ from torch import Tensor, nn
 
 import bivo
 from bivo.data.cache import open_cache
+from bivo.data.paths import publish_dir
 from bivo.errors import BivoError
+from bivo.models.checkpoints import read_checkpoint
 from bivo.models.fused_cache import file_sha256
 
 # Written into model.json; `bivo.plan.artifacts.SUPPORTED_VERSIONS` lists what the loader reads.
@@ -194,18 +196,8 @@ register(ModelKind("driver-sensor", "bivo.models.driver_sensor.DriverSensor", _p
 
 # -- reading the checkpoint -----------------------------------------------------------------
 def _read_checkpoint(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise BivoError(f"--checkpoint {path} does not exist" if not path.exists() else
-                        f"--checkpoint {path} is not a file")
-    try:
-        # Tensors and plain types only: a checkpoint is data, it must not run code when read.
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - torch.load raises many kinds for a bad file; all mean "unreadable"
-        raise BivoError(f"--checkpoint {path} is not a readable Lightning checkpoint "
-                        f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise BivoError(f"--checkpoint {path} is not a Lightning checkpoint (no state_dict)")
-    return ckpt
+    # Tensors and plain types only: a checkpoint is data, it must not run code when read.
+    return read_checkpoint(path)
 
 
 def _cli_config_class(path: Path) -> str | None:
@@ -395,26 +387,6 @@ def _prepare_out(out: Path, overwrite: bool, shown: Path) -> None:
                             f"refusing to replace it")
 
 
-def _publish(tmp: Path, out: Path) -> None:
-    """Renames the finished temporary folder to `out`, moving an old one aside first."""
-    old = None
-    if out.exists():
-        old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
-        out.rename(old)
-    try:
-        tmp.rename(out)
-    except OSError:
-        if old is not None:
-            old.rename(out)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    try:
-        _fsync(out.parent)
-    except OSError:  # some file systems cannot fsync a directory; the rename is done anyway
-        pass
-
-
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | Path | None = None,
                       overwrite: bool = False) -> Path:
     """Writes `out_dir/model.pt2` and `out_dir/model.json` from a Lightning checkpoint; returns `out_dir`."""
@@ -468,7 +440,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
         for name in (PROGRAM_FILE, META_FILE):
             _fsync(tmp / name)
-        _publish(tmp, where)
+        publish_dir(tmp, where)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -5,12 +5,19 @@ is fused into the ego grid with Dempster-Shafer (`bivo.models.fusion.fuse`); dri
 evidence only fills cells the ego sees as occluded. Frames are processed in blocks aligned
 with the `fused/ego_ogm` chunks, so a block is written whole or not at all:
 
-- the group is built as `fused_partial/` with a `block_done` array marking finished blocks;
-  an interrupted run with the same checkpoint and fusion parameters resumes from there;
-- when every block is done, `block_done` is dropped, `complete: true` is set and the group
-  is renamed to `fused/`
-  (after moving an old `fused/` aside, which needs `--overwrite` if it came from another
-  checkpoint), and the cache's consolidated metadata is rewritten.
+- a run holds an exclusive lock on the cache (`.bivo-fuse.lock`, an flock); a second run is
+  refused at once, naming the holder;
+- the group is built as `fused_partial/` with a `block_done` array marking finished blocks
+  and the run's `run_id`, checked before each block is written and before publishing (a
+  writer that took the group over makes the run stop, publishing nothing); an interrupted
+  run with the same checkpoint and fusion parameters resumes from there;
+- when every block is done, `block_done` is dropped, `complete: true` is set and one rename
+  makes the group `fused/` (an old `fused/`, which needs `--overwrite` if it came from
+  another checkpoint, waits as `fused.previous/` until then); the cache's consolidated
+  metadata is rewritten last. Readers take `fused/`'s own metadata as the truth, and the next
+  run finishes or undoes a publish that a kill interrupted;
+- a cache whose metadata is damaged outside `fused/` is refused (rewriting the consolidated
+  copy would drop the nodes whose own metadata is gone).
 
 In "relative" fusion mode (the default) the two rates the FusionConfig leaves None are
 estimated first from the cache's training split (`estimate_rates`): `driver_rate`, the
@@ -21,7 +28,7 @@ frames.
 Attributes of `fused`: `checkpoint_sha256` (first 16 hex of the file's sha256),
 `checkpoint_name`, `fusion` (the FusionConfig used, rates filled in), `fusion_requested` (as
 asked for; with the checkpoint hash it identifies the output, and is what a re-run is compared
-against), `rates_split_policy`, `model_hparams`, `complete`.
+against), `rates_split_policy`, `model_hparams`, `run_id` (the run that wrote it), `complete`.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import uuid
 import warnings
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -40,6 +48,7 @@ from tqdm import tqdm
 from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
 from bivo.data.cache import open_cache
+from bivo.data.paths import exclusive_lock, publish_dir
 from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
 from bivo.models.fusion import FusionConfig, driver_coverage, fuse
@@ -56,17 +65,11 @@ def file_sha256(path: str | Path) -> str:
 
 
 def load_driver_sensor(checkpoint: str | Path):
-    """The DriverSensor LightningModule of a Lightning checkpoint, in eval mode on the CPU."""
+    """The DriverSensor LightningModule of a Lightning checkpoint, in eval mode on the CPU (read as data only)."""
+    from bivo.models.checkpoints import load_module
     from bivo.models.driver_sensor import DriverSensor
 
-    path = Path(checkpoint)
-    if not path.is_file():
-        raise BivoError(f"--checkpoint {path} does not exist")
-    try:
-        model = DriverSensor.load_from_checkpoint(str(path), map_location="cpu")
-    except (KeyError, RuntimeError, TypeError, ValueError) as err:
-        raise BivoError(f"--checkpoint {path} is not a DriverSensor checkpoint ({type(err).__name__})") from None
-    return model.eval()
+    return load_module(DriverSensor, checkpoint)
 
 
 #: Rates are kept this far inside (0, 1), so that their logits stay finite.
@@ -142,45 +145,134 @@ def _create(root: zarr.Group, name: str, n: int, shape: tuple[int, int], attrs: 
     return g
 
 
+#: Lock file inside the cache: one `bivo fuse` at a time per cache.
+LOCK_FILE = ".bivo-fuse.lock"
+PARTIAL, PUBLISHED, ASIDE = "fused_partial", "fused", "fused.previous"
+
+
+def _consolidate(path: Path) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "consolidated metadata is not in the v3 spec yet"
+        zarr.consolidate_metadata(str(path))
+
+
+def _group_attrs(group_dir: Path) -> dict:
+    """A group's attributes read from its own zarr.json on disk ({} when absent or unreadable)."""
+    try:
+        return dict(json.loads((group_dir / "zarr.json").read_text()).get("attributes") or {})
+    except (OSError, ValueError, AttributeError):
+        return {}
+
+
+def _recover(path: Path) -> None:
+    """Finishes or undoes the publish of a run killed between its renames (under the lock)."""
+    published, aside, partial = path / PUBLISHED, path / ASIDE, path / PARTIAL
+    if aside.is_dir() and not published.exists():
+        if partial.is_dir() and _group_attrs(partial).get("complete") is True:
+            partial.rename(published)  # the new group was finished: publish it
+        else:
+            aside.rename(published)  # put the previous group back
+    if aside.is_dir():
+        shutil.rmtree(aside)
+
+
+def _check_run(path: Path, run_id: str) -> None:
+    """The partial group must still be this run's (another writer would have put its own run id)."""
+    found = _group_attrs(path / PARTIAL).get("run_id")
+    if found != run_id:
+        raise BivoError(f"{path / PARTIAL} was taken over by another writer during this run (run id {found!r}, this "
+                        f"run's {run_id!r}); nothing was published: run bivo fuse again")
+
+
+def _check_metadata(c) -> bool:
+    """Rewrites a stale consolidated copy of fused/ (this command's own; returns True then); refuses damage
+    anywhere else.
+
+    Rewriting the consolidated copy from what is on disk would drop a node whose own metadata is gone.
+    """
+    from bivo.data.cache.integrity import metadata_faults
+
+    faults = metadata_faults(c.root)
+    others = [f for f in faults if not f.startswith((f"{PUBLISHED}/", f"{PUBLISHED}:"))]
+    if others:
+        raise BivoError(f"{c.location}: {others[0]}; refusing to fuse into a cache with damaged metadata (run bivo "
+                        f"cache verify {c.location})")
+    if faults:  # a run killed after publishing fused/, before consolidating
+        _consolidate(Path(c.location))
+    return bool(faults)
+
+
 def fuse_cache(cache: str | Path, checkpoint: str | Path, cfg: FusionConfig | None = None, overwrite: bool = False,
                batch_drivers: int = 4096, progress: bool = True, split_policy: str = "official") -> dict:
     """Writes `fused/ego_ogm` [N, H, W] float32 (P(occupied)) into a local cache. Returns the attrs.
 
     `split_policy` picks the training split the fusion rates are estimated from (`estimate_rates`).
+    One run at a time per cache: a second is refused at once (`LOCK_FILE`, an flock).
     """
-    cfg = cfg or FusionConfig()
     path = Path(cache)
-    if "://" in str(cache):
-        raise BivoError("bivo fuse writes into a local cache path, not a URL")
-    c = open_cache(path)
-    ck_hash = file_sha256(checkpoint)
+    if "://" in str(cache) or (path.exists() and not path.is_dir()):
+        raise BivoError(f"bivo fuse writes into a local cache folder; {cache} is not one")
+    open_cache(path)  # a cache at all (and a model), before the lock file is made in it
     model = load_driver_sensor(checkpoint)
+    with exclusive_lock(path / LOCK_FILE, f"another bivo fuse on {path}"):
+        _recover(path)
+        return _fuse_locked(path, checkpoint, model, cfg or FusionConfig(), overwrite, batch_drivers, progress,
+                            split_policy)
+
+
+def _fuse_locked(path: Path, checkpoint: str | Path, model, cfg: FusionConfig, overwrite: bool, batch_drivers: int,
+                 progress: bool, split_policy: str) -> dict:
+    c = open_cache(path)
+    if _check_metadata(c):
+        c = open_cache(path)
+    ck_hash = file_sha256(checkpoint)
     hparams = {"inference": "mixture", **json.loads(json.dumps(dict(model.hparams), default=str))}
+    run_id = uuid.uuid4().hex
     want = {"checkpoint_sha256": ck_hash, "checkpoint_name": Path(checkpoint).name, "fusion": asdict(cfg),
             "fusion_requested": asdict(cfg), "rates_split_policy": split_policy, "model_hparams": hparams,
-            "complete": False}
-    root = zarr.open_group(str(path), mode="r+")
-    if c.fused is not None and (path / "fused").is_dir():
-        old = dict(c.fused.attrs)
+            "complete": False, "run_id": run_id}
+    if (path / PUBLISHED).is_dir():
+        old = _group_attrs(path / PUBLISHED)
         same = old.get("checkpoint_sha256") == ck_hash and _same_request(old, want) and \
             old.get("model_hparams", {}).get("inference") == hparams["inference"]
-        if same and old.get("complete"):
+        if same and c.fused_problem is None:
             return old
-        if not overwrite:
+        if not same and not overwrite:
             raise BivoError(f"{path} already holds fused/ego_ogm from checkpoint {old.get('checkpoint_name')!r} "
                             f"({old.get('checkpoint_sha256')}); pass --overwrite to replace it")
     N, (H, W) = c.n_frames, c.ego_grid.shape
+    root = zarr.open_group(str(path), mode="r+", use_consolidated=False)
     part = None
-    if (path / "fused_partial").is_dir():
-        g = zarr.open_group(str(path / "fused_partial"), mode="r+")
+    if (path / PARTIAL).is_dir():
+        g = zarr.open_group(str(path / PARTIAL), mode="r+")
         a = dict(g.attrs)
-        if a.get("checkpoint_sha256") == ck_hash and _same_request(a, want) and g["ego_ogm"].shape[0] == N:
-            part = g  # resume, with the rates the interrupted run estimated
+        finished = a.get("complete") is True and "block_done" not in g
+        if a.get("checkpoint_sha256") == ck_hash and _same_request(a, want) and "ego_ogm" in g \
+                and g["ego_ogm"].shape[0] == N and (finished or "block_done" in g):
+            part = g  # resume (or publish), with the rates the interrupted run estimated; this run owns it now
             cfg = FusionConfig(**a["fusion"])
+            part.attrs["run_id"] = run_id
     if part is None:
         cfg = estimate_rates(c, model, cfg, split_policy, batch_drivers)
         want["fusion"] = asdict(cfg)
-        part = _create(root, "fused_partial", N, (H, W), want)
+        part = _create(root, PARTIAL, N, (H, W), want)
+    if "block_done" in part:
+        _fuse_blocks(c, model, part, cfg, batch_drivers, progress, lambda: _check_run(path, run_id))
+        _check_run(path, run_id)
+        shutil.rmtree(path / PARTIAL / "block_done")  # resume bookkeeping, not part of the schema
+        part.attrs["complete"] = True
+    _check_run(path, run_id)
+    # Publish: one rename makes the finished group fused/ (the previous one waits aside until then),
+    # then the consolidated metadata is rewritten; readers trust fused/'s own metadata meanwhile.
+    publish_dir(path / PARTIAL, path / PUBLISHED, aside=path / ASIDE)
+    _consolidate(path)
+    return _group_attrs(path / PUBLISHED)
+
+
+def _fuse_blocks(c, model, part: zarr.Group, cfg: FusionConfig, batch_drivers: int, progress: bool,
+                 check_run) -> None:
+    """Fuses every block not yet marked done in `part["block_done"]`; `check_run()` before each write."""
+    N = c.n_frames
     done = part["block_done"][:]
     d_start, d_stop = c.frames["driver_start"][:], c.frames["driver_stop"][:]
     ego_grid, driver_grid = c.ego_grid, c.driver_grid
@@ -201,23 +293,9 @@ def fuse_cache(cache: str | Path, checkpoint: str | Path, cfg: FusionConfig | No
             poses = torch.from_numpy(c.drivers["pose_in_ego"][r0:r1].astype(np.float32))
             fidx = torch.from_numpy(c.drivers["frame"][r0:r1].astype(np.int64) - f0)
             fused = fuse(obs, probs_t, poses, fidx, ego_grid, driver_grid, cfg)
+            check_run()
             part["ego_ogm"][f0:f1] = fused.numpy().astype(np.float32)
             done[b] = True
             part["block_done"][:] = done
             bar.update(1)
     bar.close()
-    part.attrs["complete"] = True
-    shutil.rmtree(path / "fused_partial" / "block_done")  # resume bookkeeping, not part of the schema
-    # Publish: the finished group replaces any old one, then metadata is consolidated again.
-    old_dir, new_dir, aside = path / "fused", path / "fused_partial", path / "fused.previous"
-    if old_dir.exists():
-        if aside.exists():
-            shutil.rmtree(aside)
-        old_dir.rename(aside)
-    new_dir.rename(old_dir)
-    if aside.exists():
-        shutil.rmtree(aside)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        zarr.consolidate_metadata(str(path))
-    return dict(zarr.open_group(str(path / "fused"), mode="r").attrs)
