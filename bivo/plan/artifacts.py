@@ -11,6 +11,10 @@ on the artifact's device; it returns what the model's forward returns, without g
 The program was traced on the CPU; for another device every device constant in its graph is
 rewritten (`torch.export.passes.move_to_device_pass`) before `.module()` is taken, so tensors
 the graph creates itself land on that device too.
+
+Loading is a data-only operation: `torch.export.load` would unpickle some archive entries and
+evaluate strings of the program, so the archive is checked first and only what `bivo export`
+writes is accepted (`bivo.plan.program_check`; docs/guarantees.md lists it).
 """
 
 from __future__ import annotations
@@ -24,9 +28,12 @@ import torch
 from torch import Tensor, nn
 
 from bivo.errors import BivoError
+from bivo.plan.program_check import checked_program
 
 ARTIFACT_FORMAT = "bivo-artifact"
 SUPPORTED_VERSIONS = (1,)
+#: The kinds that sample occluded trajectories (`bivo fit --model` names, as `bivo export` records them).
+GENERATOR_KINDS = ("generator", "traj-cvae", "simple-cvae")
 PROGRAM_FILE = "model.pt2"
 META_FILE = "model.json"
 
@@ -111,16 +118,20 @@ def _read_meta(path: Path) -> dict[str, Any]:
     return meta
 
 
-def load_artifact(path: str | Path, device: str | torch.device = "cpu", kind: str | None = None) -> Artifact:
-    """Loads an artifact folder onto `device`; `kind` (e.g. "driver-sensor") refuses any other model."""
+def load_artifact(path: str | Path, device: str | torch.device = "cpu",
+                  kind: str | tuple[str, ...] | None = None) -> Artifact:
+    """Loads an artifact folder onto `device`; `kind` (e.g. "driver-sensor", or a tuple such as
+    `GENERATOR_KINDS`) refuses any other model before its program is read."""
     p = Path(path)
     if not p.exists():
         raise BivoError(f"{p}: no such artifact (folder does not exist)")
     if not p.is_dir():
         raise BivoError(f"{p}: an artifact is a folder (with {PROGRAM_FILE} and {META_FILE}), this is a file")
     meta = _read_meta(p)
-    if kind is not None and meta["kind"] != kind:
-        raise BivoError(f"{p}: holds a {meta['kind']!r} model, expected {kind!r}")
+    kinds = (kind,) if isinstance(kind, str) else kind
+    if kinds is not None and meta["kind"] not in kinds:
+        want = repr(kinds[0]) if len(kinds) == 1 else "one of " + ", ".join(map(repr, kinds))
+        raise BivoError(f"{p}: holds a {meta['kind']!r} model, expected {want}")
     prog = p / PROGRAM_FILE
     if not prog.is_file():
         raise BivoError(f"{p}: incomplete artifact (no {PROGRAM_FILE})")
@@ -128,8 +139,9 @@ def load_artifact(path: str | Path, device: str | torch.device = "cpu", kind: st
     if dev.type == "cuda" and dev.index is None:
         # Tensors report "cuda:0", never "cuda": pin the index so the device check compares alike.
         dev = torch.device("cuda", torch.cuda.current_device())
+    checked = checked_program(prog)  # before torch reads any of it: refuses what could run code
     try:
-        ep = torch.export.load(prog)
+        ep = torch.export.load(checked)
     except Exception as err:  # noqa: BLE001 - a damaged or foreign .pt2 fails in many ways; all mean "unreadable"
         raise BivoError(f"{prog}: cannot load the exported program ({type(err).__name__}: "
                         f"{str(err).splitlines()[0] if str(err) else ''})") from None

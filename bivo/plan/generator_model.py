@@ -17,7 +17,7 @@ from torch import Tensor
 
 from bivo.data.grid import GridSpec
 from bivo.data.trajectories import DynamicLimits, sample
-from bivo.plan.artifacts import load_artifact
+from bivo.plan.artifacts import GENERATOR_KINDS, load_artifact
 from bivo.plan.methods import OcclusionModel, generator_grids
 
 
@@ -26,7 +26,7 @@ class GeneratorOcclusionModel(OcclusionModel):
 
     def __init__(self, artifact_dir: str | Path, grid: GridSpec, n_samples: int = 1000, seed: int = 0,
                  device: str = "cpu") -> None:
-        self.artifact = load_artifact(artifact_dir, device=device)
+        self.artifact = load_artifact(artifact_dir, device=device, kind=GENERATOR_KINDS)
         meta = self.artifact.meta
         self.conditioning = meta.get("conditioning", "fused")
         self.needs_fused = self.conditioning == "fused"
