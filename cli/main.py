@@ -1,9 +1,16 @@
-"""Entry point of the `bivo` command: dispatches subcommands, turns `BivoError` into one line."""
+"""Entry point of the `bivo` command: dispatches subcommands; the one top-level error handler.
+
+`report_error` turns what a user can act on into one line on stderr and exit status 2: a
+`BivoError`, a file-system refusal (`OSError`), a cache chunk that fails its checksum (the
+array and chunk named), a file that is no checkpoint. Anything else is a bug: its traceback is
+printed, with a line asking to report it, and the exit status is 1.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import traceback
 
 from bivo import __version__
 from bivo.errors import BivoError
@@ -36,6 +43,42 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def explain(err: BaseException) -> str | None:
+    """The one line for an error a user can act on; None for anything else (a bug)."""
+    if isinstance(err, BivoError):
+        return str(err)
+    if isinstance(err, OSError):  # a file system refusal the checks did not foresee
+        where = f": {err.filename}" if err.filename else ""
+        return f"{err.strerror or err}{where}"
+    from bivo.data.cache.integrity import describe_read_error
+
+    line = describe_read_error(err)
+    if line is not None:
+        return line
+    if "torch" in sys.modules:  # only torch code raises these
+        from bivo.models.checkpoints import describe_load_error
+
+        why = describe_load_error(err)
+        if why is not None:
+            return f"a file read as a checkpoint {why}"
+    return None
+
+
+def report_error(command: str, err: BaseException) -> int:
+    """Prints `err` for `bivo COMMAND` (module docstring); returns the exit status."""
+    if isinstance(err, KeyboardInterrupt):
+        print(f"{command}: interrupted", file=sys.stderr)
+        return 130
+    line = explain(err) if isinstance(err, Exception) else None
+    if line is not None:
+        print(f"{command}: error: {' '.join(line.split())}", file=sys.stderr)
+        return 2
+    traceback.print_exception(err)
+    print(f"{command}: internal error ({type(err).__name__}): this is a bug in bivo; please report it with the "
+          "command line and the traceback above", file=sys.stderr)
+    return 1
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] in train_cmd.SUBCOMMANDS:
@@ -44,16 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.run(args) or 0)
-    except BivoError as err:
-        print(f"bivo {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except OSError as err:  # a file system refusal the checks did not foresee: still one line
-        where = f": {err.filename}" if err.filename else ""
-        print(f"bivo {args.command}: error: {err.strerror or err}{where}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"bivo {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except (Exception, KeyboardInterrupt) as err:
+        return report_error(f"bivo {args.command}", err)
 
 
 if __name__ == "__main__":

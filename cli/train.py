@@ -4,14 +4,22 @@
 model name resolved to its LightningModule and, unless `--data` names another, the
 DataModule that model trains on. Everything else is LightningCLI's own: `--config cfg.yaml`,
 `--print_config`, `--trainer.max_epochs 5`, `--trainer.accelerator gpu --trainer.devices 4`,
-`--ckpt_path` for validate/test. Logs and checkpoints go to `runs/<model>/version_N/`
-(TensorBoard when installed, else Lightning's CSV logger).
+`--ckpt_path` for validate/test. Logs and checkpoints go to `DIR/version_N/` (checkpoints in
+its `checkpoints/`), DIR being `--trainer.default_root_dir` (default `runs/<model>`), with
+TensorBoard when installed, else Lightning's CSV logger.
+
+Errors are one line and exit status 2 (`cli.main.report_error`): an option jsonargparse
+rejects, an option value a constructor rejects or `_OPTION_RULES` catches (all before the
+data are set up), a `--ckpt_path` that is no checkpoint.
 """
 
 from __future__ import annotations
 
 import importlib.util
-import sys
+import math
+import re
+import warnings
+from typing import Any
 
 from bivo.errors import BivoError
 
@@ -66,27 +74,148 @@ def _logger(name: str) -> dict:
     cls = ("lightning.pytorch.loggers.TensorBoardLogger"
            if importlib.util.find_spec("tensorboard") or importlib.util.find_spec("tensorboardX")
            else "lightning.pytorch.loggers.CSVLogger")
-    return {"class_path": cls, "init_args": {"save_dir": "runs", "name": name}}
+    # name "": logs in save_dir/version_N, save_dir following --trainer.default_root_dir (_BivoCLI).
+    return {"class_path": cls, "init_args": {"save_dir": f"runs/{name}", "name": ""}}
+
+
+def _positive(v: Any) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+
+
+#: Option values checked before anything is built: (group, init_args key) -> (test, what it must be).
+#: The DataModules and models check the rest of their arguments themselves, when they are made.
+_OPTION_RULES = {
+    ("model", "lr"): (_positive, "a positive number"),
+    ("data", "batch_size"): (lambda v: isinstance(v, int) and v >= 1, "an integer >= 1"),
+    ("data", "num_workers"): (lambda v: isinstance(v, int) and v >= 0, "an integer >= 0"),
+}
+
+
+def _check_options(cfg: Any) -> None:
+    """BivoError naming the first option of `_OPTION_RULES` whose value is out of range."""
+    for (group, key), (test, must) in _OPTION_RULES.items():
+        node = cfg.get(group)
+        init = node.get("init_args") if hasattr(node, "get") else None
+        value = init.get(key) if hasattr(init, "get") else None
+        if value is not None and not test(value):
+            raise BivoError(f"--{group}.{key} must be {must}, got {value!r}")
+
+
+def _chain(err: BaseException) -> list[BaseException]:
+    out, seen = [err], {id(err)}
+    while (nxt := out[-1].__cause__ or out[-1].__context__) is not None and id(nxt) not in seen:
+        out.append(nxt)
+        seen.add(id(nxt))
+    return out
+
+
+def _parse_error_line(err: BaseException) -> str:
+    """One line for a jsonargparse error: the option ("Parser key" names, outermost first) and the innermost reason."""
+    chain = _chain(err)
+    keys: list[str] = []
+    for e in chain:
+        m = re.match(r'Parser key "([^"]+)"', str(e))
+        if m and m.group(1) not in keys:
+            keys.append(m.group(1))
+    reason = next((ln.strip() for ln in str(chain[-1]).splitlines() if ln.strip()), type(chain[-1]).__name__)
+    reason = re.sub(r"<class '([\w.]+)'>", r"\1", reason)
+    return (f"--{'.'.join(keys)}: {reason}" if keys else reason) + " (--help lists the options)"
+
+
+def _value_error_line(err: BaseException) -> str | None:
+    """A constructor's refusal of an option value, from the chain jsonargparse wraps it in; None if not one."""
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    chain = _chain(err)
+    hit = next((e for e in chain if isinstance(e, BivoError)), None) or next(
+        (e for e in reversed(chain) if isinstance(e, (ValueError, MisconfigurationException))), None)
+    if hit is None:
+        return None
+    return next((ln.strip() for ln in str(hit).splitlines() if ln.strip()), type(hit).__name__)
+
+
+def _cli_class():
+    from lightning.pytorch.cli import LightningCLI
+
+    class _BivoCLI(LightningCLI):
+        """LightningCLI with bivo's checks: options before anything is built, one-line errors, the root dir."""
+
+        def parse_arguments(self, parser: Any, args: Any) -> None:
+            super().parse_arguments(parser, args)
+            sub = self.config.get("subcommand")
+            _check_options(self.config[sub] if sub else self.config)  # before anything is built or set up
+
+        def before_instantiate_classes(self) -> None:
+            cfg = self.config[self.subcommand] if self.subcommand else self.config
+            trainer = cfg.get("trainer")
+            root = trainer.get("default_root_dir") if trainer is not None else None
+            logger = trainer.get("logger") if trainer is not None else None
+            init = logger.get("init_args") if hasattr(logger, "get") else None
+            default = self.trainer_defaults.get("default_root_dir")
+            # Lightning's convention: logs (and so checkpoints) under the root dir the user gives.
+            if root and hasattr(init, "get") and init.get("save_dir") == default:
+                init["save_dir"] = root
+
+        def instantiate_classes(self) -> None:
+            try:
+                super().instantiate_classes()
+            except Exception as err:
+                line = _value_error_line(err)
+                if line is None:
+                    raise
+                raise BivoError(f"invalid option: {line}") from None
+
+        def _parse_ckpt_path(self) -> None:  # LightningCLI reads --ckpt_path's hyperparameters here
+            try:
+                super()._parse_ckpt_path()
+            except Exception as err:
+                self._raise_checkpoint_error(err)
+                raise
+
+        def _run_subcommand(self, subcommand: str) -> None:
+            try:
+                super()._run_subcommand(subcommand)
+            except Exception as err:
+                self._raise_checkpoint_error(err)
+                raise
+
+        def _raise_checkpoint_error(self, err: BaseException) -> None:
+            from bivo.models.checkpoints import describe_load_error
+
+            why = describe_load_error(err)
+            if why is not None:
+                ckpt = self.config[self.config.subcommand].get("ckpt_path") if self.config.get("subcommand") else None
+                raise BivoError(f"--ckpt_path {ckpt} {why}" if ckpt else f"a checkpoint file {why}") from None
+
+    return _BivoCLI
 
 
 def main(argv: list[str]) -> int:
     """Runs LightningCLI; argv starts with the subcommand."""
     import lightning as L
-    from lightning.pytorch.cli import LightningCLI
+
+    from .main import report_error
 
     sub, rest = argv[0], argv[1:]
+    strict = {"exit_on_error": False}  # parse errors are raised, and reported in one line below
     try:
         rest, name = _resolve(rest)
-        LightningCLI(
-            model_class=L.LightningModule, datamodule_class=L.LightningDataModule, subclass_mode_model=True,
-            subclass_mode_data=True, args=[sub, *rest],
-            trainer_defaults={"default_root_dir": f"runs/{name}", "logger": _logger(name)},
-            save_config_kwargs={"overwrite": True},
-        )
-    except BivoError as err:
-        print(f"bivo {sub}: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"bivo {sub}: interrupted", file=sys.stderr)
-        return 130
+        with warnings.catch_warnings():
+            # bivo passes args= itself (the rewritten --model); sys.argv holds the same command.
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+            _cli_class()(
+                model_class=L.LightningModule, datamodule_class=L.LightningDataModule, subclass_mode_model=True,
+                subclass_mode_data=True, args=[sub, *rest],
+                trainer_defaults={"default_root_dir": f"runs/{name}", "logger": _logger(name)},
+                save_config_kwargs={"overwrite": True}, parser_kwargs={**strict, sub: strict},
+                seed_everything_default=0,  # Lightning's own default seed, without its warning on every run
+            )
+    except Exception as err:
+        from argparse import ArgumentError
+
+        if isinstance(err, ArgumentError) or type(err).__name__ == "ArgumentError":
+            err = BivoError(_parse_error_line(err))
+        return report_error(f"bivo {sub}", err)
+    except KeyboardInterrupt as err:
+        return report_error(f"bivo {sub}", err)
     return 0

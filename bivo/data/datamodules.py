@@ -73,7 +73,7 @@ from bivo.data.blocks import (
     take,
 )
 from bivo.data.cache import Cache, open_cache
-from bivo.data.splits import split_scenes
+from bivo.data.splits import require_rows, split_scenes
 from bivo.errors import BivoError
 
 SplitPolicy = Literal["official", "holdout"]
@@ -220,6 +220,8 @@ class _BlockDataModule(L.LightningDataModule, ABC):
         return self._loader("val")
 
     def test_dataloader(self) -> EpochLoader:
+        self.setup()
+        require_rows(self.split_rows["test"], "test", self.cache, unit="samples")  # else bivo test exits 0, no metrics
         return self._loader("test")
 
 

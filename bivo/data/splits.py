@@ -35,3 +35,10 @@ def split_scenes(scene_splits: Sequence[str] | np.ndarray, policy: str = "offici
     else:
         raise BivoError(f"unknown split_policy {policy!r} (choose official or holdout)")
     return {"train": train, "val": pool[0::2], "test": pool[1::2]}
+
+
+def require_rows(rows: Sequence | np.ndarray, split: str, where: str, unit: str = "scenes") -> None:
+    """BivoError when `split` selected no `unit`: evaluating it would give an empty table and exit 0."""
+    if len(rows) == 0:
+        raise BivoError(f"{where}: the {split} split has no {unit}, so there is nothing to evaluate (use a cache "
+                        "with more scenes, or another split)")

@@ -921,6 +921,8 @@ def evaluate(
     table) and ``figures/critical_<scene>.png``. Returns the JSON dict (plus ``text``).
     """
     from bivo.data.cache import open_cache
+    from bivo.data.paths import path_under, safe_name
+    from bivo.data.splits import require_rows
     from bivo.plan import report
 
     config = replace(config or ReplayConfig(), **overrides)
@@ -934,6 +936,7 @@ def evaluate(
     rows = scenes[split]
     if config.max_scenes is not None:
         rows = rows[: config.max_scenes]
+    require_rows(rows, split, str(getattr(cache, "location", cache_path)))
     needs_fused = any(m.needs_fused for m in methods)
     t0 = time.perf_counter()
     torch.manual_seed(config.seed)
@@ -1014,7 +1017,7 @@ def evaluate(
     figures = []
     if config.figures:
         for s, data in sorted(ol.figure_frames.items()):
-            path = out / "figures" / f"critical_{cache.scene_names[s]}.png"
+            path = path_under(out, "figures", safe_name(f"critical_{cache.scene_names[s]}") + ".png")
             title = f"{cache.scene_names[s]}, frame {data['frame']} (hindsight cost in the legend)"
             ego_size = tuple(cache.attrs["config"].get("ego_size_m", (1.73, 4.084)))
             report.plot_critical_frame(path, data, cache.ego_grid, title=title, ego_size_m=ego_size)
