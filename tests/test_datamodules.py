@@ -173,7 +173,8 @@ def test_generator_fused_conditioning(cache_path, tmp_path):
     root = zarr.open_group(str(copy), mode="r+")
     n, h, w = root["frames/obs_ogm"].shape
     ego = np.random.default_rng(0).random((n, h, w), dtype=np.float32)
-    root.create_group("fused").create_array("ego_ogm", shape=ego.shape, dtype="float32", chunks=(32, h, w))[:] = ego
+    fused = root.create_group("fused", attributes={"complete": True})  # as bivo fuse marks a finished group
+    fused.create_array("ego_ogm", shape=ego.shape, dtype="float32", chunks=(32, h, w))[:] = ego
     zarr.consolidate_metadata(str(copy))
     dm = GeneratorDataModule(str(copy), batch_size=50)
     for b in dm.loader("val"):

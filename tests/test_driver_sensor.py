@@ -170,7 +170,7 @@ def test_fuse_writes_resumes_and_guards(cache_path, checkpoint, tmp_path, monkey
     np.testing.assert_array_equal(open_cache(fresh).fused["ego_ogm"][:], fused)
     # Another checkpoint needs --overwrite; the good output stays.
     other = tmp_path / "other.ckpt"
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=True)
     ck["state_dict"] = {k: v + 0.01 if v.is_floating_point() else v for k, v in ck["state_dict"].items()}
     torch.save(ck, other)
     r = _bivo("fuse", "--cache", str(work), "--checkpoint", str(other))

@@ -249,7 +249,7 @@ def test_failed_export_leaves_the_old_artifact(checkpoint, artifact, tmp_path, m
 def test_checkpoints_that_cannot_be_exported(checkpoint, tmp_path):
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"definitely not a checkpoint")
-    with pytest.raises(BivoError, match="not a readable Lightning checkpoint"):
+    with pytest.raises(BivoError, match="junk.ckpt is not a torch checkpoint"):
         E.export_checkpoint(junk, tmp_path / "a")
     ck = torch.load(checkpoint, map_location="cpu", weights_only=True)
     foreign = tmp_path / "foreign.ckpt"
