@@ -94,9 +94,9 @@ def open_cache(path_or_url: CacheSource, storage_options: dict | None = None, ch
     for URLs. The cache is refused (`BivoError`, one line) when it is incomplete, of another
     schema version, lacks a group or array of the schema, or when an array that must be full
     has chunks missing from the store (they would read as fill values): one listing of the
-    store's keys, no data read. `check_chunks=False` skips that listing, for a process that
-    reopens a cache its parent already checked. A damaged `fused/` group is refused when it
-    is used (`Cache.fused`), so that `bivo fuse` can still write it again.
+    store's keys, no data read (`check_chunks=False` skips it, for a caller that has just
+    checked the same store). A damaged `fused/` group is refused when it is used
+    (`Cache.fused`), so that `bivo fuse` can still write it again.
     """
     root = open_root(path_or_url, storage_options)
     loc = _location(path_or_url)
