@@ -194,6 +194,8 @@ def line_of_sight(
     seen = labels[visible & occupied]
     agent_visible = np.bincount(seen, minlength=n_agents)[:n_agents] > 0
     obs = np.where(visible, np.uint8(FREE), np.uint8(OCCLUDED))
+    if n_agents == 0:  # an empty keyframe (e.g. nuScenes v1.0-test): everything visible is free
+        return obs.astype(np.uint8), agent_visible
     footprint_seen = occupied & agent_visible[np.maximum(labels, 0)]
     obs[footprint_seen] = OCCUPIED
     obs[occupied & ~footprint_seen] = OCCLUDED
