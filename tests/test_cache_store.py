@@ -25,11 +25,18 @@ import pytest
 import zarr
 
 from bivo.data.cache import SCHEMA_VERSION, build_cache, open_cache, verify_cache
-from bivo.data.cache.schema import ARRAYS, STATE_FIELDS, dims_table, markdown_table, policies_table
+from bivo.data.cache.schema import (
+    ARRAYS,
+    STATE_FIELDS,
+    coords_table,
+    dims_table,
+    markdown_table,
+    policies_table,
+)
 from bivo.data.grid import GridSpec
 from bivo.errors import BivoError
 
-TP, TF, C, L, P = 3, 4, 2, 3, 4
+TP, TF, TD, C, L, P = 3, 4, 2, 2, 3, 4
 EGO = GridSpec(1.0, -2.0, 8.0, -3.0, 3.0)  # 6 x 10 cells
 DRIVER = GridSpec(1.0, 0.0, 5.0, -2.0, 2.0)  # 4 x 5 cells
 H, W = EGO.shape
@@ -44,6 +51,7 @@ ATTRS = {
     "dt_s": 0.5,
     "past_steps": TP,
     "future_steps": TF,
+    "driver_steps": TD,
 }
 CONFIG = {"dt_s": 0.5, "grid": {"res": 1.0}, "seed": 7}
 KEYS = ["scene-0000", "scene-0001", "scene-0002-empty", "scene-0003", "scene-0004", "scene-0005"]
@@ -122,12 +130,13 @@ def fake_scene(key: str, lanes: int = L) -> dict[str, np.ndarray]:
         "agents/future_mask": m(a, TF),
         "agents/visible": ~occluded,
         "agents/occluded": occluded,
+        "agents/parked": rng.random(a) < 0.2,
         "occluded/agent": occ,
         "drivers/agent": drv,
         "drivers/frame": frame_of[drv],
         "drivers/pose_in_ego": f(len(drv), 3),
-        "drivers/past": f(len(drv), TP, 7),
-        "drivers/past_mask": m(len(drv), TP),
+        "drivers/past": f(len(drv), TD, 7),
+        "drivers/past_mask": m(len(drv), TD),
         "drivers/gt_ogm": rng.integers(0, 2, (len(drv), DH, DW)).astype(np.uint8),
     }
 
@@ -198,7 +207,9 @@ def test_offsets_and_content(ref: Path) -> None:
     assert cache.attrs["schema_version"] == SCHEMA_VERSION and cache.attrs["complete"] is True
     assert cache.ego_grid.shape == (H, W) and cache.driver_grid == DRIVER
     assert list(cache.scene_names) == KEYS
-    assert cache.block_rows("frames") == max(a.chunks[0] for _, a in cache.frames.arrays())
+    assert cache.block_rows("frames") == max(
+        a.chunks[0] for _, a in cache.frames.arrays() if a.metadata.dimension_names[0] == "frame"
+    )
 
     full = {s.path: cache.root[s.path][:] for s in ARRAYS}
     off = {"scenes": 0, "frames": 0, "instances": 0, "agents": 0, "occluded": 0, "drivers": 0}
@@ -221,6 +232,9 @@ def test_offsets_and_content(ref: Path) -> None:
                 want = np.array([off["frames"]])
             elif spec.path == "scenes/frame_stop":
                 want = np.array([off["frames"] + n["frames"]])
+            elif spec.path == "scenes/bivo_split":
+                # val scenes 1 and 3 alternate into bivo's val and test; train stays train
+                want = np.array([{1: "val", 3: "test"}.get(s_idx, "train")])
             else:
                 want = local[spec.path]
                 if spec.points_into:
@@ -376,6 +390,9 @@ def test_open_refuses(ref: Path, tmp_path: Path) -> None:
     _set_root_attr(bad, complete=True, schema_version=99)
     with pytest.raises(BivoError, match="schema version 99"):
         open_cache(bad)
+    _set_root_attr(bad, schema_version=1)  # a cache of the previous format names what changed
+    with pytest.raises(BivoError, match=r"schema version 1 .*since then: dims past/future.*rebuild it"):
+        open_cache(bad)
     (tmp_path / "empty").mkdir()
     with pytest.raises(BivoError, match="not a bivo cache"):
         open_cache(tmp_path / "empty")
@@ -424,8 +441,20 @@ def test_plain_zarr_and_xarray(ref: Path) -> None:
     assert frames.sizes["frame"] == root.attrs["n_frames"]
     assert frames["sample_token"].values[0] == "scene-0000-s0"
     agents = xr.open_zarr(ref, group="agents")
-    assert agents["future"].dims == ("agent", "future", "field")
+    assert agents["future"].dims == ("agent", "future_step", "field")
     assert agents["future"].attrs["frame"] == "ego frame at t"
+    assert "past" in agents.data_vars and "future" in agents.data_vars  # no array reads as a coordinate
+    # Coordinates label the dims: names of channels and state fields, cell centres in metres.
+    lane = frames["road"].sel(channel="lane").values
+    np.testing.assert_array_equal(lane, root["frames/road"][:, 1])
+    np.testing.assert_array_equal(agents["state"].sel(field="vx").values, root["agents/state"][:, 3])
+    np.testing.assert_allclose(frames["obs_ogm"].x.values, EGO.cell_centers()[0, :, 0])
+    np.testing.assert_allclose(frames["obs_ogm"].y.values, EGO.cell_centers()[:, 0, 1])
+    drivers = xr.open_zarr(ref, group="drivers")
+    np.testing.assert_allclose(drivers["gt_ogm"].x.values, DRIVER.cell_centers()[0, :, 0])
+    assert drivers["past"].dims == ("driver", "driver_step", "field")
+    scenes = xr.open_zarr(ref, group="scenes")
+    assert scenes["bivo_split"].values.tolist() == ["train", "val", "train", "test", "train", "train"]
 
 
 def test_url_open(ref: Path) -> None:
@@ -451,6 +480,7 @@ def test_docs_match_schema_and_snippets_run(ref: Path) -> None:
     text = DOC.read_text()
     assert markdown_table() in text
     assert dims_table() in text
+    assert coords_table() in text
     assert policies_table() in text
     snippets = re.findall(r"```python\n(.*?)```", text, flags=re.S)
     assert snippets

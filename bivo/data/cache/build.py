@@ -48,6 +48,7 @@ import bivo
 from bivo.data.grid import GridSpec
 from bivo.errors import BivoError
 
+from .assemble import GLOBAL_ARRAYS, create_store, plan_tasks, run_tasks
 from .schema import (
     ARRAYS,
     BUILDER_ATTRS,
@@ -73,6 +74,7 @@ class Job(Protocol):
 ProcessFn = Callable[[Any], Mapping[str, np.ndarray]]
 
 _META = "__meta__"
+_GLOBAL = GLOBAL_ARRAYS
 
 
 # ----------------------------------------------------------------------------- hashing
@@ -278,6 +280,9 @@ def normalize_scene(
     unknown = sorted(set(arrays) - set(SPECS))
     if unknown:
         raise BivoError(f"scene {key!r}: arrays not in schema {SCHEMA_VERSION}: {', '.join(unknown)}")
+    unknown += sorted(p for p in _GLOBAL if p in arrays)
+    if unknown:
+        raise BivoError(f"scene {key!r}: arrays the builder writes itself: {', '.join(unknown)}")
     missing = sorted(s.path for s in ARRAYS if not s.builder_fills and s.path not in arrays)
     if missing:
         raise BivoError(f"scene {key!r}: missing arrays {', '.join(missing)}")
@@ -333,16 +338,17 @@ def normalize_scene(
 
 
 def _write_stage(path: Path, arrays: Mapping[str, np.ndarray], meta: dict) -> None:
-    """Write a stage file atomically: temp file, fsync, rename, fsync the folder."""
+    """Write a stage file atomically: temp file, rename.
+
+    Not fsynced: a stage cut short by a crash fails the CRC check of every member that a
+    resumed run makes (`_valid_stage`), and is then computed again; the store is fsynced.
+    """
     payload = {p.replace("/", "."): a for p, a in arrays.items()}
     payload[_META] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as fh:
         np.savez(fh, **payload)
-        fh.flush()
-        os.fsync(fh.fileno())
     os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 def _read_meta(path: Path, full_check: bool) -> dict | None:
@@ -377,6 +383,7 @@ def _stage_job(
         "schema_version": SCHEMA_VERSION,
         "counts": counts,
         "shapes": {p: list(a.shape) for p, a in clean.items()},
+        "split": str(clean["scenes/split"][0]),
     }
     _write_stage(Path(stage_dir) / _stage_name(key), clean, meta)
     return key, counts["frames"]
@@ -395,13 +402,10 @@ def _run_jobs(
     stage_dir: Path,
     stage_hash: str,
     expect: dict,
-    workers: int,
     bar: tqdm,
-    start_method: str,
-    initializer: Callable[..., None] | None,
-    initargs: tuple,
+    submit: Callable[..., Any] | None,
 ) -> None:
-    """Compute and stage `todo`, in-process or in a pool; the bar counts scenes and frames/s."""
+    """Compute and stage `todo`, in-process (`submit` None) or in the pool; the bar counts scenes."""
     t0, frames = time.monotonic(), 0
 
     def done(n_frames: int) -> None:
@@ -411,24 +415,31 @@ def _run_jobs(
         bar.set_postfix(frames_per_s=f"{frames / max(time.monotonic() - t0, 1e-9):.1f}")
 
     args = (str(stage_dir), stage_hash, expect)
-    if workers <= 1 or len(todo) <= 1:
-        if initializer is not None:
-            initializer(*initargs)
+    if submit is None:
         for job in todo:
             done(_stage_job(process_fn, job, *args)[1])
         return
+    pending = {submit(_stage_job, process_fn, job, *args) for job in todo}
+    while pending:
+        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+        for fut in finished:
+            done(fut.result()[1])
 
+
+@contextmanager
+def _pool(
+    workers: int, start_method: str, initializer: Callable[..., None] | None, initargs: tuple, stage_dir: Path
+) -> Iterator[Callable[..., Any] | None]:
+    """The `submit` of a process pool for staging and assembly (None: run in this process)."""
+    if workers <= 1:
+        if initializer is not None:
+            initializer(*initargs)
+        yield None
+        return
     ctx = multiprocessing.get_context(start_method)
-    pool = ProcessPoolExecutor(
-        min(workers, len(todo)), mp_context=ctx, initializer=initializer, initargs=initargs
-    )
-    futures = [pool.submit(_stage_job, process_fn, job, *args) for job in todo]
-    pending = set(futures)
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=initializer, initargs=initargs)
     try:
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                done(fut.result()[1])
+        yield pool.submit
     except BrokenProcessPool:
         pool.shutdown(wait=False, cancel_futures=True)
         raise BivoError(
@@ -452,55 +463,6 @@ def _run_jobs(
 # ----------------------------------------------------------------------------- assembly
 
 
-def _codecs(spec: ArraySpec) -> list:
-    """Blosc zstd, then a crc32c checksum of each stored chunk (checked on every decode).
-
-    Byte shuffle for multi-byte numbers; bit shuffle for uint8/bool grids and masks, whose
-    values use a few bits of each byte (about a third smaller than no shuffle on occupancy
-    grids); no shuffle for strings.
-    """
-    if spec.is_str:
-        shuffle = "noshuffle"
-    elif spec.np_dtype.itemsize == 1:
-        shuffle = "bitshuffle"
-    else:
-        shuffle = "shuffle"
-    return [BloscCodec(cname="zstd", clevel=5, shuffle=shuffle), Crc32cCodec()]
-
-
-class _Appender:
-    """Appends rows to a preallocated Zarr array in whole chunks (one chunk buffered)."""
-
-    def __init__(self, arr: zarr.Array, spec: ArraySpec) -> None:
-        self.arr = arr
-        self.rows = arr.chunks[0]
-        self.buf = np.empty((self.rows, *arr.shape[1:]), spec.np_dtype)
-        self.fill = 0
-        self.pos = 0
-
-    def append(self, data: np.ndarray) -> None:
-        i, n = 0, len(data)
-        while i < n:
-            if self.fill == 0 and n - i >= self.rows:  # whole chunks straight from the data
-                k = (n - i) // self.rows * self.rows
-                self.arr[self.pos : self.pos + k] = data[i : i + k]
-                self.pos += k
-                i += k
-                continue
-            take = min(self.rows - self.fill, n - i)
-            self.buf[self.fill : self.fill + take] = data[i : i + take]
-            self.fill += take
-            i += take
-            if self.fill == self.rows:
-                self.flush()
-
-    def flush(self) -> None:
-        if self.fill:
-            self.arr[self.pos : self.pos + self.fill] = self.buf[: self.fill]
-            self.pos += self.fill
-            self.fill = 0
-
-
 def _plan(jobs: Sequence[Any], metas: Sequence[dict], expect: dict) -> tuple[dict[str, int], dict[str, int]]:
     """Total rows per group and the size of every dim, checked consistent across scenes."""
     totals = {g: 0 for g in GROUP_DIMS}
@@ -510,6 +472,8 @@ def _plan(jobs: Sequence[Any], metas: Sequence[dict], expect: dict) -> tuple[dic
         for g in GROUP_DIMS:
             totals[g] += int(meta["counts"][g])
         for spec in ARRAYS:
+            if spec.path in _GLOBAL:
+                continue
             shape = meta["shapes"][spec.path]
             if shape[0] == 0:
                 continue
@@ -522,6 +486,8 @@ def _plan(jobs: Sequence[Any], metas: Sequence[dict], expect: dict) -> tuple[dic
                         f"{owner.get(d, 'the attrs')!r} has {ref}; all scenes must agree"
                     )
     for spec in ARRAYS:  # dims seen in no scene at all (every such array empty)
+        if spec.path in _GLOBAL:
+            continue
         for d in spec.dims[1:]:
             sizes.setdefault(d, 0)
     return totals, sizes
@@ -535,51 +501,20 @@ def _assemble(
     expect: dict,
     root_attrs: dict,
     progress: bool,
+    submit: Callable[..., Any] | None,
 ) -> None:
+    """Write the store at `tmp` from the staged scenes (tasks in the pool when `submit` is given)."""
     totals, sizes = _plan(jobs, metas, expect)
     if totals["frames"] == 0:
         raise BivoError("no frames: every scene is empty")
-    root = zarr.open_group(str(tmp), mode="w-", zarr_format=3)
-    appenders: dict[str, _Appender] = {}
-    for g in GROUP_DIMS:
-        root.create_group(g)
-    for spec in ARRAYS:
-        shape = (totals[spec.group], *(sizes[d] for d in spec.dims[1:]))
-        arr = root[spec.group].create_array(
-            spec.name,
-            shape=shape,
-            dtype=str if spec.is_str else spec.dtype,
-            chunks=spec.chunk_shape(sizes, shape[0]),
-            compressors=_codecs(spec),
-            fill_value="" if spec.is_str else 0,
-            dimension_names=spec.dims,
-            attributes=spec.zarr_attributes(),
-            # Every chunk is stored, even all-zero ones, so a deleted chunk is a detectable fault.
-            config={"write_empty_chunks": True},
-        )
-        appenders[spec.path] = _Appender(arr, spec)
+    create_store(tmp, totals, sizes, root_attrs, [m.get("split", "") for m in metas])
+    stages = [str(stage_dir / _stage_name(job.key)) for job in jobs]
+    tasks = plan_tasks(totals, sizes, stages, [m["counts"] for m in metas])
+    total = sum(t.nbytes for t in tasks)
+    with tqdm(total=total, desc="assemble", unit="B", unit_scale=True, disable=not progress) as bar:
+        run_tasks(tmp, tasks, submit, bar.update)
 
-    offsets = {g: 0 for g in GROUP_DIMS}
-    scenes = list(zip(jobs, metas, strict=True))
-    for job, meta in tqdm(scenes, desc="assemble", unit="scene", disable=not progress):
-        path = stage_dir / _stage_name(job.key)
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                for spec in ARRAYS:
-                    data = npz[spec.path.replace("/", ".")]
-                    if spec.points_into is not None:
-                        data = data + data.dtype.type(offsets[spec.points_into])
-                    appenders[spec.path].append(data)
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as err:
-            _remove(path)
-            raise BivoError(
-                f"staged scene {job.key!r} is unreadable ({err}); it was removed: rerun to redo it"
-            ) from None
-        for g in GROUP_DIMS:
-            offsets[g] += int(meta["counts"][g])
-    for app in appenders.values():
-        app.flush()
-
+    root = zarr.open_group(str(tmp), mode="r+", zarr_format=3)
     root.update_attributes({**root_attrs, **{COUNT_ATTRS[g]: totals[g] for g in GROUP_DIMS}})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "consolidated metadata is not in the v3 spec yet"
@@ -704,22 +639,24 @@ def build_cache(
             if meta is not None:
                 metas[job.key] = meta
         todo = [job for job in jobs if job.key not in metas]
-        with tqdm(
-            total=len(jobs), initial=len(metas), desc="preprocess", unit="scene", disable=not progress
-        ) as bar:
-            _run_jobs(
-                todo, process_fn, stage_dir, shash, expect, workers, bar, start_method, initializer, initargs
-            )
-        for job in todo:
-            meta = _read_meta(stage_dir / _stage_name(job.key), full_check=False)
-            if meta is None:
-                raise BivoError(f"staged scene {job.key!r} vanished from {stage_dir}; rerun")
-            metas[job.key] = meta
-
         tmp = _sibling(out, f".assembling-{shash}")
         _remove(tmp)
+        with _pool(workers, start_method, initializer, initargs, stage_dir) as submit:
+            with tqdm(
+                total=len(jobs), initial=len(metas), desc="preprocess", unit="scene", disable=not progress
+            ) as bar:
+                _run_jobs(todo, process_fn, stage_dir, shash, expect, bar, submit)
+            for job in todo:
+                meta = _read_meta(stage_dir / _stage_name(job.key), full_check=False)
+                if meta is None:
+                    raise BivoError(f"staged scene {job.key!r} vanished from {stage_dir}; rerun")
+                metas[job.key] = meta
+            try:
+                _assemble(tmp, jobs, stage_dir, [metas[j.key] for j in jobs], expect, root_attrs, progress, submit)
+            except BaseException:
+                _remove(tmp)
+                raise
         try:
-            _assemble(tmp, jobs, stage_dir, [metas[j.key] for j in jobs], expect, root_attrs, progress)
             _publish(tmp, out, overwrite)
         except BaseException:
             _remove(tmp)

@@ -21,7 +21,7 @@ import zarr.errors
 from bivo.data.grid import GridSpec
 from bivo.errors import BivoError
 
-from .schema import COUNT_ATTRS, SCHEMA_VERSION, SPECS
+from .schema import COUNT_ATTRS, GROUP_DIMS, SCHEMA_HISTORY, SCHEMA_VERSION, SPECS
 
 
 def _location(path_or_url: str | Path) -> str:
@@ -62,9 +62,10 @@ def open_cache(path_or_url: str | Path, storage_options: dict | None = None) -> 
     loc = _location(path_or_url)
     version = root.attrs.get("schema_version")
     if version != SCHEMA_VERSION:
+        why = f" (since then: {SCHEMA_HISTORY[version]})" if version in SCHEMA_HISTORY else ""
         raise BivoError(
             f"{loc}: cache schema version {version!r} is not supported by this bivo (it reads "
-            f"version {SCHEMA_VERSION}); rebuild it with bivo preprocess or use a matching bivo"
+            f"version {SCHEMA_VERSION}{why}); rebuild it with bivo preprocess or use a matching bivo"
         )
     if root.attrs.get("complete") is not True:
         raise BivoError(f"{loc}: incomplete cache (its build did not finish); rerun bivo preprocess")
@@ -72,6 +73,12 @@ def open_cache(path_or_url: str | Path, storage_options: dict | None = None) -> 
 
 
 FrameSelection = int | range | slice | Iterable[int] | np.ndarray | None
+
+
+def _row_arrays(group: zarr.Group, name: str) -> list[tuple[str, zarr.Array]]:
+    """The arrays of a group that have one row per group row (not its coordinate arrays)."""
+    dim = GROUP_DIMS.get(name, "frame")  # `fused` rows are frames
+    return [(n, a) for n, a in group.arrays() if (a.metadata.dimension_names or (None,))[0] == dim]
 
 
 class Cache:
@@ -144,7 +151,7 @@ class Cache:
         Chunk lengths are powers of two, so blocks of this many rows starting at multiples
         of it are chunk-aligned for every array of the group: the unit a DataModule should read.
         """
-        return max(arr.chunks[0] for _, arr in self.root[group].arrays())
+        return max(arr.chunks[0] for _, arr in _row_arrays(self.root[group], group))
 
     # small index arrays, loaded once (a few MB for the full nuScenes trainval)
     @cached_property
@@ -200,7 +207,8 @@ class Cache:
         return f
 
     def _rows(self, group: zarr.Group, start: int, stop: int) -> dict[str, np.ndarray]:
-        out = {name: arr[start:stop] for name, arr in sorted(group.arrays())}
+        rows = _row_arrays(group, group.basename)
+        out = {name: arr[start:stop] for name, arr in sorted(rows)}
         out["row"] = np.arange(start, stop, dtype=np.int64)
         return out
 

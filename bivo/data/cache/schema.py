@@ -1,4 +1,4 @@
-"""The cache schema (version 1): every array declared once.
+"""The cache schema (version 2): every array declared once.
 
 Writer (`build.py`), reader (`reader.py`), checker (`verify.py`) and the public page
 `docs/cache-format.md` all derive from the table `ARRAYS` below, so the format has one
@@ -23,7 +23,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+from bivo.data.grid import GridSpec
+
+SCHEMA_VERSION = 2
+
+#: What changed since each older version (for the error that refuses an old cache).
+SCHEMA_HISTORY: dict[int, str] = {
+    1: "dims past/future are now past_step/future_step; drivers/past holds x_{t-T:t} (dim driver_step); "
+    "parked vehicles are no driver samples; new agents/parked, scenes/bivo_split and coordinate arrays",
+}
 
 #: Field names of the state vector F, in order (root attr `state_fields`).
 STATE_FIELDS: tuple[str, ...] = ("x", "y", "yaw", "vx", "vy", "ax", "ay")
@@ -75,8 +83,10 @@ DIMS: dict[str, Dim] = {
         Dim("agent", "one row per annotated agent per frame"),
         Dim("occluded", "one row per occluded-start trajectory"),
         Dim("driver", "one row per DriverSensor sample"),
-        Dim("past", "past time steps Tp, dt_s apart, oldest first", attr="past_steps"),
-        Dim("future", "future time steps Tf, dt_s apart, nearest first", attr="future_steps"),
+        Dim("past_step", "past time steps Tp before t, dt_s apart, oldest first", attr="past_steps"),
+        Dim("future_step", "future time steps Tf after t, dt_s apart, nearest first", attr="future_steps"),
+        Dim("driver_step", "DriverSensor input steps: driver_steps - 1 before t, then t, oldest first",
+            attr="driver_steps"),
         Dim("field", "state fields " + ", ".join(STATE_FIELDS), size=len(STATE_FIELDS), attr="state_fields"),
         Dim("pose", "x, y, yaw", size=3),
         Dim("extent", "width, length", size=2),
@@ -164,6 +174,7 @@ class ArraySpec:
     codes: str = ""
     allowed: tuple[int, ...] | None = None
     builder_fills: bool = False
+    coordinates: str = ""  # names of this group's coordinate arrays along its grid dims (xarray/CF)
 
     @property
     def path(self) -> str:
@@ -197,7 +208,7 @@ class ArraySpec:
     def zarr_attributes(self) -> dict[str, str]:
         """Per-array Zarr attributes, so that the store describes itself without bivo."""
         out = {"description": self.description}
-        for key in ("units", "frame", "codes", "points_into"):
+        for key in ("units", "frame", "codes", "points_into", "coordinates"):
             value = getattr(self, key)
             if value:
                 out[key] = value
@@ -224,6 +235,16 @@ ARRAYS: tuple[ArraySpec, ...] = (
     _a("scenes", "map_name", _S, "str", "table", "map location, e.g. singapore-onenorth"),
     _a("scenes", "split", _S, "str", "table", "split the scene belongs to (train, val, mini_train, ...)"),
     _a("scenes", "log_token", _S, "str", "table", "nuScenes log token"),
+    _a(
+        "scenes",
+        "bivo_split",
+        _S,
+        "str",
+        "table",
+        "bivo's set of the scene: train, val, test (the val/test halves of nuScenes val, "
+        "bivo.data.splits 'official' policy), or empty (unused, e.g. nuScenes test)",
+        builder_fills=True,
+    ),
     _a(
         "scenes",
         "frame_start",
@@ -278,25 +299,25 @@ ARRAYS: tuple[ArraySpec, ...] = (
     _a(
         "frames",
         "ego_past",
-        ("frame", "past", "field"),
+        ("frame", "past_step", "field"),
         "float32",
         "table",
         "ego past states",
         units=STATE_UNITS,
         frame=_EGO_T,
     ),
-    _a("frames", "ego_past_mask", ("frame", "past"), "bool", "table", "true where ego_past is valid"),
+    _a("frames", "ego_past_mask", ("frame", "past_step"), "bool", "table", "true where ego_past is valid"),
     _a(
         "frames",
         "ego_future",
-        ("frame", "future", "field"),
+        ("frame", "future_step", "field"),
         "float32",
         "table",
         "ego future states",
         units=STATE_UNITS,
         frame=_EGO_T,
     ),
-    _a("frames", "ego_future_mask", ("frame", "future"), "bool", "table", "true where ego_future is valid"),
+    _a("frames", "ego_future_mask", ("frame", "future_step"), "bool", "table", "true where ego_future is valid"),
     _a(
         "frames",
         "obs_ogm",
@@ -307,6 +328,7 @@ ARRAYS: tuple[ArraySpec, ...] = (
         frame="ego grid",
         codes="0 free, 1 occupied, 2 occluded",
         allowed=(0, 1, 2),
+        coordinates="y x",
     ),
     _a(
         "frames",
@@ -318,6 +340,7 @@ ARRAYS: tuple[ArraySpec, ...] = (
         frame="ego grid",
         codes="0 free, 1 occupied",
         allowed=(0, 1),
+        coordinates="y x",
     ),
     _a(
         "frames",
@@ -328,6 +351,7 @@ ARRAYS: tuple[ArraySpec, ...] = (
         "map layers rasterized in the ego grid, channel names in attrs road_channels",
         frame="ego grid",
         codes="0 absent, >0 present",
+        coordinates="y x",
     ),
     _a(
         "frames",
@@ -422,27 +446,35 @@ ARRAYS: tuple[ArraySpec, ...] = (
     _a(
         "agents",
         "past",
-        ("agent", "past", "field"),
+        ("agent", "past_step", "field"),
         "float32",
         "table",
         "past states",
         units=STATE_UNITS,
         frame=_EGO_T,
     ),
-    _a("agents", "past_mask", ("agent", "past"), "bool", "table", "true where past is valid"),
+    _a("agents", "past_mask", ("agent", "past_step"), "bool", "table", "true where past is valid"),
     _a(
         "agents",
         "future",
-        ("agent", "future", "field"),
+        ("agent", "future_step", "field"),
         "float32",
         "table",
         "future states",
         units=STATE_UNITS,
         frame=_EGO_T,
     ),
-    _a("agents", "future_mask", ("agent", "future"), "bool", "table", "true where future is valid"),
+    _a("agents", "future_mask", ("agent", "future_step"), "bool", "table", "true where future is valid"),
     _a("agents", "visible", _A, "bool", "table", "agent seen from the ego (line of sight)"),
     _a("agents", "occluded", _A, "bool", "table", "agent hidden from the ego (line of sight)"),
+    _a(
+        "agents",
+        "parked",
+        _A,
+        "bool",
+        "table",
+        "parked: its track stays within parked_max_motion_m and off the lane layer (no driver sample)",
+    ),
     # occluded
     _a(
         "occluded",
@@ -469,14 +501,14 @@ ARRAYS: tuple[ArraySpec, ...] = (
     _a(
         "drivers",
         "past",
-        ("driver", "past", "field"),
+        ("driver", "driver_step", "field"),
         "float32",
         "table",
-        "driver past states",
+        "driver states x_{t-T:t}: driver_steps - 1 keyframes before t, then the state at t, oldest first",
         units=STATE_UNITS,
         frame=_DRV,
     ),
-    _a("drivers", "past_mask", ("driver", "past"), "bool", "table", "true where past is valid"),
+    _a("drivers", "past_mask", ("driver", "driver_step"), "bool", "table", "true where past is valid"),
     _a(
         "drivers",
         "gt_ogm",
@@ -487,10 +519,77 @@ ARRAYS: tuple[ArraySpec, ...] = (
         frame="driver grid",
         codes="0 free, 1 occupied",
         allowed=(0, 1),
+        coordinates="y x",
     ),
 )
 
 SPECS: dict[str, ArraySpec] = {s.path: s for s in ARRAYS}
+
+
+@dataclass(frozen=True)
+class CoordSpec:
+    """A coordinate array: one-dimensional, written by the builder from the root attrs.
+
+    It labels a dimension of its group for xarray: named like the dimension (`channel`,
+    `field`, ...) it is an index (``ds.road.sel(channel="lane")``); `x`/`y` give the grid
+    cells' centres in metres and are listed in the grid arrays' `coordinates` attribute.
+    """
+
+    group: str
+    name: str
+    dim: str
+    dtype: str
+    description: str
+    units: str = ""
+
+    @property
+    def path(self) -> str:
+        return f"{self.group}/{self.name}"
+
+    @property
+    def is_str(self) -> bool:
+        return self.dtype == "str"
+
+
+_POSE_NAMES = ("x", "y", "yaw")
+_EXTENT_NAMES = ("width", "length")
+
+COORDS: tuple[CoordSpec, ...] = (
+    CoordSpec("frames", "channel", "channel", "str", "road channel names (attrs road_channels)"),
+    CoordSpec("frames", "field", "field", "str", "state field names (attrs state_fields)"),
+    CoordSpec("frames", "pose", "pose", "str", "pose components: x, y, yaw"),
+    CoordSpec("frames", "x", "col", "float64", "x of the ego grid's cell centres, per column", units="m"),
+    CoordSpec("frames", "y", "row", "float64", "y of the ego grid's cell centres, per row", units="m"),
+    CoordSpec("agents", "field", "field", "str", "state field names (attrs state_fields)"),
+    CoordSpec("agents", "extent", "extent", "str", "footprint components: width, length"),
+    CoordSpec("drivers", "field", "field", "str", "state field names (attrs state_fields)"),
+    CoordSpec("drivers", "pose", "pose", "str", "pose components: x, y, yaw"),
+    CoordSpec("drivers", "x", "driver_col", "float64", "x of the driver grid's cell centres, per column",
+              units="m"),
+    CoordSpec("drivers", "y", "driver_row", "float64", "y of the driver grid's cell centres, per row", units="m"),
+)
+COORD_SPECS: dict[str, CoordSpec] = {c.path: c for c in COORDS}
+
+
+def coordinate_values(attrs: Mapping) -> dict[str, np.ndarray]:
+    """The values of every coordinate array, from the root attrs (path -> 1-D array)."""
+    ego, drv = GridSpec.from_attrs(dict(attrs["ego_grid"])), GridSpec.from_attrs(dict(attrs["driver_grid"]))
+    out: dict[str, np.ndarray] = {}
+    for c in COORDS:
+        if c.dim == "channel":
+            v = list(attrs["road_channels"])
+        elif c.dim == "field":
+            v = list(attrs["state_fields"])
+        elif c.dim == "pose":
+            v = list(_POSE_NAMES)
+        elif c.dim == "extent":
+            v = list(_EXTENT_NAMES)
+        else:
+            grid = ego if c.group == "frames" else drv
+            centres = grid.cell_centers()
+            v = centres[0, :, 0] if c.name == "x" else centres[:, 0, 1]
+        out[c.path] = np.array(v, dtype=object) if c.is_str else np.asarray(v, np.float64)
+    return out
 
 #: Root attrs the caller of `build_cache` provides.
 CALLER_ATTRS: tuple[str, ...] = (
@@ -503,6 +602,7 @@ CALLER_ATTRS: tuple[str, ...] = (
     "dt_s",
     "past_steps",
     "future_steps",
+    "driver_steps",
 )
 
 #: Root attrs the builder writes itself (a caller must not set them).
@@ -518,8 +618,9 @@ BUILDER_ATTRS: tuple[str, ...] = (
 def sizes_from_attrs(attrs: Mapping) -> dict[str, int]:
     """Sizes of the data-dependent dims as the root attrs declare them."""
     return {
-        "past": int(attrs["past_steps"]),
-        "future": int(attrs["future_steps"]),
+        "past_step": int(attrs["past_steps"]),
+        "future_step": int(attrs["future_steps"]),
+        "driver_step": int(attrs["driver_steps"]),
         "field": len(attrs["state_fields"]),
         "row": int(attrs["ego_grid"]["shape"][0]),
         "col": int(attrs["ego_grid"]["shape"][1]),
@@ -532,8 +633,9 @@ def sizes_from_attrs(attrs: Mapping) -> dict[str, int]:
 # Sizes used only to show example chunk lengths in the docs (defaults of DESIGN.md; C, L, P
 # are illustrative). Real chunk shapes are recorded in each array's zarr.json.
 EXAMPLE_SIZES: dict[str, int] = {
-    "past": 4,
-    "future": 10,
+    "past_step": 4,
+    "future_step": 10,
+    "driver_step": 5,
     "field": 7,
     "pose": 3,
     "extent": 2,
@@ -591,4 +693,13 @@ def dims_table() -> str:
         else:
             size = "from the data"
         lines.append(f"| `{d.name}` | {size} | {d.description} |")
+    return "\n".join(lines)
+
+
+def coords_table() -> str:
+    """The coordinate arrays as a Markdown table."""
+    lines = ["| array | dim | dtype | units | values |", "|---|---|---|---|---|"]
+    for c in COORDS:
+        dtype = "string (vlen UTF-8)" if c.is_str else c.dtype
+        lines.append(f"| `{c.path}` | [{c.dim}] | {dtype} | {c.units} | {c.description} |")
     return "\n".join(lines)
