@@ -1,34 +1,122 @@
-"""Preprocessing throughput: frames per second overall and per stage, peak memory, cache size.
+"""Preprocessing speed, side by side: bivo's whole `bivo preprocess` against peers on one dataroot.
 
-    python benchmarks/preprocess.py --dataroot DIR [--version v1.0-trainval] [--workers 2]
-                                    [--stage-scenes 40] [--out /tmp/bench.zarr]
+    python benchmarks/preprocess.py [--dataroot DIR] [--version v1.0-trainval] [--workers 2]
+        [--scenes 40] [--peer trajdata] [--baseline-bivo PATH] [--stages 40] [--repeat 1]
 
-Without --dataroot, a 100-scene synthetic dataset is made first (`bivo synth`); the issue's
-target is measured on a trainval-sized one (`bivo synth --scenes 850`).
+Without --dataroot a synthetic trainval of --scenes scenes is made first (`bivo synth`). Each
+contender runs as a whole process, one after the other, on the same dataroot with the same
+worker count, and the table prints every time with its ratio to bivo's, measured in this run:
 
-Stages: devkit load (tables + scene inputs), map build (rasters + lane graphs, once per map),
-then per frame: agent states, occlusion (footprints + line of sight), rasters (road crop +
-lanes), drivers (DriverSensor samples) — these four measured in-process on the first
-`--stage-scenes` scenes — and writing (staging + assembly), the rest of the full run.
+- `bivo`: `bivo preprocess --dataroot D --version V --workers N` of this checkout;
+- `baseline`: the same command of another bivo (`--baseline-bivo .../bin/bivo`, e.g. an
+  older checkout's), to show what a change gained;
+- `trajdata`: trajdata 1.4.0's cache build of the same dataroot (`UnifiedDataset` with
+  `rebuild_cache` and `rebuild_maps`, `num_workers` N): agent tables and maps. Its pins
+  (numpy < 2, nuscenes-devkit 1.1.9, zarr 2) conflict with bivo's, so it runs from its own
+  virtual environment, made by this script under ~/.cache/bivo-bench/trajdata-venv when it is
+  missing (pip, with the torch version of bivo's own environment, so a CPU build stays one). `--peer none` skips it.
+
+Then, in this process, bivo's stage breakdown: devkit load (tables + scene inputs), map build,
+and per frame on the first `--stages` scenes: agent states, occlusion (footprints + line of
+sight), rasters (road crop + lanes), drivers (DriverSensor samples). The machine's load average
+(`os.getloadavg`) is printed before and after: on a shared machine, trust the ratios.
 """
 
 from __future__ import annotations
 
 import argparse
-import resource
+import importlib.metadata
+import json
+import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from bivo.data import preprocess as P
-from bivo.data.cache import build as build_mod
-from bivo.data.cache import build_cache, open_cache
-from bivo.data.config import PreprocessConfig
+VENV = Path(os.environ.get("BIVO_BENCH_CACHE", Path.home() / ".cache" / "bivo-bench")) / "trajdata-venv"
+TRAJDATA_PINS = ["trajdata[nusc]==1.4.0", "nuscenes-devkit==1.1.9", "numpy<2", "zarr<3", "matplotlib<3.8"]
+
+TRAJDATA_BUILD = """
+import sys, time
+t0 = time.perf_counter()
+from trajdata import UnifiedDataset
+root, cache, workers, env = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+ds = UnifiedDataset(desired_data=[env], data_dirs={env: root}, cache_location=cache, rebuild_cache=True,
+                    rebuild_maps=True, num_workers=workers, verbose=False)
+print("TRAJDATA", len(ds.scenes()) if hasattr(ds, "scenes") else -1, time.perf_counter() - t0)
+"""
 
 
-def _mib(kb: int) -> float:
-    return kb / 1024
+def load() -> str:
+    a, b, c = os.getloadavg()
+    return f"{a:.2f} {b:.2f} {c:.2f}"
+
+
+def trajdata_python() -> Path:
+    """The trajdata venv's python, made (once) if missing."""
+    py = VENV / "bin" / "python"
+    if py.exists() and subprocess.run([str(py), "-c", "import trajdata"], capture_output=True).returncode == 0:
+        return py
+    print(f"installing trajdata into {VENV} (once) ...", flush=True)
+    VENV.parent.mkdir(parents=True, exist_ok=True)
+    subprocess.run([sys.executable, "-m", "venv", "--clear", str(VENV)], check=True)
+    # The torch of bivo's own environment (e.g. a CPU build found through PIP_FIND_LINKS), so
+    # that pip does not pull the default CUDA build for trajdata.
+    torch = f"torch=={importlib.metadata.version('torch')}"
+    subprocess.run([str(py), "-m", "pip", "install", "-q", "--only-binary=:all:", torch, *TRAJDATA_PINS], check=True)
+    return py
+
+
+def timed(cmd: list[str], env: dict | None = None) -> tuple[float, str]:
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        raise SystemExit(f"{cmd[0]} failed ({r.returncode}):\n{r.stderr[-3000:]}")
+    return wall, r.stdout
+
+
+def run_bivo(exe: str, root: Path, version: str, workers: int, out: Path) -> float:
+    shutil.rmtree(out, ignore_errors=True)
+    wall, _ = timed([exe, "preprocess", "--dataroot", str(root), "--version", version, "--out", str(out),
+                     "--workers", str(workers), "--quiet"])
+    shutil.rmtree(out, ignore_errors=True)
+    return wall
+
+
+def run_trajdata(root: Path, version: str, workers: int, tmp: Path) -> float:
+    py = trajdata_python()
+    env_name = {"v1.0-trainval": "nusc_trainval", "v1.0-mini": "nusc_mini", "v1.0-test": "nusc_test"}[version]
+    cache = tmp / "trajdata-cache"
+    shutil.rmtree(cache, ignore_errors=True)
+    wall, out = timed([str(py), "-c", TRAJDATA_BUILD, str(root), str(cache), str(workers), env_name])
+    shutil.rmtree(cache, ignore_errors=True)
+    return wall
+
+
+def stage_breakdown(root: Path, version: str, n_scenes: int) -> None:
+    from bivo.data import preprocess as P
+    from bivo.data.config import PreprocessConfig
+
+    times: dict[str, float] = {}
+    jobs, _ = P.prepare(root, version, PreprocessConfig(), timings=times)
+    n_frames = sum(j.n_frames for j in jobs)
+    st = P.StageTimes()
+    sub = jobs[:n_scenes]
+    t0 = time.perf_counter()
+    for j in sub:
+        P.process_scene(j, timings=st)
+    wall = time.perf_counter() - t0
+    f = sum(j.n_frames for j in sub)
+    print(f"\nbivo stages (this process): devkit load {times['devkit_load_s']:.1f} s for {n_frames} frames, "
+          f"map build {times['map_build_s']:.1f} s")
+    parts = {"agent states": st.states, "occlusion": st.occlusion, "rasters + lanes": st.rasters,
+             "drivers": st.drivers}
+    for name, s in parts.items():
+        print(f"  {name + ':':<18}{s:7.2f} s per {f} frames ({1e3 * s / f:.2f} ms/frame)")
+    print(f"  {'all four:':<18}{wall:7.2f} s per {f} frames ({1e3 * wall / f:.2f} ms/frame)")
 
 
 def main() -> None:
@@ -36,77 +124,45 @@ def main() -> None:
     ap.add_argument("--dataroot")
     ap.add_argument("--version", default="v1.0-trainval")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--stage-scenes", type=int, default=40)
-    ap.add_argument("--out", default=None)
+    ap.add_argument("--scenes", type=int, default=40, help="scenes of the synthetic dataset made without --dataroot")
+    ap.add_argument("--peer", choices=["trajdata", "none"], default="trajdata")
+    ap.add_argument("--baseline-bivo", help="another bivo executable to time in the same run")
+    ap.add_argument("--stages", type=int, default=40, help="scenes for the stage breakdown (0: none)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each contender (the best counts)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bivo-bench-"))
-    dataroot = args.dataroot
-    if dataroot is None:
-        from bivo.data.synth.dataset import SynthConfig, synthesize
+    try:
+        root = Path(args.dataroot) if args.dataroot else tmp / "synth"
+        if not args.dataroot:
+            from bivo.data.synth.dataset import SynthConfig, synthesize
 
-        dataroot = tmp / "synth"
-        synthesize(dataroot, SynthConfig(scenes=100), progress=False)
-    out = Path(args.out) if args.out else tmp / "bench.zarr"
-    if out.exists():
-        shutil.rmtree(out)
-    cfg = PreprocessConfig()
-
-    times: dict[str, float] = {}
-    t0 = time.perf_counter()
-    jobs, attrs = P.prepare(dataroot, args.version, cfg, timings=times)
-    n_frames = sum(j.n_frames for j in jobs)
-
-    # Per-stage breakdown, in this process, on the first scenes.
-    st = P.StageTimes()
-    sub = jobs[: args.stage_scenes]
-    ts = time.perf_counter()
-    for j in sub:
-        P.process_scene(j, timings=st)
-    stage_wall = time.perf_counter() - ts
-    sub_frames = sum(j.n_frames for j in sub)
-
-    # The full run with the process pool; assembly timed separately.
-    assemble = {"s": 0.0}
-    orig = build_mod._assemble
-
-    def timed(*a, **kw):
-        t = time.perf_counter()
-        try:
-            return orig(*a, **kw)
-        finally:
-            assemble["s"] += time.perf_counter() - t
-
-    build_mod._assemble = timed
-    tb = time.perf_counter()
-    build_cache(out, jobs, P.process_scene, attrs=attrs, config=cfg.to_dict(), workers=args.workers,
-                overwrite=False, progress=True, start_method="fork")
-    build_s = time.perf_counter() - tb
-    total_s = time.perf_counter() - t0
-    build_mod._assemble = orig
-
-    c = open_cache(out)
-    size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
-    peak_self = _mib(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
-    peak_child = _mib(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
-
-    print(f"\npreprocess benchmark: {len(jobs)} scenes, {n_frames} frames, {args.workers} workers")
-    print(f"{'stage':<28}{'seconds':>10}{'frames/s':>12}{'share':>8}")
-    per_frame = {"agent states": st.states, "occlusion": st.occlusion, "rasters + lanes": st.rasters,
-                 "drivers": st.drivers}
-    compute = sum(per_frame.values())
-    print(f"{'devkit load':<28}{times['devkit_load_s']:>10.1f}{n_frames / times['devkit_load_s']:>12.0f}{'':>8}")
-    print(f"{'map build (once per map)':<28}{times['map_build_s']:>10.1f}{'':>12}{'':>8}")
-    for name, s in per_frame.items():
-        print(f"{name + f' ({sub_frames} fr)':<28}{s:>10.2f}{sub_frames / max(s, 1e-9):>12.0f}"
-              f"{s / compute:>8.0%}")
-    print(f"{'(all four, one process)':<28}{stage_wall:>10.2f}{sub_frames / stage_wall:>12.0f}")
-    print(f"{'writing: assembly':<28}{assemble['s']:>10.1f}{n_frames / max(assemble['s'], 1e-9):>12.0f}")
-    print(f"{'build (pool + stage + assemble)':<28}{build_s:>10.1f}{n_frames / build_s:>12.0f}")
-    print(f"{'total':<28}{total_s:>10.1f}{n_frames / total_s:>12.0f}")
-    print(f"peak memory: parent {peak_self:.0f} MiB, largest worker {peak_child:.0f} MiB")
-    print(f"cache: {size / 2**20:.1f} MiB on disk, {size / n_frames / 1024:.1f} KiB per frame; "
-          f"{c.n_agents} agents, {c.n_occluded} occluded, {c.n_drivers} driver samples")
-    shutil.rmtree(tmp, ignore_errors=True)
+            synthesize(root, SynthConfig(scenes=args.scenes), workers=args.workers, progress=False)
+        n_scenes = len(json.loads((root / args.version / "scene.json").read_text()))
+        bivo_exe = str(Path(sys.executable).with_name("bivo"))
+        contenders = {"bivo": lambda: run_bivo(bivo_exe, root, args.version, args.workers, tmp / "c.zarr")}
+        if args.baseline_bivo:
+            contenders["baseline"] = lambda: run_bivo(args.baseline_bivo, root, args.version, args.workers,
+                                                      tmp / "b.zarr")
+        if args.peer == "trajdata":
+            trajdata_python()  # install first, outside the timings
+            contenders["trajdata"] = lambda: run_trajdata(root, args.version, args.workers, tmp)
+        print(f"preprocess, whole processes: {n_scenes} scenes of {root} ({args.version}), {args.workers} workers, "
+              f"{os.cpu_count()} cores; load average before: {load()}", flush=True)
+        best: dict[str, float] = {}
+        for _ in range(args.repeat):
+            for name, fn in contenders.items():
+                best[name] = min(best.get(name, float("inf")), fn())
+                print(f"  {name:<10}{best[name]:8.1f} s   (load {load()})", flush=True)
+        print(f"\n{'contender':<12}{'seconds':>9}{'vs bivo':>9}")
+        for name, s in best.items():
+            print(f"{name:<12}{s:9.1f}{s / best['bivo']:8.2f}x")
+        if "trajdata" in best:
+            print(f"bivo / trajdata = {best['bivo'] / best['trajdata']:.2f} (at or below 1 is the target)")
+        print(f"load average after: {load()}")
+        if args.stages:
+            stage_breakdown(root, args.version, args.stages)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from bivo.models.driver_sensor import DriverSensor
 
 def _batch(n=16, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return {"past": torch.randn(n, 4, 7, generator=g), "past_mask": torch.ones(n, 4, dtype=torch.bool),
+    return {"past": torch.randn(n, 5, 7, generator=g), "past_mask": torch.ones(n, 5, dtype=torch.bool),
             "gt_ogm": (torch.rand(n, 20, 30, generator=g) < 0.2).float()}
 
 
@@ -71,12 +71,12 @@ def test_learns_a_planted_cue():
     torch.manual_seed(0)
     n = 256
     brake = torch.rand(n) < 0.5
-    past = torch.zeros(n, 4, 7)
+    past = torch.zeros(n, 5, 7)
     past[:, :, 3] = 8.0
     past[:, :, 5] = torch.where(brake, -3.0, 0.0)[:, None]
     ogm = torch.zeros(n, 20, 30)
     ogm[brake, 9:11, 2:7] = 1.0
-    mask = torch.ones(n, 4, dtype=torch.bool)
+    mask = torch.ones(n, 5, dtype=torch.bool)
     m = DriverSensor(num_classes=4, lstm_hidden=8, enc_channels=8, dec_hidden=32)  # default loss weights
     opt = torch.optim.Adam(m.parameters(), lr=3e-3)
     steps = 200

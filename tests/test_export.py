@@ -21,7 +21,7 @@ from bivo.models.driver_sensor import DriverSensor
 from bivo.models.fused_cache import file_sha256
 from bivo.plan import artifacts as A
 
-SMALL = {"num_classes": 7, "lstm_hidden": 8, "enc_channels": 8, "dec_hidden": 16}
+SMALL = {"num_classes": 7, "lstm_hidden": 8, "enc_channels": 8, "dec_hidden": 16, "past_steps": 4}
 
 
 def _save_checkpoint(model: L.LightningModule, path: Path) -> Path:
@@ -96,7 +96,7 @@ def test_meta_describes_the_program(checkpoint, artifact):
     assert meta["hyperparameters"]["num_classes"] == 7 and meta["hyperparameters"]["lstm_hidden"] == 8
     # No cache given nor recorded: no geometry, but what the model itself knows.
     assert meta["cache"] is None and meta["driver_grid"] is None and meta["dt_s"] is None
-    assert meta["past_steps"] == 4 and meta["num_classes"] == 7 and meta["inference"] == "mixture"
+    assert meta["driver_steps"] == 4 and meta["num_classes"] == 7 and meta["inference"] == "mixture"
 
 
 def test_loads_with_torch_alone(checkpoint, artifact, tmp_path):
@@ -265,11 +265,11 @@ def test_checkpoints_that_cannot_be_exported(checkpoint, tmp_path):
 
 def test_model_and_cache_must_agree():
     m = DriverSensor(**SMALL).eval()
-    cache = {"past_steps": 6, "driver_grid": {"shape": [20, 30]}, "state_fields": list("xyzabcd")}
-    with pytest.raises(BivoError, match="reads 4 past steps, the cache has 6"):
+    cache = {"driver_steps": 6, "driver_grid": {"shape": [20, 30]}, "state_fields": list("xyzabcd")}
+    with pytest.raises(BivoError, match="reads 4 input steps, the cache's drivers/past has 6"):
         E._prepare_driver_sensor(m, cache)
     with pytest.raises(BivoError, match=r"predicts a \[20, 30\] grid, the cache's driver_grid is \[10, 30\]"):
-        E._prepare_driver_sensor(m, {**cache, "past_steps": 4, "driver_grid": {"shape": [10, 30]}})
+        E._prepare_driver_sensor(m, {**cache, "driver_steps": 4, "driver_grid": {"shape": [10, 30]}})
 
 
 def test_registry_refuses_duplicates():

@@ -17,9 +17,9 @@ import zarr
 from nuscenes.prediction import PredictHelper
 
 from bivo.data import preprocess as P
-from bivo.data.cache import open_cache
+from bivo.data.cache import SCHEMA_VERSION, open_cache
 from bivo.data.config import PreprocessConfig
-from bivo.data.geometry import transform_points
+from bivo.data.geometry import rasterize_boxes, to_local, transform_points
 from bivo.data.nusc import SceneInput
 from bivo.data.preprocess import preprocess
 
@@ -98,7 +98,7 @@ def test_every_keyframe_is_a_frame_in_scene_order(cache_path, nusc):
         fr = c.scene_frames(i)
         toks = c.frames["sample_token"][fr.start:fr.stop]
         assert toks[0] == scene["first_sample_token"] and toks[-1] == scene["last_sample_token"]
-    assert c.attrs["complete"] is True and c.attrs["schema_version"] == 1
+    assert c.attrs["complete"] is True and c.attrs["schema_version"] == SCHEMA_VERSION
 
 
 def test_occluded_agents_start_in_occluded_cells(cache_path):
@@ -125,16 +125,77 @@ def test_driver_samples_look_ahead_of_visible_drivers(cache_path):
     vis = c.agents["visible"][:]
     assert vis[d_agent].all()
     assert c.drivers["past_mask"][:].all()
-    # The driver's own current state is the origin of its past frame: the newest past step is
-    # behind it (x <= 0 for a forward-moving driver), and its grid holds the agents ahead.
+    # x_{t-T:t}: 4 keyframes before t, then the state at t, which is the origin of the driver's
+    # own frame (x = y = yaw = 0) and keeps its velocity and acceleration (braking shows at t).
     past = c.drivers["past"][:]
-    speed = np.hypot(*c.agents["state"][:][d_agent][:, 3:5].T)
-    moving = speed > 3.0
-    assert np.median(past[moving, -1, 0]) < 0 and np.all(np.abs(past[moving, -1, 1]) < 3.0)
+    assert past.shape[1] == c.attrs["driver_steps"] == 5
+    np.testing.assert_allclose(past[:, -1, :3], 0, atol=1e-6)
+    state = c.agents["state"][:][d_agent]
+    np.testing.assert_allclose(np.hypot(*past[:, -1, 3:5].T), np.hypot(*state[:, 3:5].T), atol=1e-4)
+    np.testing.assert_allclose(np.hypot(*past[:, -1, 5:7].T), np.hypot(*state[:, 5:7].T), atol=1e-3)
+    moving = np.hypot(*state[:, 3:5].T) > 3.0
+    assert np.median(past[moving, -2, 0]) < 0 and np.all(np.abs(past[moving, -2, 1]) < 3.0)
     ogm = c.drivers["gt_ogm"][:]
     assert set(np.unique(ogm)) <= {0, 1} and 0.005 < ogm.mean() < 0.5
 
 
+def _parked_by_devkit(nusc, nusc_maps, max_motion_m: float = 1.0) -> dict[str, bool]:
+    """Instance token -> parked, from the annotations and the devkit's own map lookup."""
+    maps = {s["token"]: nusc_maps[nusc.get("log", s["log_token"])["location"]] for s in nusc.scene}
+    scene_of = {smp["token"]: smp["scene_token"] for smp in nusc.sample}
+    out = {}
+    for inst in nusc.instance:
+        anns, tok = [], inst["first_annotation_token"]
+        while tok:
+            ann = nusc.get("sample_annotation", tok)
+            anns.append(ann)
+            tok = ann["next"]
+        xy = np.array([a["translation"][:2] for a in anns])
+        m = maps[scene_of[anns[0]["sample_token"]]]
+        still = np.hypot(*(xy - xy[0]).T).max() <= max_motion_m
+        on_lane = any(m.record_on_point(x, y, "lane") for x, y in xy)
+        out[inst["token"]] = bool(still and not on_lane)
+    return out
+
+
+def test_parked_vehicles_are_no_drivers(cache_path, nusc, nusc_maps):
+    c = open_cache(cache_path)
+    expect = _parked_by_devkit(nusc, nusc_maps)
+    tokens = c.instances["token"][:]
+    inst = c.agents["instance"][:]
+    parked = c.agents["parked"][:]
+    want = np.array([expect[str(tokens[i])] for i in inst])
+    np.testing.assert_array_equal(parked, want)
+    assert 0 < parked.mean() < 0.9  # the test bed has parked cars, and traffic
+    # The driver set is exactly the visible, unparked drivers' categories with a full past.
+    names = np.array(c.attrs["category_names"])[c.agents["category"][:]]
+    driver_cat = np.isin(names, PreprocessConfig().driver_categories)
+    full = c.agents["past_mask"][:].all(axis=1)
+    rows = np.flatnonzero(c.agents["visible"][:] & driver_cat & ~parked & full)
+    np.testing.assert_array_equal(np.sort(c.drivers["agent"][:]), rows)
+    assert (driver_cat & parked & c.agents["visible"][:] & full).any()  # some were left out
+
+
+def test_driver_targets_equal_a_per_driver_raster(cache_path):
+    """Batched targets against `rasterize_boxes` of each driver's neighbours, via the ego frame."""
+    c = open_cache(cache_path)
+    cfg = PreprocessConfig()
+    dg = cfg.driver_grid
+    st, size, frame = c.agents["state"][:], c.agents["size"][:], c.agents["frame"][:]
+    d_agent, d_pose, ogm = c.drivers["agent"][:], c.drivers["pose_in_ego"][:], c.drivers["gt_ogm"][:]
+    start, stop = c.frames["agent_start"][:], c.frames["agent_stop"][:]
+    mismatched = 0
+    for k in range(0, len(d_agent), 7):
+        f = frame[d_agent[k]]
+        others = np.array([r for r in range(start[f], stop[f]) if r != d_agent[k]], int)
+        pose = d_pose[k].astype(np.float64)
+        ctr = np.concatenate([to_local(st[others, :2].astype(np.float64), pose), to_local(np.zeros((1, 2)), pose)])
+        yaw = np.concatenate([st[others, 2] - pose[2], [-pose[2]]])
+        sizes = np.concatenate([size[others], [cfg.ego_size_m]])
+        ref = rasterize_boxes(ctr, yaw, sizes, dg) >= 0
+        mismatched += int((ref != ogm[k].astype(bool)).sum())
+    # float32 states move a box edge by micrometres: a cell centre exactly on an edge may flip
+    assert mismatched <= 2
 # -- by hand ----------------------------------------------------------------------------------
 
 
@@ -192,6 +253,50 @@ def test_hand_built_frame_truck_hides_car_and_far_pedestrian_is_seen(context):
     assert list(out["occluded/agent"][:2]) == [1, 4]
     # Drivers: the visible truck and side car (full past needs 4 steps: none here).
     assert len(out["drivers/agent"]) == 0
+
+
+def _moving_scene(map_name: str, ego_pose, agents: list[tuple[float, float, float, float, float, str]],
+                  n_frames: int = 6) -> SceneInput:
+    """A static ego; agents (x, y, vx, width, length, category) in its frame at the last keyframe,
+    moving along +x at vx (m/s) over `n_frames` keyframes 0.5 s apart."""
+    poses, frames, inst, sizes = [], [], [], []
+    for k in range(n_frames):
+        t = (k - (n_frames - 1)) * 0.5
+        for i, (x, y, vx, w, length, _) in enumerate(agents):
+            wx, wy = transform_points(np.array([x + vx * t, y]), ego_pose)
+            poses.append((wx, wy, ego_pose[2]))
+            frames.append(k)
+            inst.append(i)
+            sizes.append((w, length))
+    return SceneInput(name="moving", token="0" * 32, log_token="1" * 32, map_name=map_name, split="train",
+                      sample_tokens=[f"{k:032x}" for k in range(n_frames)],
+                      timestamps_us=np.arange(n_frames, dtype=np.int64) * 500_000,
+                      ego_pose=np.repeat(np.asarray(ego_pose, float)[None], n_frames, 0),
+                      ann_frame=np.array(frames, np.int32), ann_instance=np.array(inst, np.int32),
+                      ann_pose=np.array(poses, float), ann_size=np.array(sizes, np.float32),
+                      instance_tokens=[f"{i:032x}" for i in range(len(agents))],
+                      instance_categories=[a[5] for a in agents])
+
+
+@pytest.mark.parametrize("ped_size, cells", [(0.0, 1), (1.5, 4)])
+def test_one_pedestrian_footprint_rule_in_ego_truth_and_driver_targets(synth_root, context, ped_size, cells):
+    """A 0.7 m pedestrian at (20, 3) m: the same footprint in the ego's truth and in a driver's target."""
+    cfg = PreprocessConfig(pedestrian_min_size_m=ped_size)
+    try:
+        jobs, _ = P.prepare(synth_root, "v1.0-trainval", cfg)
+        agents = [(10.0, 0.0, 5.0, 1.9, 4.5, "vehicle.car"), (20.0, 3.0, 0.0, 0.7, 0.7, "human.pedestrian.adult")]
+        out = P.process_scene(_moving_scene(jobs[0].map_name, jobs[0].ego_pose[0], agents))
+    finally:
+        P.prepare(synth_root, "v1.0-trainval", PreprocessConfig())  # the module's context again
+    assert out["drivers/frame"].tolist() == [4, 5]  # the car, once it has 4 keyframes of past
+    assert out["drivers/past"].shape == (2, 5, 7)
+    np.testing.assert_allclose(out["drivers/past"][1, :, 0], [-10, -7.5, -5, -2.5, 0], atol=1e-4)
+    np.testing.assert_allclose(out["drivers/past"][1, -1, 3], 5.0, atol=1e-4)  # its speed at t
+    gt = out["frames/gt_ogm"][5]
+    g = cfg.ego_grid
+    r0, c0, _ = g.points_to_cells(np.array([[19.0, 4.0]]))  # the 4 x 4 cells around the pedestrian
+    assert gt[r0[0] - 1 : r0[0] + 3, c0[0] - 1 : c0[0] + 3].sum() == cells
+    assert out["drivers/gt_ogm"][1].sum() == cells  # nothing else ahead of the car
 
 
 # -- determinism, resumption, bad input -------------------------------------------------------
@@ -289,7 +394,7 @@ def test_bad_input_is_one_line_and_leaves_nothing(case, synth_root, tmp_path):
 def test_readable_with_plain_zarr_and_xarray(cache_path):
     xr = pytest.importorskip("xarray")
     root = zarr.open_group(str(cache_path), mode="r")
-    assert root.attrs["schema_version"] == 1
+    assert root.attrs["schema_version"] == SCHEMA_VERSION
     obs = root["frames/obs_ogm"]
     assert obs.metadata.dimension_names == ("frame", "row", "col")
     ds = xr.open_zarr(str(cache_path), group="frames", consolidated=False)

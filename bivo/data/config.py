@@ -26,7 +26,7 @@ class PreprocessConfig:
     """What `bivo preprocess` computes, and how. Lengths in metres, times in seconds."""
 
     dt_s: float = 0.5  # keyframe period of nuScenes
-    past_steps: int = 4  # 2 s of past (not counting the current state)
+    past_steps: int = 4  # agents/ and ego past: 2 s before t (the state at t is agents/state)
     future_steps: int = 10  # 5 s of future, the paper's horizon T
     time_tolerance_s: float = 0.15  # a past/future keyframe further than this from t +- j*dt is masked
     ego_grid: GridSpec = field(default_factory=ego_grid)
@@ -34,13 +34,42 @@ class PreprocessConfig:
     ego_size_m: tuple[float, float] = (1.73, 4.084)  # width, length of the nuScenes ego (Renault Zoe)
     agent_prefixes: tuple[str, ...] = AGENT_PREFIXES
     driver_categories: tuple[str, ...] = DRIVER_CATEGORIES
-    driver_ped_box_m: float = 1.5  # pedestrians as 1.5 m boxes in driver OGMs (People as Sensors)
+    # DriverSensor input x_{t-T:t}: this many steps before t plus the state at t (2 s + now).
+    driver_past_steps: int = 4
+    # Parked vehicles are no driver samples: a track that never leaves a disc of this radius
+    # around its first position, with no annotated centre on the map's `lane` layer. None: keep all.
+    parked_max_motion_m: float | None = 1.0
+    # One pedestrian footprint rule for every grid (ego truth, line of sight, driver targets):
+    # boxes at least this wide and long. 0: the annotated box (People as Sensors drew 1.5 m).
+    pedestrian_min_size_m: float = 0.0
+    # Line of sight: "rays" (the paper's: rays from the ego centre every los_ray_step_rad that
+    # stop at the first agent cell) or "centres" (one exact sight line to each cell centre).
+    los_rule: str = "rays"
+    los_ray_step_rad: float = 0.01
     road_layers: tuple[str, ...] = ROAD_LAYERS
     map_resolution_m: float = 0.25  # the once-per-map raster that frames are cropped from
     lanes_radius_m: float = 30.0
     lanes_max: int = 16
     lane_points: int = 40
     lane_spacing_m: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.los_rule not in ("rays", "centres"):
+            raise BivoError(f"los_rule must be rays or centres, got {self.los_rule!r}")
+        if not 0 < self.los_ray_step_rad <= 0.1:
+            raise BivoError(f"los_ray_step_rad must be in (0, 0.1], got {self.los_ray_step_rad}")
+        for name in ("past_steps", "future_steps", "driver_past_steps"):
+            if int(getattr(self, name)) < 1:
+                raise BivoError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.parked_max_motion_m is not None and not self.parked_max_motion_m >= 0:
+            raise BivoError(f"parked_max_motion_m must be >= 0 or null, got {self.parked_max_motion_m}")
+        if not self.pedestrian_min_size_m >= 0:
+            raise BivoError(f"pedestrian_min_size_m must be >= 0, got {self.pedestrian_min_size_m}")
+
+    @property
+    def driver_steps(self) -> int:
+        """Rows of `drivers/past`: `driver_past_steps` before t, then the state at t."""
+        return self.driver_past_steps + 1
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

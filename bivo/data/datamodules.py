@@ -228,13 +228,15 @@ class DriverSensorDataModule(_BlockDataModule):
 
     Batch (B rows of `drivers`):
 
-    - `past` float32 [B, Tp, 7]: the driver's past states `[x, y, yaw, vx, vy, ax, ay]` (m, m,
-      rad, m/s, m/s, m/s^2, m/s^2) in the driver's frame at t, oldest first;
-    - `past_mask` bool [B, Tp]: where `past` is valid;
+    - `past` float32 [B, Td, 7]: the driver's states x_{t-T:t} `[x, y, yaw, vx, vy, ax, ay]` (m, m,
+      rad, m/s, m/s, m/s^2, m/s^2) in the driver's frame at t, oldest first, the last being the
+      state at t (Td = attrs `driver_steps`, `input_steps` after setup; 5 by default);
+    - `past_mask` bool [B, Td]: where `past` is valid;
     - `gt_ogm` float32 [B, 20, 30]: true occupancy (0/1) of the driver grid (ahead of the driver);
     - `pose_in_ego` float32 [B, 3]: the driver's pose (m, m, rad) in the ego frame at t;
     - `frame` int64 [B] (frames row), `row` int64 [B] (global drivers row).
 
+    Parked vehicles are no samples (`bivo preprocess` leaves them out, docs/preprocessing.md).
     `min_speed_mps` > 0 drops training/val/test samples whose driver moves slower than that
     (speed `hypot(vx, vy)` of `agents/state`, m/s); the count is in `stats["slow_dropped"]`.
     `predict` yields every drivers row in row order, unfiltered (for `bivo fuse`).
@@ -270,9 +272,12 @@ class DriverSensorDataModule(_BlockDataModule):
         )
         self.min_speed_mps = min_speed_mps
         self.block_rows = block_rows
+        #: Rows of `past` (the cache's `driver_steps`), known after setup.
+        self.input_steps: int | None = None
         self.save_hyperparameters()
 
     def _make_source(self, cache: Cache) -> tuple[BlockSource, np.ndarray]:
+        self.input_steps = int(cache.attrs["driver_steps"])
         source = ArraySource(
             self.cache,
             "drivers",

@@ -127,21 +127,22 @@ def box_corners(center_xy: ArrayLike, yaw: ArrayLike, width: ArrayLike, length: 
     return np.stack([x + center_xy[..., 0:1], y + center_xy[..., 1:2]], axis=-1)
 
 
-def rasterize_boxes(
+def box_cells(
     centers: ArrayLike,
     yaws: ArrayLike,
     sizes: ArrayLike,
     grid: GridSpec,
     min_size_m: float = 0.0,
-) -> NDArray[np.int32]:
-    """Label image int32 [H, W] of oriented boxes on ``grid``: -1 empty, else the box index.
+    chunk: int = 4096,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The cells of oriented boxes on ``grid``: (box index, flat cell ``row * W + col``) pairs.
 
     ``centers`` [N, 2] (m), ``yaws`` [N] (rad) and ``sizes`` [N, 2] = (width, length) (m) are in
     the grid's frame. A cell belongs to a box when its centre lies inside the closed box. A box
     that covers no cell centre of the grid but whose centre is inside the grid gets the one cell
-    containing its centre, so thin agents are never lost. Where boxes overlap the lower index
-    wins (a box can thus lose all its cells to lower-indexed ones). Widths and lengths below
-    ``min_size_m`` are enlarged to it. Boxes with non-finite values are skipped.
+    containing its centre, so thin agents are never lost. Widths and lengths below
+    ``min_size_m`` are enlarged to it. Boxes with non-finite values get no cell. Pairs come
+    box by box (ascending); ``chunk`` boxes are tested at a time (bounded memory).
     """
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
     yaws = np.asarray(yaws, dtype=np.float64).reshape(-1)
@@ -151,12 +152,22 @@ def rasterize_boxes(
         raise ValueError(
             f"centers, yaws and sizes disagree on the number of boxes: {n}, {len(yaws)}, {len(sizes)}"
         )
-    h, w = grid.shape
-    labels = np.full(h * w, -1, dtype=np.int32)
     ok = np.isfinite(centers).all(axis=1) & np.isfinite(yaws) & np.isfinite(sizes).all(axis=1)
     idx = np.flatnonzero(ok)
-    if len(idx) == 0:
-        return labels.reshape(h, w)
+    boxes, cells = [], []
+    for lo in range(0, len(idx), chunk):
+        b, c = _box_cells(centers, yaws, sizes, grid, idx[lo : lo + chunk])
+        boxes.append(b)
+        cells.append(c)
+    if not boxes:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(boxes), np.concatenate(cells)
+
+
+def _box_cells(
+    centers: FloatArray, yaws: FloatArray, sizes: FloatArray, grid: GridSpec, idx: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    h, w = grid.shape
     cxy, yaw, size = centers[idx], yaws[idx], sizes[idx]
     res = grid.resolution_m
     c, s = np.cos(yaw), np.sin(yaw)
@@ -170,7 +181,7 @@ def rasterize_boxes(
     row_hi = np.clip(np.floor((grid.y_max - cxy[:, 1] + ey) / res - 0.5), -1, h - 1).astype(np.int64)
     n_cols = np.maximum(col_hi - col_lo + 1, 0)
     n_rows = np.maximum(row_hi - row_lo + 1, 0)
-    wr, wc = int(n_rows.max()), int(n_cols.max())
+    wr, wc = int(n_rows.max(initial=0)), int(n_cols.max(initial=0))
     # One padded window per box: [n, wr, wc]; padding and outside cells are masked off.
     rows = row_lo[:, None, None] + np.arange(wr)[None, :, None]
     cols = col_lo[:, None, None] + np.arange(wc)[None, None, :]
@@ -187,14 +198,56 @@ def rasterize_boxes(
     cells = rows[box_i, win_r, 0] * w + cols[box_i, 0, win_c]
     owners = idx[box_i]
     # Thin boxes that hit no centre keep the cell under their own centre.
-    empty = ~inside.any(axis=(1, 2))
+    empty = ~inside.any(axis=(1, 2)) if len(idx) else np.zeros(0, bool)
     if empty.any():
         r, cc, ins = grid.points_to_cells(cxy[empty])
-        keep = ins
-        cells = np.concatenate([cells, (r * w + cc)[keep]])
-        owners = np.concatenate([owners, idx[empty][keep]])
-    best = np.full(h * w, np.iinfo(np.int32).max, dtype=np.int64)
-    np.minimum.at(best, cells, owners)
-    hit = best != np.iinfo(np.int32).max
-    labels[hit] = best[hit]
+        cells = np.concatenate([cells, (r * w + cc)[ins]])
+        owners = np.concatenate([owners, idx[empty][ins]])
+        order = np.argsort(owners, kind="stable")
+        cells, owners = cells[order], owners[order]
+    return owners, cells
+
+
+def rasterize_boxes(
+    centers: ArrayLike,
+    yaws: ArrayLike,
+    sizes: ArrayLike,
+    grid: GridSpec,
+    min_size_m: float = 0.0,
+) -> NDArray[np.int32]:
+    """Label image int32 [H, W] of oriented boxes on ``grid``: -1 empty, else the box index.
+
+    The cells of each box are those of :func:`box_cells` (arguments as there). Where boxes
+    overlap the lower index wins (a box can thus lose all its cells to lower-indexed ones).
+    """
+    h, w = grid.shape
+    owners, cells = box_cells(centers, yaws, sizes, grid, min_size_m)
+    labels = np.full(h * w, -1, dtype=np.int32)
+    if len(cells):
+        best = np.full(h * w, np.iinfo(np.int32).max, dtype=np.int64)
+        np.minimum.at(best, cells, owners)
+        hit = best != np.iinfo(np.int32).max
+        labels[hit] = best[hit]
     return labels.reshape(h, w)
+
+
+def occupancy_many(
+    grid_index: ArrayLike,
+    centers: ArrayLike,
+    yaws: ArrayLike,
+    sizes: ArrayLike,
+    grid: GridSpec,
+    n_grids: int,
+    min_size_m: float = 0.0,
+) -> NDArray[np.bool_]:
+    """Occupancy bool [n_grids, H, W] of boxes, box i drawn on grid ``grid_index[i]``.
+
+    The boxes' cells are those of :func:`box_cells`; each box is given in the frame of its own
+    grid (all grids share the spec ``grid``). Equal to ``rasterize_boxes(...) >= 0`` per grid.
+    """
+    gi = np.asarray(grid_index, dtype=np.int64).reshape(-1)
+    h, w = grid.shape
+    out = np.zeros(n_grids * h * w, bool)
+    owners, cells = box_cells(centers, yaws, sizes, grid, min_size_m)
+    out[gi[owners] * (h * w) + cells] = True
+    return out.reshape(n_grids, h, w)

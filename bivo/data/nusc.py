@@ -10,6 +10,7 @@ becomes a one-line `BivoError` naming the culprit.
 from __future__ import annotations
 
 import contextlib
+import gc
 import io
 import json
 import os
@@ -81,6 +82,19 @@ def _find_bad_table(tables: Path) -> str:
     return ""
 
 
+@contextlib.contextmanager
+def no_gc():
+    """The cyclic garbage collector off: building millions of small records (the tables) then
+    takes about half the time, as the collector would rescan them at every generation."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def load_nuscenes(dataroot: str | Path, version: str):
     """`NuScenes(version, dataroot)` with one-line errors for bad input."""
     from nuscenes.nuscenes import NuScenes
@@ -88,7 +102,7 @@ def load_nuscenes(dataroot: str | Path, version: str):
     root = Path(dataroot)
     _check_dataroot(root, version)
     try:
-        with contextlib.redirect_stdout(io.StringIO()):
+        with contextlib.redirect_stdout(io.StringIO()), no_gc():
             return NuScenes(version=version, dataroot=str(root), verbose=False)
     except (json.JSONDecodeError, KeyError, TypeError, AssertionError, ValueError, AttributeError) as err:
         msg = _find_bad_table(root / version)
@@ -162,22 +176,30 @@ def select_scenes(nusc, split: str | None = None, scenes_file: str | Path | None
 
 
 def scene_input(nusc, scene: dict, agent_prefixes: tuple[str, ...]) -> SceneInput:
-    """Copies one scene's keyframes and agent annotations out of the devkit."""
-    tokens, ts, poses = [], [], []
-    ann_frame, ann_inst, ann_pose, ann_size = [], [], [], []
+    """Copies one scene's keyframes and agent annotations out of the devkit.
+
+    The devkit's tables are walked directly (`nusc.get` per record, in the devkit's order of
+    `sample["anns"]`); rotations are turned into yaws in one numpy call per scene.
+    """
+    index = nusc._token2ind  # the devkit's own token -> row maps, as `nusc.get` uses them
+    samples, sample_data, ego_poses = nusc.sample, nusc.sample_data, nusc.ego_pose
+    anns_table, ann_index = nusc.sample_annotation, index["sample_annotation"]
+    tokens, ts, ego_xy, ego_rot = [], [], [], []
+    ann_frame, ann_inst, ann_xy, ann_rot, ann_size = [], [], [], [], []
     inst_index: dict[str, int] = {}
     inst_cat: list[str] = []
     tok = scene["first_sample_token"]
     k = 0
     while tok:
-        sample = nusc.get("sample", tok)
-        sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
-        ep = nusc.get("ego_pose", sd["ego_pose_token"])
+        sample = samples[index["sample"][tok]]
+        sd = sample_data[index["sample_data"][sample["data"]["LIDAR_TOP"]]]
+        ep = ego_poses[index["ego_pose"][sd["ego_pose_token"]]]
         tokens.append(tok)
         ts.append(sample["timestamp"])
-        poses.append((ep["translation"][0], ep["translation"][1], float(yaw_from_quaternion(ep["rotation"]))))
+        ego_xy.append(ep["translation"][:2])
+        ego_rot.append(ep["rotation"])
         for at in sample["anns"]:
-            ann = nusc.get("sample_annotation", at)
+            ann = anns_table[ann_index[at]]
             cat = ann["category_name"]
             if not cat.startswith(agent_prefixes):
                 continue
@@ -187,18 +209,26 @@ def scene_input(nusc, scene: dict, agent_prefixes: tuple[str, ...]) -> SceneInpu
                 inst_cat.append(cat)
             ann_frame.append(k)
             ann_inst.append(inst_index[it])
-            ann_pose.append((ann["translation"][0], ann["translation"][1],
-                             float(yaw_from_quaternion(ann["rotation"]))))
-            ann_size.append((ann["size"][0], ann["size"][1]))
+            ann_xy.append(ann["translation"][:2])
+            ann_rot.append(ann["rotation"])
+            ann_size.append(ann["size"][:2])
         tok = sample["next"]
         k += 1
     log = nusc.get("log", scene["log_token"])
+
+    def poses(xy: list, rot: list) -> np.ndarray:
+        out = np.zeros((len(xy), 3), np.float64)
+        if xy:
+            out[:, :2] = xy
+            out[:, 2] = yaw_from_quaternion(np.asarray(rot, np.float64))
+        return out
+
     return SceneInput(
         name=scene["name"], token=scene["token"], log_token=scene["log_token"], map_name=log["location"],
         split=scene_split(scene["name"]), sample_tokens=tokens, timestamps_us=np.asarray(ts, np.int64),
-        ego_pose=np.asarray(poses, np.float64).reshape(-1, 3),
+        ego_pose=poses(ego_xy, ego_rot),
         ann_frame=np.asarray(ann_frame, np.int32), ann_instance=np.asarray(ann_inst, np.int32),
-        ann_pose=np.asarray(ann_pose, np.float64).reshape(-1, 3),
+        ann_pose=poses(ann_xy, ann_rot),
         ann_size=np.asarray(ann_size, np.float32).reshape(-1, 2),
         instance_tokens=list(inst_index), instance_categories=inst_cat,
     )

@@ -1,16 +1,16 @@
-"""`bivo preprocess`: nuScenes (through the devkit) -> occlusion-aware Zarr cache, schema 1.
+"""`bivo preprocess`: nuScenes (through the devkit) -> occlusion-aware Zarr cache (schema 2).
 
 The parent process loads the devkit once, copies each selected scene into a small
 `SceneInput`, rasterizes every map once and builds its lane graph, then hands the scenes to
 `bivo.data.cache.build_cache`, which runs `process_scene` in a forked process pool, stages
 finished scenes, resumes interrupted runs and assembles the store atomically.
 
-Per keyframe (`process_scene`): agent states in the ego frame with past/future windows,
-`gt_ogm` (every agent footprint), `obs_ogm` (exact line of sight from the ego centre, the
-object rule of People as Sensors), `road` (map layers cropped from the per-map raster),
-`lanes` (nearby centrelines), the agents that start in occluded space, and one
-DriverSensor sample per visible driver with a full past: its past in its own frame and the
-ground-truth occupancy of the 20 x 30 grid ahead of it.
+Per scene (`process_scene`, every step over all keyframes at once): agent states in the ego
+frame with past/future windows, `gt_ogm` (every agent footprint), `obs_ogm` (line of sight
+from the ego centre, `bivo.data.occlusion`), `road` (map layers cropped from the per-map
+raster), `lanes` (nearby centrelines), the agents that start in occluded space, and one
+DriverSensor sample per visible driver in traffic (`drivers.py` decides who is one) with its
+states x_{t-T:t} in its own frame and the ground-truth occupancy of the grid ahead of it.
 """
 
 from __future__ import annotations
@@ -24,17 +24,28 @@ import numpy as np
 
 from bivo.data.categories import NUSCENES_CATEGORIES
 from bivo.data.config import AGENT_PREFIXES, PreprocessConfig
-from bivo.data.geometry import rasterize_boxes, to_local, transform_states
-from bivo.data.nusc import SceneInput, load_map, load_nuscenes, scene_input, select_scenes, source_attrs
+from bivo.data.drivers import driver_samples, parked_instances
+from bivo.data.geometry import box_cells
+from bivo.data.nusc import SceneInput, load_map, load_nuscenes, no_gc, scene_input, select_scenes, source_attrs
 from bivo.data.occlusion import OCCLUDED, line_of_sight
 from bivo.data.paths import check_parent_writable
-from bivo.data.states import dense_tracks, to_frame, windows, world_states
+from bivo.data.states import dense_tracks, gather_windows, to_frame, window_index, world_states
 from bivo.errors import BivoError
 
 STATE_FIELDS = ["x", "y", "yaw", "vx", "vy", "ax", "ay"]
 
-# Per-map rasters and lane graphs, set in the parent before the pool forks (copy-on-write).
-_MAPS: dict[str, tuple] = {}
+
+@dataclass
+class MapContext:
+    """What a scene needs from its map: the road raster, the lane graph, the lane test raster."""
+
+    raster: object  # bivo.data.raster.MapRaster
+    lanes: object  # bivo.data.lanes.LaneGraph
+    lane_layer: object  # a MapRaster holding the `lane` layer (the raster itself when it has it)
+
+
+# Per-map context, set in the parent before the pool forks (copy-on-write).
+_MAPS: dict[tuple, MapContext] = {}
 _CFG: PreprocessConfig | None = None
 _CATEGORIES: list[str] = []
 
@@ -54,164 +65,118 @@ def category_names() -> list[str]:
     return [c for c, _ in NUSCENES_CATEGORIES if c.startswith(AGENT_PREFIXES)]
 
 
+def footprint_sizes(job: SceneInput, cfg: PreprocessConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(annotated, drawn) (width, length) per local instance, float32 [I, 2] each (m).
+
+    Drawn footprints follow the one pedestrian rule of every grid: `pedestrian_min_size_m`.
+    """
+    size = np.zeros((len(job.instance_tokens), 2), np.float32)
+    size[job.ann_instance] = job.ann_size  # boxes keep their size over a track
+    is_ped = np.array([c.startswith("human.pedestrian.") for c in job.instance_categories], bool).reshape(-1)
+    drawn = np.where(is_ped[:, None], np.maximum(size, np.float32(cfg.pedestrian_min_size_m)), size)
+    return size, drawn.astype(np.float32)
+
+
 def process_scene(job: SceneInput, timings: StageTimes | None = None) -> dict[str, np.ndarray]:
     """All cache arrays of one scene, with scene-local indices (see docs/cache-format.md)."""
     cfg = _CFG
     assert cfg is not None, "preprocess context not initialised"
-    raster, lanes_graph = _MAPS[job.map_name]
+    ctx = _MAPS[_map_key(job.map_name, cfg)]
     tm = timings or StageTimes()
     t0 = time.perf_counter()
-    K = job.n_frames
-    I = len(job.instance_tokens)
+    K, I = job.n_frames, len(job.instance_tokens)
     t_s = (job.timestamps_us - job.timestamps_us[0]) / 1e6
-    Tp, Tf = cfg.past_steps, cfg.future_steps
-    eg, dg = cfg.ego_grid, cfg.driver_grid
+    eg = cfg.ego_grid
     cat_code = {c: i for i, c in enumerate(_CATEGORIES)}
     inst_cat = np.array([cat_code[c] for c in job.instance_categories], np.uint8)
-    is_driver_cat = np.array([c in cfg.driver_categories for c in job.instance_categories], bool)
-    is_ped = np.array([c.startswith("human.pedestrian.") for c in job.instance_categories], bool)
+    size, drawn = footprint_sizes(job, cfg)
 
     poses, present = dense_tracks(I, K, job.ann_frame, job.ann_instance, job.ann_pose)
-    size = np.zeros((I, 2), np.float32)
-    size[job.ann_instance] = job.ann_size  # boxes keep their size over a track
     states_w, _ = world_states(poses, present, t_s)
-    ego_states_w, _ = world_states(job.ego_pose[None], np.ones((1, K), bool), t_s)
+    ego_w, _ = world_states(job.ego_pose[None], np.ones((1, K), bool), t_s)
+    # Agent rows: frame order, then local instance order (one row per annotation).
+    a_frame, a_inst = np.nonzero(present.T)
+    counts = np.bincount(a_frame, minlength=K)
+    agent_stop = np.cumsum(counts).astype(np.int64)
+    agent_start = agent_stop - counts
+    arrays = _states(job, cfg, states_w, present, ego_w, t_s, a_inst, a_frame)
     tm.states += time.perf_counter() - t0
 
-    out: dict[str, list] = {k: [] for k in (
-        "ego_past", "ego_past_mask", "ego_future", "ego_future_mask", "obs_ogm", "gt_ogm", "road", "lanes",
-        "lanes_mask", "a_frame", "a_inst", "a_state", "a_past", "a_past_mask", "a_future", "a_future_mask",
-        "a_visible", "a_occluded", "occluded", "d_agent", "d_frame", "d_pose", "d_past", "d_past_mask", "d_ogm")}
-    agent_start, agent_stop, occ_start, occ_stop, drv_start, drv_stop = [], [], [], [], [], []
-    n_agents = n_occ = n_drv = 0
-    ped_box = np.maximum(size, cfg.driver_ped_box_m)
-    driver_sizes = np.where(is_ped[:, None], ped_box, size)
-    for k in range(K):
-        t1 = time.perf_counter()
-        ego_pose = job.ego_pose[k]
-        rows = np.flatnonzero(present[:, k])
-        n = len(rows)
-        st = to_frame(states_w[rows, k], np.ones(n, bool), ego_pose)
-        past_w, past_m = windows(states_w[rows], present[rows], t_s, k, Tp, -1, cfg.dt_s, cfg.time_tolerance_s)
-        fut_w, fut_m = windows(states_w[rows], present[rows], t_s, k, Tf, +1, cfg.dt_s, cfg.time_tolerance_s)
-        ep, epm = windows(ego_states_w, np.ones((1, K), bool), t_s, k, Tp, -1, cfg.dt_s, cfg.time_tolerance_s)
-        ef, efm = windows(ego_states_w, np.ones((1, K), bool), t_s, k, Tf, +1, cfg.dt_s, cfg.time_tolerance_s)
-        out["ego_past"].append(to_frame(ep[0], epm[0], ego_pose))
-        out["ego_past_mask"].append(epm[0])
-        out["ego_future"].append(to_frame(ef[0], efm[0], ego_pose))
-        out["ego_future_mask"].append(efm[0])
-        out["a_past"].append(to_frame(past_w, past_m, ego_pose))
-        out["a_past_mask"].append(past_m)
-        out["a_future"].append(to_frame(fut_w, fut_m, ego_pose))
-        out["a_future_mask"].append(fut_m)
-        out["a_state"].append(st)
-        out["a_frame"].append(np.full(n, k, np.int64))
-        out["a_inst"].append(rows.astype(np.int64))
-        tm.states += time.perf_counter() - t1
+    t1 = time.perf_counter()
+    st = arrays["agents/state"]
+    owners, cells = box_cells(st[:, :2], st[:, 2], drawn[a_inst], eg)
+    # Labels of every frame at once; agent rows are numbered across the scene, and within a
+    # frame the lower row wins an overlap (as `rasterize_boxes` does for one frame).
+    n_cells = eg.shape[0] * eg.shape[1]
+    best = np.full(K * n_cells, len(a_inst), np.int64)
+    np.minimum.at(best, a_frame[owners] * n_cells + cells, owners)
+    labels = np.where(best < len(a_inst), best, -1).reshape(K, *eg.shape)
+    obs, visible = line_of_sight(labels, eg, len(a_inst), rule=cfg.los_rule, ray_step_rad=cfg.los_ray_step_rad)
+    r, c, inside = eg.points_to_cells(st[:, :2].astype(np.float64))
+    occluded = np.zeros(len(a_inst), bool)
+    occluded[inside] = obs[a_frame[inside], r[inside], c[inside]] == OCCLUDED  # hidden where it stands
+    occluded &= ~visible
+    occ_rows = np.flatnonzero(occluded)
+    occ_counts = np.bincount(a_frame[occ_rows], minlength=K)
+    tm.occlusion += time.perf_counter() - t1
 
-        t1 = time.perf_counter()
-        labels = rasterize_boxes(st[:, :2], st[:, 2], size[rows], eg)
-        obs, visible = line_of_sight(labels, eg, n)
-        gt = (labels >= 0).astype(np.uint8)
-        # Occluded space at the agent's own position: an agent nobody sees, centred on the grid.
-        r, c, inside = eg.points_to_cells(st[:, :2].astype(np.float64))
-        occluded = np.zeros(n, bool)
-        occluded[inside] = obs[r[inside], c[inside]] == OCCLUDED
-        occluded &= ~visible
-        out["obs_ogm"].append(obs)
-        out["gt_ogm"].append(gt)
-        out["a_visible"].append(visible)
-        out["a_occluded"].append(occluded)
-        occ_rows = np.flatnonzero(occluded)
-        out["occluded"].append(occ_rows + n_agents)
-        tm.occlusion += time.perf_counter() - t1
+    t1 = time.perf_counter()
+    road = ctx.raster.crop_many(job.ego_pose, eg)
+    lanes, lanes_mask = ctx.lanes.nearby_many(job.ego_pose, radius_m=cfg.lanes_radius_m, n_lanes=cfg.lanes_max,
+                                              n_points=cfg.lane_points, spacing_m=cfg.lane_spacing_m)
+    tm.rasters += time.perf_counter() - t1
 
-        t1 = time.perf_counter()
-        out["road"].append(raster.crop(ego_pose, eg))
-        lanes, lmask = lanes_graph.nearby(ego_pose, radius_m=cfg.lanes_radius_m, n_lanes=cfg.lanes_max,
-                                          n_points=cfg.lane_points, spacing_m=cfg.lane_spacing_m)
-        out["lanes"].append(lanes)
-        out["lanes_mask"].append(lmask)
-        tm.rasters += time.perf_counter() - t1
+    t1 = time.perf_counter()
+    parked = parked_instances(poses, present, ctx.lane_layer, cfg.parked_max_motion_m)
+    is_driver = np.array([cat in cfg.driver_categories for cat in job.instance_categories], bool).reshape(-1)
+    drv = driver_samples(cfg, job.ego_pose, poses, present, states_w, t_s, drawn, size, a_inst, a_frame,
+                         agent_start, agent_stop, visible & is_driver[a_inst] & ~parked[a_inst])
+    drv_counts = np.bincount(drv["drivers/frame"], minlength=K)
+    tm.drivers += time.perf_counter() - t1
 
-        t1 = time.perf_counter()
-        drv = np.flatnonzero(visible & is_driver_cat[rows] & past_m.all(axis=1))
-        for d in drv:
-            gi = rows[d]
-            dpose_w = poses[gi, k]
-            half_len = float(size[gi, 1]) / 2
-            c_, s_ = np.cos(dpose_w[2]), np.sin(dpose_w[2])
-            # The driver grid's frame: the centre of the front bumper, heading along +x.
-            bumper_w = np.array([dpose_w[0] + half_len * c_, dpose_w[1] + half_len * s_, dpose_w[2]])
-            others = np.delete(np.arange(n), d)
-            ctr = to_local(poses[rows[others], k, :2], bumper_w)
-            yaw = poses[rows[others], k, 2] - bumper_w[2]
-            ego_local = to_local(ego_pose[None, :2], bumper_w)
-            lab = rasterize_boxes(np.concatenate([ctr, ego_local]), np.concatenate([yaw, [ego_pose[2] - bumper_w[2]]]),
-                                  np.concatenate([driver_sizes[rows[others]], [cfg.ego_size_m]]), dg)
-            out["d_ogm"].append((lab >= 0).astype(np.uint8))
-            dp = past_w[d]
-            out["d_past"].append(to_frame(dp, past_m[d], dpose_w))
-            out["d_past_mask"].append(past_m[d])
-            bp = transform_states(np.concatenate([bumper_w, np.zeros(4)]), ego_pose)[:3]
-            out["d_pose"].append(bp.astype(np.float32))
-            out["d_agent"].append(n_agents + d)
-            out["d_frame"].append(k)
-        tm.drivers += time.perf_counter() - t1
-
-        agent_start.append(n_agents)
-        n_agents += n
-        agent_stop.append(n_agents)
-        occ_start.append(n_occ)
-        n_occ += len(occ_rows)
-        occ_stop.append(n_occ)
-        drv_start.append(n_drv)
-        n_drv += len(drv)
-        drv_stop.append(n_drv)
-
-    def cat(key, shape, dtype):
-        return np.concatenate(out[key]).astype(dtype) if out[key] else np.zeros(shape, dtype)
-
-    def stack(key, shape, dtype):
-        return np.stack(out[key]).astype(dtype) if out[key] else np.zeros(shape, dtype)
-
-    a_inst = cat("a_inst", (0,), np.int64)
-    arrays = {
+    arrays.update({
         "scenes/name": np.array([job.name]), "scenes/token": np.array([job.token]),
         "scenes/map_name": np.array([job.map_name]), "scenes/split": np.array([job.split]),
         "scenes/log_token": np.array([job.log_token]),
         "frames/sample_token": np.array(job.sample_tokens), "frames/timestamp_us": job.timestamps_us,
         "frames/ego_pose": job.ego_pose,
-        "frames/ego_past": stack("ego_past", (0, Tp, 7), np.float32),
-        "frames/ego_past_mask": stack("ego_past_mask", (0, Tp), bool),
-        "frames/ego_future": stack("ego_future", (0, Tf, 7), np.float32),
-        "frames/ego_future_mask": stack("ego_future_mask", (0, Tf), bool),
-        "frames/obs_ogm": stack("obs_ogm", (0, *eg.shape), np.uint8),
-        "frames/gt_ogm": stack("gt_ogm", (0, *eg.shape), np.uint8),
-        "frames/road": stack("road", (0, len(cfg.road_layers), *eg.shape), np.uint8),
-        "frames/lanes": stack("lanes", (0, cfg.lanes_max, cfg.lane_points, 3), np.float32),
-        "frames/lanes_mask": stack("lanes_mask", (0, cfg.lanes_max, cfg.lane_points), bool),
-        "frames/agent_start": np.array(agent_start, np.int64), "frames/agent_stop": np.array(agent_stop, np.int64),
-        "frames/occluded_start": np.array(occ_start, np.int64), "frames/occluded_stop": np.array(occ_stop, np.int64),
-        "frames/driver_start": np.array(drv_start, np.int64), "frames/driver_stop": np.array(drv_stop, np.int64),
+        "frames/obs_ogm": obs, "frames/gt_ogm": (labels >= 0).astype(np.uint8),
+        "frames/road": road, "frames/lanes": lanes, "frames/lanes_mask": lanes_mask,
+        "frames/agent_start": agent_start, "frames/agent_stop": agent_stop,
+        "frames/occluded_start": np.cumsum(occ_counts) - occ_counts, "frames/occluded_stop": np.cumsum(occ_counts),
+        "frames/driver_start": np.cumsum(drv_counts) - drv_counts, "frames/driver_stop": np.cumsum(drv_counts),
         "instances/token": np.array(job.instance_tokens, dtype=object).astype(str) if I else np.array([], str),
         "instances/category_name": np.array(job.instance_categories).astype(str) if I else np.array([], str),
-        "agents/frame": cat("a_frame", (0,), np.int64), "agents/instance": a_inst,
-        "agents/category": inst_cat[a_inst] if len(a_inst) else np.zeros(0, np.uint8),
-        "agents/size": size[a_inst] if len(a_inst) else np.zeros((0, 2), np.float32),
-        "agents/state": cat("a_state", (0, 7), np.float32),
-        "agents/past": cat("a_past", (0, Tp, 7), np.float32), "agents/past_mask": cat("a_past_mask", (0, Tp), bool),
-        "agents/future": cat("a_future", (0, Tf, 7), np.float32),
-        "agents/future_mask": cat("a_future_mask", (0, Tf), bool),
-        "agents/visible": cat("a_visible", (0,), bool), "agents/occluded": cat("a_occluded", (0,), bool),
-        "occluded/agent": cat("occluded", (0,), np.int64),
-        "drivers/agent": np.array(out["d_agent"], np.int64), "drivers/frame": np.array(out["d_frame"], np.int64),
-        "drivers/pose_in_ego": stack("d_pose", (0, 3), np.float32),
-        "drivers/past": stack("d_past", (0, Tp, 7), np.float32),
-        "drivers/past_mask": stack("d_past_mask", (0, Tp), bool),
-        "drivers/gt_ogm": stack("d_ogm", (0, *dg.shape), np.uint8),
-    }
+        "agents/frame": a_frame.astype(np.int64), "agents/instance": a_inst.astype(np.int64),
+        "agents/category": inst_cat[a_inst] if I else np.zeros(0, np.uint8),
+        "agents/size": size[a_inst], "agents/parked": parked[a_inst],
+        "agents/visible": visible, "agents/occluded": occluded, "occluded/agent": occ_rows.astype(np.int64),
+        **drv,
+    })
     return arrays
+
+
+def _states(job: SceneInput, cfg: PreprocessConfig, states_w: np.ndarray, present: np.ndarray, ego_w: np.ndarray,
+            t_s: np.ndarray, a_inst: np.ndarray, a_frame: np.ndarray) -> dict[str, np.ndarray]:
+    """Agent and ego states at t, past and future windows, in the ego frame at t of each frame."""
+    K = job.n_frames
+    tol = cfg.time_tolerance_s
+    past_ix = window_index(t_s, cfg.past_steps, -1, cfg.dt_s, tol)
+    fut_ix = window_index(t_s, cfg.future_steps, +1, cfg.dt_s, tol)
+    pose = job.ego_pose[a_frame]
+    out = {"agents/state": to_frame(states_w[a_inst, a_frame], np.ones(len(a_inst), bool), pose)}
+    for name, ix in (("past", past_ix), ("future", fut_ix)):
+        w, m = gather_windows(states_w, present, a_inst, a_frame, *ix)
+        out[f"agents/{name}"] = to_frame(w, m, pose[:, None])
+        out[f"agents/{name}_mask"] = m
+        w, m = gather_windows(ego_w, np.ones((1, K), bool), np.zeros(K, np.int64), np.arange(K), *ix)
+        out[f"frames/ego_{name}"] = to_frame(w, m, job.ego_pose[:, None])
+        out[f"frames/ego_{name}_mask"] = m
+    return out
+
+
+def _map_key(name: str, cfg: PreprocessConfig) -> tuple:
+    return name, tuple(cfg.road_layers), float(cfg.map_resolution_m)
 
 
 def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: str | None = None,
@@ -224,7 +189,8 @@ def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: st
     t0 = time.perf_counter()
     nusc = load_nuscenes(dataroot, version)
     scenes = select_scenes(nusc, split=split, scenes_file=scenes_file)
-    jobs = [scene_input(nusc, s, tuple(cfg.agent_prefixes)) for s in scenes]
+    with no_gc():
+        jobs = [scene_input(nusc, s, tuple(cfg.agent_prefixes)) for s in scenes]
     del nusc
     gc.collect()
     if timings is not None:
@@ -233,11 +199,13 @@ def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: st
     _CFG = cfg
     _CATEGORIES = category_names()
     for name in sorted({j.map_name for j in jobs}):
-        if name not in _MAPS:
+        key = _map_key(name, cfg)
+        if key not in _MAPS:
             m = load_map(dataroot, name)
-            _MAPS[name] = (MapRaster.from_nusc_map(m, layers=tuple(cfg.road_layers),
-                                                   resolution_m=cfg.map_resolution_m),
-                           LaneGraph.from_nusc_map(m))
+            raster = MapRaster.from_nusc_map(m, layers=tuple(cfg.road_layers), resolution_m=cfg.map_resolution_m)
+            lane_layer = raster if "lane" in raster.layers else MapRaster.from_nusc_map(
+                m, layers=("lane",), resolution_m=cfg.map_resolution_m)
+            _MAPS[key] = MapContext(raster, LaneGraph.from_nusc_map(m), lane_layer)
     if timings is not None:
         timings["map_build_s"] = time.perf_counter() - t0
     attrs = {
@@ -245,7 +213,7 @@ def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: st
         "ego_grid": cfg.ego_grid.to_attrs(), "driver_grid": cfg.driver_grid.to_attrs(),
         "road_channels": list(cfg.road_layers), "state_fields": STATE_FIELDS,
         "category_names": _CATEGORIES, "dt_s": cfg.dt_s, "past_steps": cfg.past_steps,
-        "future_steps": cfg.future_steps,
+        "future_steps": cfg.future_steps, "driver_steps": cfg.driver_steps,
     }
     return jobs, attrs
 

@@ -305,6 +305,19 @@ class MapRaster:
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return out
 
+    def layer_at(self, xy_world: ArrayLike, layer: str) -> NDArray[np.bool_]:
+        """bool [N]: world points ``xy_world`` [N, 2] (m) whose canvas pixel has ``layer`` set.
+
+        The pixel is the one containing the point; points off the canvas are outside every layer.
+        """
+        if layer not in self.layers:
+            raise ValueError(f"layer {layer!r} is not in this raster ({', '.join(self.layers)})")
+        rows, cols, inside = self.canvas.points_to_cells(np.asarray(xy_world, dtype=np.float64).reshape(-1, 2))
+        bit = np.uint8(1 << self.layers.index(layer))
+        out = np.zeros(len(rows), bool)
+        out[inside] = (self.packed[rows[inside], cols[inside]] & bit) != 0
+        return out
+
     def unpack(self, packed: NDArray[np.uint8]) -> NDArray[np.uint8]:
         """Packed [..., H, W] -> uint8 0/1 [..., C, H, W] in the order of ``layers``."""
         return (packed[..., None, :, :] >> self._bits) & np.uint8(1)

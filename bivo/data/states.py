@@ -78,6 +78,40 @@ def windows(states: np.ndarray, mask: np.ndarray, t_s: np.ndarray, k: int, steps
     return out, om
 
 
+def window_index(t_s: np.ndarray, steps: int, direction: int, dt_s: float,
+                 tol_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """For every keyframe k, the keyframes of its window: (kk int64 [K, steps], ok bool [K, steps]).
+
+    The same steps as :func:`windows` (past oldest first, future nearest first); `ok` is false
+    where the keyframe lies outside the scene or off the clock by more than `tol_s` (then kk
+    is 0, a harmless index).
+    """
+    n_frames = len(t_s)
+    j = np.arange(1, steps + 1)
+    if direction < 0:
+        j = j[::-1]  # oldest first
+    k = np.arange(n_frames)[:, None]
+    kk = k + direction * j[None, :]
+    inside = (kk >= 0) & (kk < n_frames)
+    kk = np.where(inside, kk, 0)
+    ok = inside & (np.abs((t_s[kk] - t_s[k]) - direction * j[None, :] * dt_s) <= tol_s)
+    return np.where(ok, kk, 0), ok
+
+
+def gather_windows(states: np.ndarray, mask: np.ndarray, inst: np.ndarray, frame: np.ndarray, kk: np.ndarray,
+                   ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Windows of many (instance, keyframe) rows at once: ([N, steps, 7], mask [N, steps]).
+
+    `states` [I, K, 7] and `mask` [I, K] as from :func:`world_states`; `kk`/`ok` from
+    :func:`window_index`. Equal, row by row, to :func:`windows` at that keyframe.
+    """
+    idx = kk[frame]  # [N, steps]
+    m = ok[frame] & mask[inst[:, None], idx]
+    out = states[inst[:, None], idx]
+    out[~m] = 0.0
+    return out, m
+
+
 def to_frame(states: np.ndarray, mask: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """World states [..., 7] -> states in the frame of `pose` (x, y, yaw); masked rows stay zero."""
     out = transform_states(states, pose).astype(np.float32)

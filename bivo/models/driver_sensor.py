@@ -39,6 +39,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from bivo.errors import BivoError
+
 # Input scaling: positions over 10 m, speeds over 10 m/s, accelerations over 3 m/s^2, so
 # that the LSTM sees values of order one.
 _STATE_SCALE = torch.tensor([10.0, 10.0, 1.0, 10.0, 10.0, 3.0, 3.0])
@@ -56,7 +58,7 @@ class _ResBlock(nn.Module):
 class DriverSensorNet(nn.Module):
     """The networks of the DriverSensor (no training logic). Grids are [B, 20, 30]."""
 
-    def __init__(self, past_steps: int = 4, state_dim: int = 7, num_classes: int = 100, lstm_hidden: int = 32,
+    def __init__(self, past_steps: int = 5, state_dim: int = 7, num_classes: int = 100, lstm_hidden: int = 32,
                  enc_channels: int = 32, dec_hidden: int = 400, grid_shape: tuple[int, int] = (20, 30)):
         super().__init__()
         self.num_classes = num_classes
@@ -145,14 +147,16 @@ class DriverSensor(L.LightningModule):
             being learnt with these defaults).
         beta_center: training fraction at which beta = 0.5 (sigmoid annealing 0 -> 1).
         beta_width: training fraction over which beta rises (sigmoid temperature).
-        past_steps, lstm_hidden, enc_channels, dec_hidden: network sizes.
+        past_steps: input steps of the LSTM, the cache's `driver_steps`: the paper's x_{t-T:t},
+            4 keyframes before t and the state at t by default (`drivers/past`).
+        lstm_hidden, enc_channels, dec_hidden: network sizes.
         inference: "mixture" (the prior's expected grid, default) or "argmax" (its most
             likely class's grid) for `predict_ogm`, `bivo fuse` and the export.
     """
 
     def __init__(self, num_classes: int = 100, lr: float = 1e-3, pos_weight: float | None = 1.0,
                  mi_weight: float = 10.0, entropy_weight: float = 100.0, beta_center: float = 0.3,
-                 beta_width: float = 0.05, past_steps: int = 4,
+                 beta_width: float = 0.05, past_steps: int = 5,
                  lstm_hidden: int = 32, enc_channels: int = 32, dec_hidden: int = 400, inference: str = "mixture"):
         super().__init__()
         if inference not in ("mixture", "argmax"):
@@ -199,6 +203,12 @@ class DriverSensor(L.LightningModule):
         return self.net(past, past_mask, mixture=self.hparams.get("inference", "mixture") == "mixture")
 
     # -- the Lightning hooks --------------------------------------------------------------
+    def setup(self, stage: str) -> None:
+        steps = getattr(getattr(self._trainer, "datamodule", None), "input_steps", None)
+        if steps is not None and int(steps) != int(self.hparams.past_steps):
+            raise BivoError(f"the DriverSensor reads {self.hparams.past_steps} input steps (model.past_steps), the "
+                            f"cache's drivers/past has {steps} (attrs driver_steps): set --model.past_steps {steps}")
+
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         beta = self.beta()
         out = self.losses(batch, beta)

@@ -8,7 +8,7 @@ alone (no Lightning, no `bivo.models`):
 - `model.json`: what a planner needs to use it (format `bivo-artifact`, `artifact_version`):
   the model `kind` and class, the bivo and torch versions, `inputs` and `outputs` (name,
   shape with the batch dimension written `"batch"`, dtype), `batch` (its lowest size), the
-  cache geometry (`ego_grid`, `driver_grid`, `dt_s`, `past_steps`, `future_steps`,
+  cache geometry (`ego_grid`, `driver_grid`, `dt_s`, `past_steps`, `future_steps`, `driver_steps`,
   `state_fields`, `road_channels`, `category_names`; null when no cache was found), the
   `cache` it came from, the kind's own metadata (class limits and the like), the checkpoint
   (`name`, `sha256`: first 16 hex digits, `epoch`, `global_step`) and its `hyperparameters`.
@@ -95,8 +95,8 @@ PROGRAM_FILE = "model.pt2"
 META_FILE = "model.json"
 
 # Cache root attributes copied into model.json (null without a cache).
-GEOMETRY_KEYS = ("ego_grid", "driver_grid", "dt_s", "past_steps", "future_steps", "state_fields", "road_channels",
-                 "category_names")
+GEOMETRY_KEYS = ("ego_grid", "driver_grid", "dt_s", "past_steps", "future_steps", "driver_steps", "state_fields",
+                 "road_channels", "category_names")
 # Keys export owns; a kind's metadata may not set them.
 _RESERVED = frozenset({"format", "artifact_version", "kind", "class_path", "bivo_version", "torch_version", "inputs",
                        "outputs", "batch", "cache", "checkpoint", "hyperparameters", "datamodule_hyperparameters"})
@@ -164,8 +164,10 @@ def _prepare_driver_sensor(model: L.LightningModule, cache: Mapping[str, Any] | 
     net = model.net
     tp, f = int(model.hparams.past_steps), int(net.state_scale.numel())
     if cache is not None:
-        if int(cache["past_steps"]) != tp:
-            raise BivoError(f"the checkpoint's DriverSensor reads {tp} past steps, the cache has {cache['past_steps']}")
+        steps = int(cache["driver_steps"])  # rows of drivers/past
+        if steps != tp:
+            raise BivoError(f"the checkpoint's DriverSensor reads {tp} input steps, the cache's drivers/past "
+                            f"has {steps}")
         if list(cache["driver_grid"]["shape"]) != list(net.grid_shape):
             raise BivoError(f"the checkpoint's DriverSensor predicts a {list(net.grid_shape)} grid, the cache's "
                             f"driver_grid is {cache['driver_grid']['shape']}")
@@ -184,7 +186,7 @@ def _prepare_driver_sensor(model: L.LightningModule, cache: Mapping[str, Any] | 
         module=InferenceMethod(model, "predict_ogm"), example_inputs=(past, mask),
         input_names=("past", "past_mask"), output_names=("ogm",),
         batch_dims=(0, 0), min_batch=0,  # a frame may have no visible drivers
-        meta={"past_steps": tp, "num_classes": int(net.num_classes), "inference": inference,
+        meta={"driver_steps": tp, "num_classes": int(net.num_classes), "inference": inference,
               "output_grid": "driver_grid", "output_meaning": f"per driver-grid cell: {meaning}"},
     )
 
