@@ -14,7 +14,10 @@ worker count, and the table prints every time with its ratio to bivo's, measured
   `rebuild_cache` and `rebuild_maps`, `num_workers` N): agent tables and maps. Its pins
   (numpy < 2, nuscenes-devkit 1.1.9, zarr 2) conflict with bivo's, so it runs from its own
   virtual environment, made by this script under ~/.cache/bivo-bench/trajdata-venv when it is
-  missing (pip, with the torch version of bivo's own environment, so a CPU build stays one). `--peer none` skips it.
+  missing (pip, with the torch version of bivo's own environment, so a CPU build stays one).
+  `--peer none` skips it. trajdata reads the ego pose from each sample's CAM_FRONT record,
+  which `bivo synth` does not write: the benchmark then adds one per keyframe (the LIDAR_TOP
+  ego pose) to a copy of the tables that every contender reads.
 
 Then, in this process, bivo's stage breakdown: devkit load (tables + scene inputs), map build,
 and per frame on the first `--stages` scenes: agent states, occlusion (footprints + line of
@@ -25,6 +28,7 @@ sight), rasters (road crop + lanes), drivers (DriverSensor samples). The machine
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.metadata
 import json
 import os
@@ -36,7 +40,8 @@ import time
 from pathlib import Path
 
 VENV = Path(os.environ.get("BIVO_BENCH_CACHE", Path.home() / ".cache" / "bivo-bench")) / "trajdata-venv"
-TRAJDATA_PINS = ["trajdata[nusc]==1.4.0", "nuscenes-devkit==1.1.9", "numpy<2", "zarr<3", "matplotlib<3.8"]
+TRAJDATA_PINS = ["trajdata[nusc]==1.4.0", "nuscenes-devkit==1.1.9", "numpy<2", "zarr<3", "matplotlib<3.8", "pyarrow<17",
+                 "pandas<2.3"]
 
 TRAJDATA_BUILD = """
 import sys, time
@@ -45,7 +50,7 @@ from trajdata import UnifiedDataset
 root, cache, workers, env = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
 ds = UnifiedDataset(desired_data=[env], data_dirs={env: root}, cache_location=cache, rebuild_cache=True,
                     rebuild_maps=True, num_workers=workers, verbose=False)
-print("TRAJDATA", len(ds.scenes()) if hasattr(ds, "scenes") else -1, time.perf_counter() - t0)
+print("TRAJDATA", len(ds), time.perf_counter() - t0)
 """
 
 
@@ -76,6 +81,45 @@ def timed(cmd: list[str], env: dict | None = None) -> tuple[float, str]:
     if r.returncode != 0:
         raise SystemExit(f"{cmd[0]} failed ({r.returncode}):\n{r.stderr[-3000:]}")
     return wall, r.stdout
+
+
+def with_cam_front(root: Path, version: str, tmp: Path) -> Path:
+    """`root`, or a copy of its tables with a CAM_FRONT keyframe record per sample.
+
+    trajdata takes the ego pose from each sample's CAM_FRONT record; `bivo synth` writes
+    LIDAR_TOP records only. The copy adds, per keyframe, a CAM_FRONT record with the LIDAR_TOP
+    record's ego pose (and one calibrated sensor), links everything else, and is what every
+    contender reads, so all read the same dataroot.
+    """
+    tables = root / version
+    sensors = {r["token"]: r["channel"] for r in json.loads((tables / "sensor.json").read_text())}
+    calib = json.loads((tables / "calibrated_sensor.json").read_text())
+    if any(sensors.get(c["sensor_token"]) == "CAM_FRONT" for c in calib):
+        return root
+    out = tmp / "dataroot"
+    (out / version).mkdir(parents=True)
+    for p in root.iterdir():
+        if p.name != version:
+            os.symlink(p.resolve(), out / p.name)
+    for p in tables.iterdir():
+        if p.name not in ("sample_data.json", "calibrated_sensor.json"):
+            os.symlink(p.resolve(), out / version / p.name)
+    cam = next(t for t, ch in sensors.items() if ch == "CAM_FRONT")
+    cal_tok = hashlib.md5(b"bench-cam-front").hexdigest()
+    calib.append({"token": cal_tok, "sensor_token": cam, "translation": [1.7, 0.0, 1.5],
+                  "rotation": [0.5, -0.5, 0.5, -0.5], "camera_intrinsic": [[1266.0, 0, 816.0], [0, 1266.0, 491.0],
+                                                                           [0, 0, 1]]})
+    data = json.loads((tables / "sample_data.json").read_text())
+    lidar = {c["token"] for c in calib if sensors.get(c["sensor_token"]) == "LIDAR_TOP"}
+    added = []
+    for r in data:
+        if r["is_key_frame"] and r["calibrated_sensor_token"] in lidar:
+            added.append({**r, "token": hashlib.md5(r["token"].encode() + b"cam").hexdigest(),
+                          "calibrated_sensor_token": cal_tok, "fileformat": "jpg", "height": 900, "width": 1600,
+                          "filename": r["filename"].replace("LIDAR_TOP", "CAM_FRONT"), "prev": "", "next": ""})
+    (out / version / "calibrated_sensor.json").write_text(json.dumps(calib))
+    (out / version / "sample_data.json").write_text(json.dumps(data + added))
+    return out
 
 
 def run_bivo(exe: str, root: Path, version: str, workers: int, out: Path) -> float:
@@ -138,6 +182,8 @@ def main() -> None:
 
             synthesize(root, SynthConfig(scenes=args.scenes), workers=args.workers, progress=False)
         n_scenes = len(json.loads((root / args.version / "scene.json").read_text()))
+        if args.peer == "trajdata":
+            root = with_cam_front(root, args.version, tmp)
         bivo_exe = str(Path(sys.executable).with_name("bivo"))
         contenders = {"bivo": lambda: run_bivo(bivo_exe, root, args.version, args.workers, tmp / "c.zarr")}
         if args.baseline_bivo:

@@ -102,11 +102,13 @@ def create_store(tmp: Path, totals: Mapping[str, int], sizes: Mapping[str, int],
             attributes={"description": c.description, **({"units": c.units} if c.units else {})},
             config={"write_empty_chunks": True},
         )
-        arr[:] = values
+        with zarr.config.set({"array.write_empty_chunks": True}):
+            arr[:] = values
     names = np.full(len(scene_splits), "", dtype=object)
     for name, rows in split_scenes(scene_splits, "official").items():
         names[rows] = name
-    root["scenes/bivo_split"][:] = names
+    with zarr.config.set({"array.write_empty_chunks": True}):  # all-empty names (nuScenes test) too
+        root["scenes/bivo_split"][:] = names
 
 
 def plan_tasks(totals: Mapping[str, int], sizes: Mapping[str, int], stages: Sequence[str],
