@@ -6,14 +6,16 @@ The flow, and why each step is there:
    call fails before any work.
 2. Run `process_fn` over the jobs not yet staged, in a process pool. Each worker validates
    its scene against the schema and writes it to `<out>.staging-<stage_hash>/` as an
-   uncompressed `.npz` (temp file, fsync, rename): a stage file exists whole or not at all,
-   so an interrupted run (Ctrl-C, SIGKILL, power loss) resumes by skipping staged scenes.
-   `stage_hash` covers the config, the caller's attrs, the schema and bivo versions, so a
-   changed config never picks up stale stages.
-3. Assemble in job order (never completion order), adding index offsets, streaming scene by
-   scene into preallocated Zarr arrays through chunk-sized buffers (bounded memory), into
-   `<out>.assembling-<stage_hash>/`. Root attrs go in, metadata is consolidated, files are
-   fsynced, and `complete: true` is written last.
+   uncompressed `.npz` (temp file, rename; every member carries a CRC-32, checked when a run
+   resumes, so a stage cut short by a crash is redone), and an interrupted run (Ctrl-C,
+   SIGKILL, power loss) resumes by skipping staged scenes. `stage_hash` covers the config,
+   the caller's attrs, the schema and bivo versions, so a changed config never picks up
+   stale stages.
+3. Assemble (`assemble.py`) in job order (never completion order) into
+   `<out>.assembling-<stage_hash>/`: the parent writes the metadata, the same pool writes the
+   chunks in chunk-aligned tasks read straight from the stages (index offsets added), so the
+   bytes do not depend on the worker count. Root attrs go in, metadata is consolidated, files
+   are fsynced, and `complete: true` is written last.
 4. Publish with a rename; an existing output (with `overwrite`) is first renamed to
    `<out>.previous` and deleted only once the new store is in place. A lock file
    `<out>.lock` keeps two builds from writing the same output at once.
