@@ -154,7 +154,8 @@ def _parked_by_devkit(nusc, nusc_maps, max_motion_m: float = 1.0) -> dict[str, b
         m = maps[scene_of[anns[0]["sample_token"]]]
         still = np.hypot(*(xy - xy[0]).T).max() <= max_motion_m
         on_lane = any(m.record_on_point(x, y, "lane") for x, y in xy)
-        out[inst["token"]] = bool(still and not on_lane)
+        vehicle = nusc.get("category", inst["category_token"])["name"].startswith("vehicle.")
+        out[inst["token"]] = bool(vehicle and still and not on_lane)
     return out
 
 

@@ -127,7 +127,8 @@ def process_scene(job: SceneInput, timings: StageTimes | None = None) -> dict[st
     tm.rasters += time.perf_counter() - t1
 
     t1 = time.perf_counter()
-    parked = parked_instances(poses, present, ctx.lane_layer, cfg.parked_max_motion_m)
+    is_vehicle = np.array([cat.startswith("vehicle.") for cat in job.instance_categories], bool).reshape(-1)
+    parked = parked_instances(poses, present, ctx.lane_layer, cfg.parked_max_motion_m) & is_vehicle
     is_driver = np.array([cat in cfg.driver_categories for cat in job.instance_categories], bool).reshape(-1)
     drv = driver_samples(cfg, job.ego_pose, poses, present, states_w, t_s, drawn, size, a_inst, a_frame,
                          agent_start, agent_stop, visible & is_driver[a_inst] & ~parked[a_inst])

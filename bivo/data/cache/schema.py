@@ -473,7 +473,7 @@ ARRAYS: tuple[ArraySpec, ...] = (
         _A,
         "bool",
         "table",
-        "parked: its track stays within parked_max_motion_m and off the lane layer (no driver sample)",
+        "a parked vehicle: its track stays within parked_max_motion_m and off the lane layer (no driver sample)",
     ),
     # occluded
     _a(
