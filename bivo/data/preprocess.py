@@ -19,6 +19,7 @@ import gc
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,6 +33,10 @@ from bivo.data.paths import check_parent_writable
 from bivo.data.states import dense_tracks, gather_windows, to_frame, window_index, world_states
 from bivo.errors import BivoError
 
+if TYPE_CHECKING:
+    from bivo.data.lanes import LaneGraph
+    from bivo.data.raster import MapRaster
+
 STATE_FIELDS = ["x", "y", "yaw", "vx", "vy", "ax", "ay"]
 
 
@@ -39,9 +44,9 @@ STATE_FIELDS = ["x", "y", "yaw", "vx", "vy", "ax", "ay"]
 class MapContext:
     """What a scene needs from its map: the road raster, the lane graph, the lane test raster."""
 
-    raster: object  # bivo.data.raster.MapRaster
-    lanes: object  # bivo.data.lanes.LaneGraph
-    lane_layer: object  # a MapRaster holding the `lane` layer (the raster itself when it has it)
+    raster: MapRaster
+    lanes: LaneGraph
+    lane_layer: MapRaster  # holds the `lane` layer (the road raster itself when it has it)
 
 
 # Per-map context, set in the parent before the pool forks (copy-on-write).
