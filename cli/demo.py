@@ -113,12 +113,13 @@ def run(args) -> int:
     st.done(t)
 
     t = st.start("export the DriverSensor, BiVO and the Trajectory CVAE (bivo export)")
+    from bivo.models.eval_elbo import checkpoint_path
     from bivo.models.export import export_checkpoint
 
     arts = out / "artifacts"
     s0 = args.seeds[0]
-    for name, ck in (("driver-sensor", ds_ckpt), ("generator", ev / "checkpoints" / f"generator-seed{s0}.ckpt"),
-                     ("traj-cvae", ev / "checkpoints" / f"traj-cvae-seed{s0}.ckpt")):
+    for name, ck in (("driver-sensor", ds_ckpt), ("generator", checkpoint_path(ev, "generator", s0)),
+                     ("traj-cvae", checkpoint_path(ev, "traj-cvae", s0))):
         export_checkpoint(ck, arts / name, cache=cache, overwrite=True)
     st.done(t, str(arts))
 

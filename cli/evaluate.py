@@ -16,16 +16,18 @@ def add_parser(sub) -> None:
     el = ev.add_parser("elbo", help="Table I: train/test -ELBO of BiVO, Trajectory CVAE and Simple CVAE over seeds")
     el.add_argument("--cache", required=True, help="a cache with fused/ego_ogm (bivo fuse)")
     el.add_argument("--out", default="runs/evaluate", help="folder for elbo.{json,csv,png} and the checkpoints")
-    el.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    el.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                    help="independent trainings per model (default 0 1 2), trained together as one ensemble")
     el.add_argument("--epochs", type=int, default=5, help="training epochs per model and seed (paper: 5)")
     el.add_argument("--lr", type=float, default=None,
                     help="Adam learning rate (default 1e-3, bivo.models.eval_elbo.DEFAULT_LR; the paper's 3e-4 "
                     "needs about 3x the epochs)")
     el.add_argument("--lr-schedule", default="constant", choices=["constant", "cosine"],
                     help="constant (the paper's Adam) or cosine (annealed to 0 over the training, per step)")
-    el.add_argument("--motion-map", default="observed", choices=["observed", "full"],
-                    help="what of the map the motion level reads: observed (default; the ego's own observation "
-                    "in it) or full (the whole map, as the start does)")
+    el.add_argument("--motion-map", nargs="+", default=None, choices=["observed", "full"],
+                    help="what of the map the motion level reads: observed (the ego's own observation in it) or "
+                    "full (the whole map, as the start does); default bivo.models.eval_elbo.DEFAULT_MOTION_MAP. "
+                    "With two, every model uses the first and BiVO gets a row for the second too")
     el.add_argument("--split", default="test", choices=["val", "test"], help="split of the test column")
     el.add_argument("--quiet", action="store_true")
     el.set_defaults(run=run_elbo)
@@ -39,7 +41,7 @@ def add_parser(sub) -> None:
                     help="how pi_e (the weight the samples share) is estimated on the training split "
                     "(default count: expected occluded vehicles per frame; see bivo.plan.methods.estimate_pi_e)")
     pl.add_argument("--no-upper-bound", action="store_true",
-                    help="leave out the extra row planning with the true occluded vehicles as samples")
+                    help="leave out the extra row planning with the true occluded road users as samples")
     pl.add_argument("--quiet", action="store_true", help="no progress lines (on stderr)")
     pl.set_defaults(run=run_plan)
 
@@ -54,19 +56,19 @@ def run_driver_sensor(args) -> int:
 
 
 def run_elbo(args) -> int:
-    from bivo.models.eval_elbo import DEFAULT_LR, evaluate_elbo, format_table
+    from bivo.models.eval_elbo import DEFAULT_LR, DEFAULT_MOTION_MAP, evaluate_elbo, format_table
 
     res = evaluate_elbo(args.cache, args.out, seeds=tuple(args.seeds), max_epochs=args.epochs,
                         progress=not args.quiet, eval_split=args.split,
                         lr=DEFAULT_LR if args.lr is None else args.lr, lr_schedule=args.lr_schedule,
-                        motion_map=args.motion_map)
+                        motion_maps=tuple(args.motion_map or (DEFAULT_MOTION_MAP,)))
     print(format_table(res))
     print("wrote " + ", ".join(res["files"]))
     return 0
 
 
-#: Name of the extra Table II row whose samples are the true occluded vehicles (not a paper method).
-UPPER_BOUND = "Upper bound (true occluded vehicles)"
+#: Name of the extra Table II row whose samples are the true occluded road users (not a paper method).
+UPPER_BOUND = "Upper bound (true occluded road users)"
 
 
 def plan_methods(cache_path, artifacts, samples: int, pi_e_definition: str | None = None,

@@ -131,7 +131,8 @@ def test_generator_batches_equal_raw_rows(cache_path):
         raw(cache_path, "agents/frame"),
     )
     road, obs = raw(cache_path, "frames/road"), raw(cache_path, "frames/obs_ogm")
-    codes = [names.index(n) for n in vehicle_categories(names)]
+    # Every road user is a subject (vehicles, cyclists, pedestrians); animals and objects are not.
+    codes = [i for i, n in enumerate(names) if n.startswith(("vehicle.", "human.pedestrian."))]
     assert "vehicle.bicycle" not in vehicle_categories(names) and "vehicle.car" in vehicle_categories(names)
     usable = fmask[occ].all(1) & np.isin(cat[occ], codes)
 
@@ -146,6 +147,9 @@ def test_generator_batches_equal_raw_rows(cache_path):
         np.testing.assert_array_equal(b["agent"].numpy(), a)
         np.testing.assert_array_equal(b["frame"].numpy(), f)
         np.testing.assert_array_equal(b["category"].numpy(), cat[a])
+        klass = [2 if names[k].startswith("human.") else 1 if names[k] in ("vehicle.bicycle", "vehicle.motorcycle")
+                 else 0 for k in cat[a]]  # vehicle 0, cyclist 1, pedestrian 2
+        np.testing.assert_array_equal(b["cls"].numpy(), klass)
         np.testing.assert_array_equal(b["traj"][:, 0].numpy(), state[a, :2])
         np.testing.assert_array_equal(b["traj"][:, 1:].numpy(), future[a, :, :2])
         np.testing.assert_array_equal(b["traj_state"][:, 1:].numpy(), future[a])

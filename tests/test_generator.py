@@ -25,7 +25,7 @@ def _batch(b=5, seed=0):
 
 
 @pytest.mark.parametrize("likelihood", ["laplace", "gaussian"])
-def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior(likelihood):
+def test_neg_elbo_is_start_cell_plus_class_plus_motion_nll_plus_the_code_prior(likelihood):
     torch.manual_seed(0)
     m = BiVOGenerator(codes=8, code_dim=4, hidden=32, feat=32, motion_likelihood=likelihood).eval()
     net = m.net
@@ -35,7 +35,9 @@ def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior(likelihood):
             conv.bias.normal_(0.0, 0.05)
     b = _batch()
     b["cond"][:, :, :40] = (b["cond"][:, :, :40] > 0.5).float()  # the top half seen by the ego (0 or 1)
-    got = m.neg_elbo(b)
+    b["cls"] = torch.tensor([0, 1, 2, 0, 2])  # vehicle, cyclist, pedestrian, ...
+    terms = m.losses(b)
+    got = terms["per_sample"]
     g = ego_grid()
     x_all = b["traj"]
 
@@ -59,14 +61,21 @@ def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior(likelihood):
         x = x_all[i]
         # The start cell by hand: row from the top (y_max), column from the left (x_min), 1 m cells.
         row, col = int((g.y_max - x[0, 1].item()) // 1.0), int((x[0, 0].item() - g.x_min) // 1.0)
-        logit_map = (net.start.start_local(inp)[0, 0]
-                     + net.start.start_maps[0](w1)[0, 0].repeat_interleave(2, 0).repeat_interleave(2, 1)
-                     + net.start.start_maps[1](w2)[0, 0].repeat_interleave(4, 0).repeat_interleave(4, 1))
-        log_cell = torch.log_softmax(30.0 * logit_map.flatten(), 0)[row * 80 + col]
+        # One logit map per class (vehicle, cyclist, pedestrian): a softmax over (class, cell) jointly.
+        logit_map = (net.start.start_local(inp)[0]
+                     + net.start.start_maps[0](w1)[0].repeat_interleave(2, 1).repeat_interleave(2, 2)
+                     + net.start.start_maps[1](w2)[0].repeat_interleave(4, 1).repeat_interleave(4, 2))
+        log_joint = torch.log_softmax(30.0 * logit_map.flatten(), 0).view(3, 6400)
+        y = int(b["cls"][i])
+        log_cell = torch.logsumexp(log_joint[:, row * 80 + col], 0)
+        log_class = log_joint[y, row * 80 + col] - log_cell
+        assert terms["per_sample_start"][i].item() == pytest.approx(-log_cell.item(), rel=1e-5)
+        assert terms["per_sample_class"][i].item() == pytest.approx(-log_class.item(), rel=1e-5, abs=1e-6)
         hs = torch.cat([f1[0, :, row // 2, col // 2], f2[0, :, row // 4, col // 4]])
-        local = torch.cat([hs, x[0] / 20.0])
+        onehot = torch.eye(3)[y]
+        local = torch.cat([hs, x[0] / 20.0, onehot])
         # First layers over the plain concatenation [local parts, c].
-        z_e = net.encoder.rest(torch.relu(torch.cat([x.flatten() / 20.0, hs]) @ net.encoder.local.weight.T
+        z_e = net.encoder.rest(torch.relu(torch.cat([x.flatten() / 20.0, hs, onehot]) @ net.encoder.local.weight.T
                                           + net.encoder.local.bias + c[0] @ net.encoder.context.weight.T))
         k = int(((z_e - net.codebook) ** 2).sum(1).argmin())
         out = net.decoder.rest(torch.relu(torch.cat([net.codebook[k], local]) @ net.decoder.local.weight.T
@@ -82,7 +91,7 @@ def test_neg_elbo_is_start_cell_plus_motion_nll_plus_the_code_prior(likelihood):
         logits = net.prior.rest(torch.relu(local @ net.prior.local.weight.T + net.prior.local.bias
                                            + c[0] @ net.prior.context.weight.T))
         log_prior = torch.log_softmax(logits, -1)[k]
-        assert got[i].item() == pytest.approx((-log_cell + nll - log_prior).item(), rel=1e-5)
+        assert got[i].item() == pytest.approx((-log_cell - log_class + nll - log_prior).item(), rel=1e-5)
 
 
 def test_sampler_draws_start_cells_from_the_start_distribution():
@@ -94,18 +103,20 @@ def test_sampler_draws_start_cells_from_the_start_distribution():
             conv.bias.zero_()
     b = _batch(1)
     g = ego_grid()
-    # Zero weights: uniform over the 6400 cells. u_0 = (j + 0.5) / 6400 must pick cell j, at offset u_1, u_2.
-    j = torch.tensor([0, 81, 6399])
-    u = torch.stack([(j + 0.5) / 6400, torch.tensor([0.5, 0.25, 0.0]), torch.tensor([0.5, 0.75, 0.0]),
+    # Zero weights: uniform over the 3 classes x 6400 cells (class-major). u_0 = (j + 0.5) / 19200 must
+    # pick class j // 6400 and cell j % 6400, at offset u_1, u_2.
+    j = torch.tensor([0, 6400 + 81, 3 * 6400 - 1])
+    u = torch.stack([(j + 0.5) / 19200, torch.tensor([0.5, 0.25, 0.0]), torch.tensor([0.5, 0.75, 0.0]),
                      torch.full((3,), 0.3)], -1)[None]
     with torch.no_grad():
-        traj, log_prob = m.sampler()(b["road"], b["cond"], u)
-    rows, cols = j // 80, j % 80
+        traj, log_prob, cls = m.sampler()(b["road"], b["cond"], u)
+    assert cls[0].tolist() == [0, 1, 2]
+    rows, cols = (j % 6400) // 80, (j % 6400) % 80
     want_x = g.x_min + (cols + u[0, :, 1]) * g.resolution_m
     want_y = g.y_max - (rows + u[0, :, 2]) * g.resolution_m
     torch.testing.assert_close(traj[0, :, 0, 0], want_x.float())
     torch.testing.assert_close(traj[0, :, 0, 1], want_y.float())
-    assert (log_prob[0] <= -math.log(6400) + 1e-4).all()
+    assert (log_prob[0] <= -math.log(19200) + 1e-4).all()
 
 
 def test_simple_cvae_ignores_the_map_and_the_others_do_not():
@@ -202,22 +213,41 @@ def test_filters_drop_starts_in_seen_cells_and_impossible_motion():
     assert starts_occluded(traj, obs_p, c2f).tolist() == [[False, True, False]]
 
 
+def test_each_sample_is_held_to_its_own_class_limits():
+    from bivo.data.trajectories import ROAD_USER_CLASSES, accept, class_codes, road_user_categories
+
+    g = ego_grid()
+    c2f = torch.tensor(g.cell_to_frame(), dtype=torch.float32)
+    traj = torch.zeros(1, 3, 11, 2)
+    traj[0, :, :, 0] = 10.0 + torch.arange(11) * 0.5 * 5.0  # 5 m/s: a car's or a cyclist's, not a pedestrian's
+    obs = torch.full((1, 80, 80), 2)
+    cls = torch.tensor([[0, 1, 2]])  # vehicle, cyclist, pedestrian
+    ok, prob, _ = accept(traj, obs, c2f, cls=cls)
+    assert ok.tolist() == [[True, True, False]] and prob[0, :2].tolist() == [0.5, 0.5]
+    assert ROAD_USER_CLASSES == ("vehicle", "cyclist", "pedestrian")
+    names = ["human.pedestrian.adult", "animal", "vehicle.car", "vehicle.motorcycle", "vehicle.bicycle",
+             "movable_object.barrier", "human.pedestrian.stroller"]
+    assert class_codes(names).tolist() == [2, -1, 0, 1, 1, -1, 2]
+    assert road_user_categories(names) == [n for i, n in enumerate(names) if i not in (1, 5)]
+
+
 def test_sample_reports_acceptance_and_probabilities():
     torch.manual_seed(0)
     m = TrajectoryCVAE(codes=8, hidden=32, feat=32).eval()
     b = _batch(2)
     c2f = torch.tensor(ego_grid().cell_to_frame(), dtype=torch.float32)
     all_occ = torch.full((2, 80, 80), 2)
-    traj, ok, prob, rate = m.sample({**b, "obs": all_occ}, 200, c2f, generator=torch.Generator().manual_seed(0))
-    assert traj.shape == (2, 200, 11, 2) and 0 <= rate <= 1
+    traj, ok, prob, rate, cls = m.sample({**b, "obs": all_occ}, 200, c2f, generator=torch.Generator().manual_seed(0))
+    assert traj.shape == (2, 200, 11, 2) and 0 <= rate <= 1 and cls.shape == (2, 200)
+    assert set(cls.unique().tolist()) <= {0, 1, 2}
     for i in range(2):
         if ok[i].any():
             assert prob[i][ok[i]].sum().item() == pytest.approx(1.0)
     none_occ = torch.zeros(2, 80, 80, dtype=torch.long)
-    _, ok0, _, rate0 = m.sample({**b, "obs": none_occ}, 200, c2f)
+    _, ok0, _, rate0, _ = m.sample({**b, "obs": none_occ}, 200, c2f)
     assert rate0 == 0.0 and not ok0.any()
-    _, ok1, _, _ = sample(m.sampler(), b["road"], b["cond"], all_occ, c2f, 200,
-                          generator=torch.Generator().manual_seed(0))
+    _, ok1, _, _, _ = sample(m.sampler(), b["road"], b["cond"], all_occ, c2f, 200,
+                             generator=torch.Generator().manual_seed(0))
     assert torch.equal(ok1, ok)
 
 
@@ -267,9 +297,12 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
     fuse_cache(work, tmp_path / "ds.ckpt", progress=False)
     # The 6-scene cache has one val scene and no test scene: evaluate on val.
     res = evaluate_elbo(work, tmp_path / "ev", seeds=(0, 1), max_epochs=1, batch_size=64, progress=False,
-                        eval_split="val")
+                        eval_split="val", motion_maps=("observed", "full"))
     table = res["table"]
-    assert set(table) == {"generator", "traj-cvae", "simple-cvae"}
+    assert set(table) == {"generator", "traj-cvae", "simple-cvae", "generator@full"}
+    assert "BiVO (motion map full)" in format_table(res) and "generator@full - generator" in res["gaps"]
+    assert (tmp_path / "ev" / "checkpoints" / "generator-full-seed1.ckpt").is_file()
+    assert set(res["training"]["generator"]["trained_seeds"]) == {0, 1}
     for row in table.values():
         v = np.array(row["test"]["per_seed"])
         assert len(v) == 2 and np.isfinite(v).all()
@@ -281,7 +314,13 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
     gap = res["gaps"]["generator - traj-cvae"]
     d = np.subtract(table["generator"]["test"]["per_seed"], table["traj-cvae"]["test"]["per_seed"])
     assert gap["test"]["mean"] == pytest.approx(d.mean()) and gap["test"]["se"] == pytest.approx(d.std(ddof=1) / 2**0.5)
+    # The interval over seeds and scenes is centred on the same gap (trajectory-weighted scenes).
+    assert gap["interval"]["mean"] == pytest.approx(d.mean()) and gap["interval"]["seeds"] == 2
+    assert gap["interval"]["lo"] <= gap["interval"]["mean"] <= gap["interval"]["hi"]
     assert "BiVO - Trajectory CVAE" in format_table(res)
+    # Every road user is a subject: the class term is part of the bound and a proper log-probability.
+    for row in table.values():
+        assert all(v >= 0 for v in row["test_class"]["per_seed"])
     assert (tmp_path / "ev" / "elbo.png").stat().st_size > 10_000
     assert "BiVO" in format_table(res)
     # The "where" column, independently: -log softmax(start logits)[start cell] over the split.
@@ -301,8 +340,8 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
     assert table["traj-cvae"]["test_start"]["per_seed"][0] == pytest.approx(want, rel=1e-4)
     # A second call loads the checkpoints instead of training, and gives the same numbers.
     again = evaluate_elbo(work, tmp_path / "ev", seeds=(0, 1), max_epochs=1, batch_size=64, progress=False,
-                          eval_split="val")
-    assert again["table"] == table
+                          eval_split="val", motion_maps=("observed", "full"))
+    assert again["table"] == table and again["training"]["generator"]["loaded_seeds"] == [0, 1]
 
 
 def test_map_channels_by_hand():
@@ -339,3 +378,49 @@ def test_cosine_lr_schedule_follows_the_formula_per_step():
     assert rec.lrs[0] == 1e-3 and rec.lrs[-1] < 0.1e-3
     with pytest.raises(ValueError, match="lr_schedule"):
         SimpleCVAE(lr_schedule="step")
+
+
+def _train_alone(cls, seed, cache, cond, epochs, **kw):
+    """What a training of one seed alone gives: Lightning's Trainer.fit, as `bivo fit` trains."""
+    import lightning as L
+
+    from bivo.data.datamodules import GeneratorDataModule
+
+    L.seed_everything(seed, workers=True, verbose=False)
+    model = cls(**kw)
+    trainer = L.Trainer(max_epochs=epochs, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, deterministic=True,
+                        num_sanity_val_steps=0, limit_val_batches=0)
+    trainer.fit(model, datamodule=GeneratorDataModule(str(cache), batch_size=32, conditioning=cond, seed=seed))
+    return model
+
+
+def test_an_ensemble_member_equals_its_seed_trained_alone(cache_path):
+    """Member s of the ensemble does the arithmetic of seed s trained alone by Lightning: same initial
+    weights, batches, restarts and Adam steps. The motion level ("how") agrees to float rounding. The
+    start head's first convolutions get gradients that nearly cancel (a softmax over 19200 (class, cell)
+    logits, behind heads that start at zero), and Adam turns rounding-sized differences of such
+    gradients into steps of up to lr, so there the two trainings drift apart by a small, measured
+    amount (docs/models.md): checked here on the bound's start terms."""
+    from bivo.data.datamodules import GeneratorDataModule
+    from bivo.models.ensemble import train_ensemble
+
+    kw = dict(codes=8, code_dim=4, hidden=32, feat=32, lr=1e-3)
+    members, rec = train_ensemble(TrajectoryCVAE, [0, 1], str(cache_path), "obs", max_epochs=1, batch_size=32,
+                                  progress=False, **kw)
+    assert rec["steps"] > 4 and len(members) == 2
+    dm = GeneratorDataModule(str(cache_path), batch_size=256, conditioning="obs")
+    dm.setup("fit")
+    batch = next(iter(dm.loader("train")))
+    for seed, member in zip((0, 1), members):
+        alone = _train_alone(TrajectoryCVAE, seed, cache_path, "obs", 1, **kw).eval()
+        got, want = member.state_dict(), alone.state_dict()
+        assert set(got) == set(want)
+        for name in (n for n in want if not n.startswith("net.start.")):
+            torch.testing.assert_close(got[name], want[name], atol=1e-5, rtol=1e-4)
+        with torch.no_grad():
+            a, b = member.losses(batch), alone.losses(batch)
+        where = (a["per_sample_start"] + a["per_sample_class"]) - (b["per_sample_start"] + b["per_sample_class"])
+        assert where.abs().max() < 0.1  # nats, of about 6.5
+    # The two members are different trainings (seeds: weights and batch order).
+    assert not torch.allclose(members[0].net.decoder.local.weight, members[1].net.decoder.local.weight)

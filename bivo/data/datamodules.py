@@ -74,6 +74,7 @@ from bivo.data.blocks import (
 )
 from bivo.data.cache import Cache, open_cache
 from bivo.data.splits import split_scenes
+from bivo.data.trajectories import ROAD_USER_CLASSES, class_codes, road_user_categories, road_user_class
 from bivo.errors import BivoError
 
 SplitPolicy = Literal["official", "holdout"]
@@ -295,8 +296,8 @@ class DriverSensorDataModule(_BlockDataModule):
 
 
 def vehicle_categories(names: Sequence[str]) -> list[str]:
-    """The generator's default subject: `vehicle.*` categories except `vehicle.bicycle`."""
-    return [n for n in names if n.startswith("vehicle.") and n != "vehicle.bicycle"]
+    """The categories of the road-user class "vehicle" (`vehicle.*` but bicycles and motorcycles)."""
+    return road_user_categories(names, ("vehicle",))
 
 
 def _frame_chunk(arrays: Sequence[Any]) -> int:
@@ -323,10 +324,13 @@ class OccludedSource(BlockSource):
         frame_bounds: np.ndarray,
         conditioning: str,
         storage_options: dict[str, Any] | None = None,
+        occ_class: np.ndarray | None = None,
     ) -> None:
         super().__init__(location, storage_options)
         self.occ_agent, self.occ_frame = occ_agent, occ_frame
         self.occ_category, self.occ_state = occ_category, occ_state
+        #: Road-user class code of each row (`ROAD_USER_CLASSES`; -1: not a road user).
+        self.occ_class = np.zeros(len(occ_agent), np.int64) if occ_class is None else occ_class
         self._bounds = frame_bounds
         self.conditioning = conditioning
 
@@ -360,6 +364,7 @@ class OccludedSource(BlockSource):
             parts["future"].append(future[a0:a1][agent - a0])
         rows = {k: np.concatenate(v) for k, v in parts.items()}
         rows["category"] = np.concatenate([self.occ_category[s:e] for s, e in spans])
+        rows["cls"] = np.concatenate([self.occ_class[s:e] for s, e in spans])
         rows["state"] = np.concatenate([self.occ_state[s:e] for s, e in spans])
         names = {"road": "frames/road", "obs_ogm": "frames/obs_ogm"}
         if self.conditioning == "fused":
@@ -380,7 +385,7 @@ class OccludedSource(BlockSource):
         if self.conditioning == "fused":
             arrays.append(self.array("fused/ego_ogm"))
         per = sum(int(np.prod(a.shape[1:], dtype=np.int64)) * a.dtype.itemsize for a in arrays)
-        return per + self.occ_state.itemsize * self.occ_state.shape[1] + 3 * 8 + 1
+        return per + self.occ_state.itemsize * self.occ_state.shape[1] + 4 * 8 + 1
 
     def collate(self, parts: Parts) -> Batch:
         def rows(name: str) -> torch.Tensor:
@@ -398,7 +403,7 @@ class OccludedSource(BlockSource):
         def grids(name: str) -> torch.Tensor:
             return torch.from_numpy(take([(b.shared[name], local) for b, local in frames]))
 
-        batch = {k: rows(k) for k in ("state", "future", "category", "frame", "row", "agent")}
+        batch = {k: rows(k) for k in ("state", "future", "category", "cls", "frame", "row", "agent")}
         batch["grid_index"] = torch.from_numpy(np.concatenate(index).astype(np.int64))
         batch["road_grids"], batch["obs_grids"] = grids("road"), grids("obs_ogm")  # stored uint8 codes
         if self.conditioning == "fused":
@@ -437,12 +442,16 @@ class GeneratorDataModule(_BlockDataModule):
     """Occluded trajectories (`occluded` rows) with a full future, for the trajectory generator.
 
     Samples are agents whose trajectory starts in occluded space, whose `agents/future_mask`
-    is all true, and whose category is in `categories` (default: `vehicle_categories`, the
-    paper's subject). Batch (B rows), all in the ego frame at t of the sample's frame:
+    is all true, and whose category is in `categories` (default: every road user,
+    `bivo.data.trajectories.road_user_categories`: vehicles, cyclists and pedestrians; each
+    category given must belong to one of those classes). Batch (B rows), all in the ego frame
+    at t of the sample's frame:
 
     - `traj` float32 [B, Tf+1, 2]: position (m) at t, then the Tf future positions;
     - `traj_state` float32 [B, Tf+1, 7]: the full states `[x, y, yaw, vx, vy, ax, ay]`;
     - `category` int64 [B]: code into the cache's `category_names`;
+    - `cls` int64 [B]: the road-user class, code into `ROAD_USER_CLASSES` (vehicle 0, cyclist
+      1, pedestrian 2);
     - `road` float32 [B, C, H, W]: the frame's map layers (0/1), channels `road_channels`;
     - `cond` float32 [B, 1, H, W]: the conditioning occupancy: `fused/ego_ogm` (M_ego of
       `bivo fuse`) for `"fused"`, the line-of-sight grid as probabilities for `"obs"`,
@@ -491,12 +500,16 @@ class GeneratorDataModule(_BlockDataModule):
                 raise BivoError(f"{self.cache}: no fused/ego_ogm for conditioning 'fused'; run bivo fuse first")
             grids.append(cache.fused["ego_ogm"])
         self.category_names = list(cache.attrs["category_names"])
-        wanted = vehicle_categories(self.category_names) if self.categories is None else list(self.categories)
+        wanted = road_user_categories(self.category_names) if self.categories is None else list(self.categories)
         unknown = sorted(set(wanted) - set(self.category_names))
         if unknown:
             raise BivoError(
                 f"{self.cache}: unknown categories {', '.join(unknown)} (known: {', '.join(self.category_names)})"
             )
+        others = [n for n in wanted if road_user_class(n) is None]
+        if others:
+            raise BivoError(f"categories {', '.join(others)} are not road users a generator models "
+                            f"(classes {', '.join(ROAD_USER_CLASSES)})")
         codes = np.array([self.category_names.index(n) for n in wanted], np.int64)
 
         occ_agent = cache.occluded["agent"][:]
@@ -506,14 +519,17 @@ class GeneratorDataModule(_BlockDataModule):
         full = cache.agents["future_mask"][:][occ_agent].all(axis=1)
         state = cache.agents["state"][:][occ_agent]
         keep = full & np.isin(category, codes)
+        occ_class = class_codes(self.category_names)[category]
         self.stats.update(
-            occluded=len(occ_agent), partial_future=int((~full).sum()), other_category=int((full & ~keep).sum())
+            occluded=len(occ_agent), partial_future=int((~full).sum()), other_category=int((full & ~keep).sum()),
+            **{f"class_{c}": int((keep & (occ_class == i)).sum()) for i, c in enumerate(ROAD_USER_CLASSES)},
         )
 
         per_block = self.frames_per_block or _frame_chunk(grids)
         frame_starts = np.arange(0, len(start), per_block)
         bounds = np.unique(np.append(start[frame_starts], len(occ_agent))).astype(np.int64)
         source = OccludedSource(
-            self.cache, occ_agent, occ_frame, category, state, bounds, self.conditioning, self.storage_options
+            self.cache, occ_agent, occ_frame, category, state, bounds, self.conditioning, self.storage_options,
+            occ_class=occ_class,
         )
         return source, keep

@@ -18,20 +18,25 @@ import csv
 import json
 from pathlib import Path
 
-import lightning as L
 import numpy as np
 import torch
 
 from bivo.data.cache import open_cache
 from bivo.data.datamodules import GeneratorDataModule
 from bivo.errors import BivoError
-from bivo.models.generator import BiVOGenerator, SimpleCVAE, TrajectoryCVAE, TrajectoryGenerator
+from bivo.intervals import format_interval, paired_interval, scene_means
+from bivo.models.ensemble import save_checkpoint, train_ensemble
+from bivo.models.generator import MOTION_MAPS, BiVOGenerator, SimpleCVAE, TrajectoryCVAE, TrajectoryGenerator
 
 #: Adam learning rate of Table I's trainings. The paper's 3e-4 (the LightningModules' default)
 #: needs about 3x the epochs to reach the same bound; on a CPU budget 1e-3 converges in a few.
 DEFAULT_LR = 1e-3
+#: The motion level's map by default (`TrajectoryGenerator.motion_map`; docs/models.md).
+DEFAULT_MOTION_MAP = "observed"
 #: Bumped when the generator's networks change, so that older saved checkpoints are retrained.
-GENERATOR_FORMAT = 6
+GENERATOR_FORMAT = 7
+#: Line style of a sample in the figure, by road-user class code (vehicle, cyclist, pedestrian).
+CLASS_STYLE = ("-", "--", ":")
 
 MODELS: dict[str, tuple[type[TrajectoryGenerator], str, str]] = {
     "generator": (BiVOGenerator, "fused", "BiVO"),
@@ -40,18 +45,18 @@ MODELS: dict[str, tuple[type[TrajectoryGenerator], str, str]] = {
 }
 
 
-def _mean_neg_elbo(model: TrajectoryGenerator, loader) -> tuple[float, float]:
-    """Mean -ELBO and mean start term (-log p(start cell) + log cell area) over a loader, nats."""
-    total = start = 0.0
-    n = 0
+def _per_sample(model: TrajectoryGenerator, loader) -> dict[str, np.ndarray]:
+    """Per trajectory of a loader: -ELBO, its start ("where") and class terms (nats), and the frame row."""
+    parts: dict[str, list[np.ndarray]] = {"neg_elbo": [], "start": [], "class": [], "frame": []}
     model.eval()
     with torch.no_grad():
         for batch in loader:
             out = model.losses(batch)
-            total += float(out["per_sample"].sum())
-            start += float(out["per_sample_start"].sum())
-            n += len(out["per_sample"])
-    return total / max(n, 1), start / max(n, 1)
+            parts["neg_elbo"].append(out["per_sample"].double().numpy())
+            parts["start"].append(out["per_sample_start"].double().numpy())
+            parts["class"].append(out["per_sample_class"].double().numpy())
+            parts["frame"].append(batch["frame"].numpy())
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in parts.items()}
 
 
 def _training_record(cache: str, seed: int, max_epochs: int, batch_size: int, lr: float,
@@ -65,124 +70,208 @@ def _training_record(cache: str, seed: int, max_epochs: int, batch_size: int, lr
             "fusion": c.fused.attrs.get("fusion") if c.fused is not None else None}
 
 
-def train_or_load(name: str, cache: str, seed: int, out: Path, max_epochs: int, batch_size: int,
+def checkpoint_path(out: str | Path, name: str, seed: int, motion_map: str = DEFAULT_MOTION_MAP) -> Path:
+    """OUT/checkpoints/<model>-seed<S>.ckpt, or <model>-<motion map>-seed<S>.ckpt for the other
+    motion map of BiVO (the map models' motion level; the Simple CVAE has no map)."""
+    tag = "" if motion_map == DEFAULT_MOTION_MAP or name == "simple-cvae" else f"-{motion_map}"
+    return Path(out) / "checkpoints" / f"{name}{tag}-seed{seed}.ckpt"
+
+
+def _load_saved(ckpt: Path, record: dict, cls: type[TrajectoryGenerator]) -> TrajectoryGenerator | None:
+    if not ckpt.is_file():
+        return None
+    saved = torch.load(str(ckpt), map_location="cpu", weights_only=True).get("hyper_parameters", {})
+    if saved.get("_trained_with") != record:
+        return None
+    return cls.load_from_checkpoint(str(ckpt), map_location="cpu", weights_only=True).eval()
+
+
+def train_or_load(name: str, cache: str, seeds: tuple[int, ...], out: Path, max_epochs: int, batch_size: int,
                   progress: bool, lr: float = DEFAULT_LR, lr_schedule: str = "constant",
-                  motion_map: str = "observed") -> TrajectoryGenerator:
-    """The model of `name` for `seed`: loaded from OUT/checkpoints when it was trained with the
-    same settings on the same cache (and fused map), else trained and saved there."""
+                  motion_map: str = DEFAULT_MOTION_MAP) -> tuple[list[TrajectoryGenerator], dict]:
+    """The models of `name` for `seeds`: each loaded from OUT/checkpoints when it was trained with
+    the same settings on the same cache (and fused map), the others trained together as one
+    ensemble (`bivo.models.ensemble`) and saved there. Returns them in `seeds` order and a
+    record of the training (seeds trained, wall time)."""
     cls, cond, _ = MODELS[name]
-    ckpt = out / "checkpoints" / f"{name}-seed{seed}.ckpt"
-    record = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule, motion_map)
-    if ckpt.is_file():
-        saved = torch.load(str(ckpt), map_location="cpu", weights_only=False).get("hyper_parameters", {})
-        if saved.get("_trained_with") == record:
-            return cls.load_from_checkpoint(str(ckpt), map_location="cpu")
-    L.seed_everything(seed, workers=True, verbose=False)
-    model = cls(lr=lr, lr_schedule=lr_schedule, motion_map=motion_map)
-    dm = GeneratorDataModule(cache, batch_size=batch_size, conditioning=cond, seed=seed)
-    trainer = L.Trainer(max_epochs=max_epochs, accelerator="cpu", devices=1, logger=L.pytorch.loggers.CSVLogger(
-        str(out / "runs"), name=f"{name}-seed{seed}"), enable_checkpointing=False, enable_progress_bar=progress,
-        enable_model_summary=False, deterministic=True, num_sanity_val_steps=0, limit_val_batches=0)
-    trainer.fit(model, datamodule=dm)
-    ckpt.parent.mkdir(parents=True, exist_ok=True)
-    # Record the class as LightningCLI does, so that `bivo export` knows which model it is.
-    model.hparams["_class_path"] = f"{cls.__module__}.{cls.__qualname__}"
-    model.hparams["_trained_with"] = record
-    trainer.save_checkpoint(str(ckpt))
-    return model
+    models: dict[int, TrajectoryGenerator] = {}
+    for seed in seeds:
+        record = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule, motion_map)
+        if (m := _load_saved(checkpoint_path(out, name, seed, motion_map), record, cls)) is not None:
+            models[seed] = m
+    missing = [s for s in seeds if s not in models]
+    info: dict = {"trained_seeds": missing, "loaded_seeds": [s for s in seeds if s in models], "wall_s": 0.0}
+    if missing:
+        trained, rec = train_ensemble(cls, missing, cache, cond, max_epochs, batch_size, progress,
+                                      log_dir=out / "runs" / checkpoint_path(out, name, 0, motion_map).stem[:-6],
+                                      lr=lr, lr_schedule=lr_schedule, motion_map=motion_map)
+        info.update(wall_s=rec["wall_s"], steps=rec["steps"], history=rec["history"])
+        dm = GeneratorDataModule(cache, batch_size=batch_size, conditioning=cond)
+        for seed, model in zip(missing, trained):
+            # Record the class as LightningCLI does, so that `bivo export` knows which model it is.
+            model.hparams["_class_path"] = f"{cls.__module__}.{cls.__qualname__}"
+            model.hparams["_trained_with"] = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule,
+                                                              motion_map)
+            save_checkpoint(model, checkpoint_path(out, name, seed, motion_map), max_epochs, rec["steps"],
+                            dict(dm.hparams, seed=seed))
+            models[seed] = model
+    return [models[s] for s in seeds], info
+
+
+def table_rows(models: tuple[str, ...], motion_maps: tuple[str, ...]) -> list[tuple[str, str, str]]:
+    """(key, model, motion map) of Table I's rows: each model with the first motion map, then BiVO
+    with each other one (key `generator@<map>`; the baselines' motion level reads the same input
+    under either map: M_obs is all the ego sees)."""
+    rows = [(m, m, motion_maps[0]) for m in models]
+    if "generator" in models:
+        rows += [(f"generator@{mm}", "generator", mm) for mm in motion_maps[1:]]
+    return rows
+
+
+def row_label(key: str, motion_maps: tuple[str, ...] = (DEFAULT_MOTION_MAP,)) -> str:
+    """The printed name of a Table I row key: 'BiVO', 'BiVO (motion map full)', ..."""
+    name, _, mm = key.partition("@")
+    label = MODELS[name][2]
+    if name == "generator" and len(motion_maps) > 1:
+        label += f" (motion map {mm or motion_maps[0]})"
+    return label
+
+
+def _scenes_of(c, frames: np.ndarray) -> np.ndarray:
+    return np.searchsorted(c.scenes["frame_start"][:], frames, side="right") - 1
 
 
 def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...] = (0, 1, 2), max_epochs: int = 5,
                   batch_size: int = 128, models: tuple[str, ...] = tuple(MODELS), progress: bool = True,
                   eval_split: str = "test", lr: float = DEFAULT_LR, lr_schedule: str = "constant",
-                  motion_map: str = "observed") -> dict:
+                  motion_maps: tuple[str, ...] = (DEFAULT_MOTION_MAP,)) -> dict:
     """Trains or loads each model per seed, computes Table I; returns the results dict.
 
     The "test" column is computed on `eval_split` (the DataModules' test split by default).
+    `motion_maps`: the first is every model's; BiVO gets a row for each other one too.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     c = open_cache(cache)
     if "generator" in models and c.fused is None:
         raise BivoError(f"{cache} has no fused/ego_ogm, which BiVO's generator needs: run bivo fuse first")
+    if not motion_maps or any(mm not in MOTION_MAPS for mm in motion_maps) or len(set(motion_maps)) != len(motion_maps):
+        raise BivoError(f"motion maps must be distinct, among {', '.join(MOTION_MAPS)}; got {list(motion_maps)}")
     probe = GeneratorDataModule(str(cache), conditioning="obs")
     probe.setup("fit")
     if not len(probe.split_rows[eval_split]):
         raise BivoError(f"{cache} has no occluded trajectories in its {eval_split} split (too few scenes?)")
-    per: dict[str, dict[str, list[float]]] = {m: {"train": [], "test": [], "test_start": []} for m in models}
+    rows = table_rows(models, motion_maps)
+    per: dict[str, dict[str, list[float]]] = {}
+    test_items: dict[str, list[np.ndarray]] = {}
     trained: dict[str, TrajectoryGenerator] = {}
-    for name in models:
-        for seed in seeds:
-            model = train_or_load(name, str(cache), seed, out, max_epochs, batch_size, progress, lr, lr_schedule,
-                                  motion_map)
-            dm = GeneratorDataModule(str(cache), batch_size=256, conditioning=MODELS[name][1], seed=seed)
-            dm.setup("fit")
-            per[name]["train"].append(_mean_neg_elbo(model, dm.loader("train"))[0])
-            test, test_start = _mean_neg_elbo(model, dm.loader(eval_split))
-            per[name]["test"].append(test)
-            per[name]["test_start"].append(test_start)
-            trained.setdefault(name, model)
+    training: dict[str, dict] = {}
+    test_frames = None
+    for key, name, mm in rows:
+        ms, training[key] = train_or_load(name, str(cache), tuple(seeds), out, max_epochs, batch_size, progress, lr,
+                                          lr_schedule, mm)
+        dm = GeneratorDataModule(str(cache), batch_size=256, conditioning=MODELS[name][1])
+        dm.setup("fit")
+        per[key] = {"train": [], "test": [], "test_start": [], "test_class": []}
+        test_items[key] = []
+        for model in ms:
+            per[key]["train"].append(float(_per_sample(model, dm.loader("train"))["neg_elbo"].mean()))
+            t = _per_sample(model, dm.loader(eval_split))
+            per[key]["test"].append(float(t["neg_elbo"].mean()))
+            per[key]["test_start"].append(float(t["start"].mean()))
+            per[key]["test_class"].append(float(t["class"].mean()))
+            test_items[key].append(t["neg_elbo"])
+            test_frames = t["frame"]
+        trained.setdefault(name, ms[0])
     table = {}
-    for name in models:
-        row = {}
-        for split in ("train", "test", "test_start"):
-            v = np.array(per[name][split])
-            row[split] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0,
-                          "per_seed": v.tolist()}
-        table[name] = row
+    for key, _, _ in rows:
+        table[key] = {split: _mean_se(per[key][split]) for split in ("train", "test", "test_start", "test_class")}
+    scene = _scenes_of(c, test_frames)
     results = {"cache": str(cache), "seeds": list(seeds), "max_epochs": max_epochs, "lr": lr,
-               "gaps": paired_gaps(table),
-               "lr_schedule": lr_schedule, "motion_map": motion_map, "batch_size": batch_size,
-               "unit": "nats per trajectory",
-               "test_split": eval_split, "table": table}
+               "gaps": paired_gaps(table, {k: np.stack(v) for k, v in test_items.items()}, scene),
+               "lr_schedule": lr_schedule, "motion_maps": list(motion_maps), "batch_size": batch_size,
+               "unit": "nats per trajectory", "test_split": eval_split, "test_trajectories": int(len(scene)),
+               "test_scenes": int(len(np.unique(scene))), "table": table,
+               "rows": {key: {"model": name, "motion_map": mm, "label": row_label(key, motion_maps)}
+                        for key, name, mm in rows},
+               "training": {k: {"trained_seeds": v["trained_seeds"], "loaded_seeds": v["loaded_seeds"],
+                                "wall_s": v["wall_s"]} for k, v in training.items()}}
     (out / "elbo.json").write_text(json.dumps(results, indent=2))
     with open(out / "elbo.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["model", "train_mean", "train_se", "test_mean", "test_se", "test_start_mean", "test_start_se"])
-        for name, row in table.items():
-            w.writerow([MODELS[name][2], *(f"{row[k][m]:.3f}" for k in ("train", "test", "test_start")
-                                           for m in ("mean", "se"))])
+        w.writerow(["model", "train_mean", "train_se", "test_mean", "test_se", "test_start_mean", "test_start_se",
+                    "test_class_mean", "test_class_se"])
+        for key, row in table.items():
+            w.writerow([row_label(key, motion_maps), *(f"{row[k][m]:.3f}" for k in ("train", "test", "test_start",
+                                                                                     "test_class")
+                                                       for m in ("mean", "se"))])
     _figure(out / "elbo.png", c, str(cache), trained, eval_split)
     results["files"] = [str(out / n) for n in ("elbo.json", "elbo.csv", "elbo.png")]
     return results
 
 
-#: The gaps Table I is read for: each model against the next, in the paper's order.
+def _mean_se(v: list[float]) -> dict:
+    a = np.array(v)
+    return {"mean": float(a.mean()), "se": float(a.std(ddof=1) / np.sqrt(len(a))) if len(a) > 1 else 0.0,
+            "per_seed": a.tolist()}
+
+
+#: The gaps Table I is read for: each model against the next, in the paper's order (and BiVO
+#: with another motion map against the Trajectory CVAE and against BiVO).
 GAPS = (("generator", "traj-cvae"), ("traj-cvae", "simple-cvae"))
 
 
-def paired_gaps(table: dict) -> dict:
-    """Per pair of `GAPS` present in `table`: mean and standard error of the per-seed difference
-    of the test bound (and of its start term). Every model is trained with the same seeds (same
-    initial weights where the shapes agree, same batches), so the difference is paired by seed."""
+def gap_pairs(keys) -> list[tuple[str, str]]:
+    pairs = [(a, b) for a, b in GAPS if a in keys and b in keys]
+    for k in keys:
+        if k.startswith("generator@"):
+            pairs += [(k, b) for b in ("traj-cvae", "generator") if b in keys]
+    return pairs
+
+
+def paired_gaps(table: dict, items: dict[str, np.ndarray] | None = None, scene: np.ndarray | None = None) -> dict:
+    """Per pair of rows (`gap_pairs`): mean and standard error of the per-seed difference of the
+    test bound (and of its start term), and, with the per-trajectory bounds `items` [S, N] and
+    their scene labels `scene` [N], the 95 % interval over seeds and scenes
+    (`bivo.intervals.paired_interval`). Every model is trained with the same seeds (same
+    initial weights where the shapes agree, same batches), so the difference is paired by seed,
+    and by trajectory."""
     out = {}
-    for a, b in GAPS:
-        if a not in table or b not in table:
-            continue
+    for a, b in gap_pairs(list(table)):
         row = {}
         for split in ("test", "test_start"):
             d = np.subtract(table[a][split]["per_seed"], table[b][split]["per_seed"])
             row[split] = {"mean": float(d.mean()),
                           "se": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0,
                           "per_seed": d.tolist()}
+        if items is not None and scene is not None:
+            scenes = np.unique(scene)
+            d, counts = scene_means(items[a] - items[b], scene, scenes)
+            row["interval"] = paired_interval(d, counts)
         out[f"{a} - {b}"] = row
     return out
 
 
 def format_table(results: dict) -> str:
-    """Table I as text; "of which where" is the test bound's start term (-log p(start cell))."""
+    """Table I as text; "of which where" is the test bound's start term (-log p(start cell)) and
+    "which" its class term (-log p(class | start cell))."""
+    mms = tuple(results.get("motion_maps") or (DEFAULT_MOTION_MAP,))
     lines = [f"-ELBO ({results['unit']}; mean ± s.e. over seeds {results['seeds']}; lower is better)",
-             f"{'model':<18}{'train':>18}{'test':>18}{'of which where':>18}"]
-    for name, row in results["table"].items():
-        cells = [f"{row[k]['mean']:>10.2f} ± {row[k]['se']:<5.2f}" for k in ("train", "test", "test_start") if k in row]
-        lines.append(f"{MODELS[name][2]:<18}{''.join(cells)}")
+             f"{'model':<30}{'train':>16}{'test':>16}{'of which where':>16}{'which class':>16}"]
+    for key, row in results["table"].items():
+        cells = [f"{row[k]['mean']:>9.2f} ± {row[k]['se']:<4.2f}" for k in ("train", "test", "test_start",
+                                                                            "test_class") if k in row]
+        lines.append(f"{row_label(key, mms):<30}{''.join(cells)}")
     gaps = results.get("gaps") or {}
     if gaps:
-        lines.append("gaps (test; mean ± s.e. of the per-seed differences: the seeds are shared)")
+        n = results.get("test_trajectories")
+        lines.append(f"gaps (test; mean ± s.e. of the per-seed differences, and the 95 % interval over seeds and "
+                     f"{results.get('test_scenes', '?')} scenes{f', {n} trajectories' if n else ''})")
         for pair, row in gaps.items():
-            a, b = (MODELS[m][2] for m in pair.split(" - "))
-            cells = [f"{row[k]['mean']:>10.2f} ± {row[k]['se']:<5.2f}" for k in ("test", "test_start")]
-            lines.append(f"{a + ' - ' + b:<36}{cells[0]}{cells[1]}")
+            a, b = (row_label(m, mms) for m in pair.split(" - "))
+            cells = [f"{row[k]['mean']:>9.2f} ± {row[k]['se']:<4.2f}" for k in ("test", "test_start")]
+            ci = format_interval(row["interval"], "{:+.2f}") if "interval" in row else ""
+            lines.append(f"{a + ' - ' + b:<46}{cells[0]}  {ci:<18}  where {cells[1].strip()}")
     return "\n".join(lines)
 
 
@@ -220,9 +309,10 @@ def _figure(path: Path, c, cache: str, models: dict[str, TrajectoryGenerator], s
             if name == "generator":
                 cond = torch.from_numpy(c.fused["ego_ogm"][int(f)][None, None].astype(np.float32))
             ctx = {"road": batch["road"][i0:i0 + 1], "cond": cond, "obs": batch["obs"][i0:i0 + 1]}
-            traj, ok, _, rate = model.sample(ctx, n_samples, cell_to_frame, generator=gen)
-            for t in traj[0][ok[0]].numpy():
-                ax.plot(t[:, 0], t[:, 1], "-", color=colors.get(name, "tab:red"), lw=0.7, alpha=0.5)
+            s = model.sample(ctx, n_samples, cell_to_frame, generator=gen)
+            rate = s.rate
+            for t, k in zip(s.traj[0][s.accepted[0]].numpy(), s.cls[0][s.accepted[0]].tolist()):
+                ax.plot(t[:, 0], t[:, 1], CLASS_STYLE[k], color=colors.get(name, "tab:red"), lw=0.7, alpha=0.5)
                 ax.plot(t[0, 0], t[0, 1], ".", color=colors.get(name, "tab:red"), ms=2)
             vis = agents["visible"]
             st = agents["state"]

@@ -476,8 +476,9 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
 
 
 def _prepare_generator(model: L.LightningModule, cache: Mapping[str, Any] | None) -> ExportSpec:
-    """GeneratorSampler: road [B, C, H, W], cond [B, 1, H, W], u [B, N, 4] -> traj [B, N, 11, 2], log_prob [B, N]."""
-    from bivo.data.trajectories import CYCLIST_LIMITS, PEDESTRIAN_LIMITS, VEHICLE_LIMITS
+    """GeneratorSampler: road [B, C, H, W], cond [B, 1, H, W], u [B, N, 4] -> traj [B, N, 11, 2],
+    log_prob [B, N], cls [B, N] (road-user class codes, `classes` in model.json)."""
+    from bivo.data.trajectories import CLASS_LIMITS, ROAD_USER_CLASSES
     from bivo.models.generator import TRAJ_STEPS, UNIFORMS, grid_dict
 
     c = int(model.hparams.road_channels)
@@ -503,15 +504,16 @@ def _prepare_generator(model: L.LightningModule, cache: Mapping[str, Any] | None
                  "none": "unused (zeros)"}[model.hparams.conditioning]
     return ExportSpec(
         module=model.sampler(), example_inputs=(road, cond, u), input_names=("road", "cond", "u"),
-        output_names=("traj", "log_prob"), batch_dims=(0, 0, 0), sample_dims=(None, None, 1),
+        output_names=("traj", "log_prob", "cls"), batch_dims=(0, 0, 0), sample_dims=(None, None, 1),
         meta={"conditioning": model.hparams.conditioning, "cond_input": cond_name, "traj_steps": TRAJ_STEPS,
               "codes": int(model.hparams.codes),
-              "units": "metres, ego frame at t; log_prob natural log of p(start cell) p(code | start)",
-              "u": "uniforms in [0, 1): start cell (inverse CDF), x and y offset in the cell, code",
-              "class_limits": {"vehicle": VEHICLE_LIMITS.to_dict(), "cyclist": CYCLIST_LIMITS.to_dict(),
-                               "pedestrian": PEDESTRIAN_LIMITS.to_dict()},
+              "units": "metres, ego frame at t; log_prob natural log of p(class, start cell) p(code | start, "
+                       "class); cls the road-user class, an index into classes",
+              "u": "uniforms in [0, 1): (class, start cell) (inverse CDF), x and y offset in the cell, code",
+              "classes": list(ROAD_USER_CLASSES),
+              "class_limits": {c: CLASS_LIMITS[c].to_dict() for c in ROAD_USER_CLASSES},
               "sampling": "bivo.data.trajectories.sample: u ~ U[0, 1), keep samples that start in an occluded "
-                          "cell and stay within class_limits"},
+                          "cell and stay within their class's class_limits"},
     )
 
 

@@ -1,7 +1,8 @@
 """The occluded-trajectory generator (BiVO) and its two baselines, one latent, one likelihood.
 
-A trajectory x is the agent's position at t (where in occluded space it is) followed by its
-10 future positions (5 s at 0.5 s), in the ego frame at t, metres: [11, 2]. The context is
+A sample is a road user's class y (vehicle, cyclist or pedestrian: `ROAD_USER_CLASSES`) and
+its trajectory x: the position at t (where in occluded space it is) followed by its 10 future
+positions (5 s at 0.5 s), in the ego frame at t, metres: [11, 2]. The context is
 the road raster R (8 channels) and, depending on the model, one occupancy map M:
 
 - `generator` (BiVO): M = M_ego, the fused DriverSensor map (`fused/ego_ogm`);
@@ -16,19 +17,21 @@ convolutions need not learn thresholds from a single channel.
 The model is a VQ-VAE (van den Oord et al., 2017) with a learned conditional prior, in two
 levels, "where" and "how", which share no parameter:
 
-- start ("where", `StartHead`): a categorical over the H x W ego cells, p(cell | R, M)
-  (log-linear over the rasters and its own stride-2 and stride-4 feature maps), and a uniform
-  position inside the cell, so the start density is p(cell) / cell area (m^-2);
+- start ("where", `StartHead`): a categorical over (class, cell) pairs, the H x W ego cells
+  times the classes, p(y, cell | R, M) = p(cell | R, M) p(y | cell, R, M) (log-linear over
+  the rasters and its own stride-2 and stride-4 feature maps), and a uniform position inside
+  the cell, so the start density is p(y, cell) / cell area (m^-2);
 - context encoder ("how", `ContextEncoder`): strided convolutions over [R, M_seen] -> a 256-d
   global feature c, and feature maps at strides 2 and 4 that give each cell a local feature
   h(cell). M_seen (`observed_map`) is what the ego itself sees in M, unknown cells at 0.5: for
   both map models it is M_obs, so the drivers' evidence in M_ego informs where a hidden agent
   is, not how it moves (`motion_map="full"` feeds the whole M here too; docs/models.md says
   why the default is "observed");
-- trajectory encoder q: four linear layers over [x, h(start), c] -> z_e; the posterior is the
-  one-hot nearest codebook entry k* (straight-through gradients, codebook and commitment losses);
-- prior p(k | c, h(start), start): a categorical over the K codebook entries;
-- decoder p(motion | z_k, c, h(start), start): four linear layers -> independent Laplace
+- trajectory encoder q: four linear layers over [x, h(start), y, c] -> z_e; the posterior is
+  the one-hot nearest codebook entry k* (straight-through gradients, codebook and commitment
+  losses);
+- prior p(k | c, h(start), start, y): a categorical over the K codebook entries;
+- decoder p(motion | z_k, c, h(start), start, y): four linear layers -> independent Laplace
   densities (or Gaussians, `motion_likelihood`) over the 10 per-step displacements (bounded
   steps, so decoded paths move like road users).
 
@@ -36,21 +39,23 @@ Positions and (start, displacements) are related by a linear map of determinant 
 one-hot posterior (KL(q || p) = -log p(k* | .)) the bound, in nats per trajectory and
 identical for the three models, is
 
-    -ELBO(x) = -log p(cell(x_0) | c) + log(cell area) - log p(steps | mu, b) - log p(k* | .)
-             >= -log p(x | c).
+    -ELBO(y, x) = -log p(cell(x_0) | c) + log(cell area) - log p(y | cell(x_0), c)
+                  - log p(steps | mu, b) - log p(k* | .)  >=  -log p(y, x | c),
+
+a density over positions (m^-2 per point) times a probability over the class.
 
 Sampling (`GeneratorSampler`, what `bivo export` writes) is a deterministic function of
 uniform random numbers u [B, N, 4] given as an input (so the artifact needs no random state
-and equals the LightningModule exactly): u_0 picks the start cell by inverse CDF, u_1, u_2 the
+and equals the LightningModule exactly): u_0 picks (class, start cell) by inverse CDF, u_1, u_2 the
 position inside it, u_3 the code from the prior at that start; the sample is the code's
 decoded mean motion (per-step Gaussian noise would break every dynamic limit). Samples are
-then filtered (start in an occluded cell, dynamic limits), see `bivo.data.trajectories`.
+then filtered (start in an occluded cell, the dynamic limits of the sample's class), see
+`bivo.data.trajectories`.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import lightning as L
 import torch
@@ -59,6 +64,7 @@ from torch.nn import functional as F
 
 from bivo.data.grid import GridSpec
 from bivo.data.grid import ego_grid as default_ego_grid
+from bivo.data.trajectories import ROAD_USER_CLASSES, Samples, sample
 
 TRAJ_STEPS = 11
 POS_SCALE = 20.0  # metres: network inputs are positions / POS_SCALE
@@ -154,7 +160,8 @@ class ContextEncoder(nn.Module):
 
 
 class StartHead(nn.Module):
-    """The "where" level: [B, C, H, W] rasters -> start logits [B, H*W] (row-major cells).
+    """The "where" level: [B, C, H, W] rasters -> joint start logits [B, classes * H*W] over
+    (road-user class, cell): index = class * H*W + row-major cell.
 
     A sum of a 3x3 convolution of the rasters themselves (is this cell occluded, on a road, how
     likely occupied) and of 1x1 convolutions of its own stride-2 and stride-4 feature maps,
@@ -164,12 +171,12 @@ class StartHead(nn.Module):
     cells cannot disturb the motion model (docs/models.md, "Two levels, two inputs").
     """
 
-    def __init__(self, in_channels: int):
+    def __init__(self, in_channels: int, classes: int = 1):
         super().__init__()
         self.down = nn.ModuleList([nn.Conv2d(in_channels, 16, 3, stride=2, padding=1),
                                    nn.Conv2d(16, 32, 3, stride=2, padding=1)])
-        self.start_local = nn.Conv2d(in_channels, 1, 3, padding=1)
-        self.start_maps = nn.ModuleList([nn.Conv2d(16, 1, 1), nn.Conv2d(32, 1, 1)])
+        self.start_local = nn.Conv2d(in_channels, classes, 3, padding=1)
+        self.start_maps = nn.ModuleList([nn.Conv2d(16, classes, 1), nn.Conv2d(32, classes, 1)])
         for conv in (self.start_local, *self.start_maps):
             nn.init.zeros_(conv.weight)
             nn.init.zeros_(conv.bias)
@@ -206,16 +213,17 @@ class GeneratorNet(nn.Module):
         self.context = ContextEncoder(in_channels, feat, self.grid.shape)
         d = TRAJ_STEPS * 2
         cell = self.CELL_CHANNELS
-        local = cell + 2  # h(start), start / POS_SCALE; with c [feat] per context
+        self.classes = len(ROAD_USER_CLASSES)
+        local = cell + 2 + self.classes  # h(start), start / POS_SCALE, one-hot class; with c [feat] per context
         # Four linear layers each (the first split in two, see SplitMLP).
-        self.encoder = SplitMLP(d + cell, feat, [hidden, hidden, hidden, code_dim])
+        self.encoder = SplitMLP(d + cell + self.classes, feat, [hidden, hidden, hidden, code_dim])
         self.decoder = SplitMLP(code_dim + local, feat, [hidden, hidden, hidden, 2 * 2 * (TRAJ_STEPS - 1)])
         self.prior = SplitMLP(local, feat, [hidden, codes])
         self.codebook = nn.Parameter(torch.randn(codes, code_dim) * 0.5)
-        self.start = StartHead(in_channels)
+        self.start = StartHead(in_channels, self.classes)
 
     def features(self, road: Tensor, cond: Tensor | None) -> tuple[Tensor, list[Tensor], Tensor]:
-        """(c [B, feat], feature maps, start logits [B, H*W], row-major cells) of a context:
+        """(c [B, feat], feature maps, joint start logits [B, classes * H*W]) of a context:
         road [B, C, H, W], cond [B, 1, H, W] (ignored without a map).
 
         The start logits ("where") read the road and the whole map M; c and the feature maps
@@ -251,10 +259,14 @@ class GeneratorNet(nn.Module):
             out.append(flat.gather(2, idx[:, None, :].expand(-1, flat.shape[1], -1)).transpose(1, 2))
         return torch.cat(out, -1)
 
-    @staticmethod
-    def local(hs: Tensor, start: Tensor) -> Tensor:
-        """Per-sample inputs of the prior and decoder [B, N, D + 2]: h(start), start / POS_SCALE."""
-        return torch.cat([hs, start / POS_SCALE], -1)
+    def local(self, hs: Tensor, start: Tensor, cls: Tensor) -> Tensor:
+        """Per-sample inputs of the prior and decoder [B, N, D + 2 + classes]: h(start),
+        start / POS_SCALE and the one-hot road-user class (cls [B, N] long)."""
+        return torch.cat([hs, start / POS_SCALE, self.one_hot(cls, hs.dtype)], -1)
+
+    def one_hot(self, cls: Tensor, dtype: torch.dtype) -> Tensor:
+        """[..., classes] one-hot rows of class codes cls [...] (a comparison: vmap-safe, unlike F.one_hot)."""
+        return (cls[..., None] == torch.arange(self.classes, device=cls.device)).to(dtype)
 
     def decode(self, z: Tensor, local: Tensor, c: Tensor, start: Tensor) -> tuple[Tensor, Tensor]:
         """Mean positions [B, N, 11, 2] (the start, then bounded accumulated steps) and log-sigma of
@@ -282,29 +294,32 @@ class GeneratorSampler(nn.Module):
     """Export-friendly sampling: a deterministic function of the uniforms u (module docstring).
 
     forward(road [B, C, H, W], cond [B, 1, H, W], u [B, N, 4] in [0, 1)) -> (traj [B, N, 11, 2]
-    positions in metres, ego frame at t; log_prob [B, N]: log p(start cell) + log p(code | start),
-    natural log). `cond` is ignored by the Simple CVAE.
+    positions in metres, ego frame at t; log_prob [B, N]: log p(class, start cell) +
+    log p(code | start, class), natural log; cls [B, N] int64, the road-user class, codes into
+    `bivo.data.trajectories.ROAD_USER_CLASSES`). `cond` is ignored by the Simple CVAE.
     """
 
     def __init__(self, net: GeneratorNet):
         super().__init__()
         self.net = net
 
-    def forward(self, road: Tensor, cond: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, road: Tensor, cond: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         net, g = self.net, self.net.grid
         c, maps, logits = net.features(road, cond)
-        log_cell = F.log_softmax(logits, -1)  # [B, HW]
-        cells = _inverse_cdf(log_cell, u[..., 0])  # [B, N]
-        w = g.shape[1]
+        log_start = F.log_softmax(logits, -1)  # [B, classes * HW]: (class, cell) jointly
+        idx = _inverse_cdf(log_start, u[..., 0])  # [B, N]
+        h, w = g.shape
+        cls = torch.div(idx, h * w, rounding_mode="floor")
+        cells = idx - cls * (h * w)
         row, col = torch.div(cells, w, rounding_mode="floor"), cells % w
         start = torch.stack([g.x_min + (col.to(u.dtype) + u[..., 1]) * g.resolution_m,
                              g.y_max - (row.to(u.dtype) + u[..., 2]) * g.resolution_m], -1)  # [B, N, 2]
-        local = net.local(net.cell_features(maps, cells), start)
+        local = net.local(net.cell_features(maps, cells), start, cls)
         log_code = F.log_softmax(net.prior(local, c), -1)  # [B, N, K]
         k = _inverse_cdf(log_code, u[..., 3:4])  # [B, N, 1]
         mu, _ = net.decode(net.codebook[k[..., 0]], local, c, start)
-        log_prob = log_cell.gather(1, cells) + log_code.gather(2, k)[..., 0]
-        return mu, log_prob
+        log_prob = log_start.gather(1, idx) + log_code.gather(2, k)[..., 0]
+        return mu, log_prob, cls
 
 
 def gaussian_nll(x: Tensor, mu: Tensor, log_sigma: Tensor) -> Tensor:
@@ -328,6 +343,24 @@ def laplace_nll(x: Tensor, mu: Tensor, log_b: Tensor) -> Tensor:
 
 
 MOTION_NLL = {"gaussian": gaussian_nll, "laplace": laplace_nll}
+
+
+@torch.no_grad()
+def restart_dead_codes(codebook: Tensor, k: Tensor, z_e: Tensor, rng: torch.Generator) -> None:
+    """Moves the rows of `codebook` [K, D] (in place) that no code in k chose onto random rows
+    of the encoder outputs z_e [B, D] plus noise of 0.01, drawn from the CPU generator `rng`."""
+    used = torch.zeros(codebook.shape[0], dtype=torch.bool, device=k.device)
+    used[k] = True
+    dead = torch.nonzero(~used)[:, 0]
+    if len(dead) and len(z_e):
+        pick = torch.randint(len(z_e), (len(dead),), generator=rng).to(z_e.device)
+        noise = torch.randn((len(dead), z_e.shape[1]), generator=rng, dtype=z_e.dtype).to(z_e.device)
+        codebook[dead] = z_e[pick].detach() + 0.01 * noise
+
+
+def codes_used(k: Tensor) -> Tensor:
+    """How many distinct codebook entries the codes k chose (a float tensor, for logging)."""
+    return torch.tensor(float(torch.unique(k).numel()))
 LR_SCHEDULES = ("constant", "cosine")
 
 
@@ -366,31 +399,45 @@ class TrajectoryGenerator(L.LightningModule):
         self.hparams["ego_grid"] = grid_dict(grid)  # recorded in full in every checkpoint
         self.net = GeneratorNet(road_channels, use_map=conditioning != "none", codes=codes, code_dim=code_dim,
                                 hidden=hidden, feat=feat, grid=grid, motion_map=motion_map)
+        #: The dead-code restarts' own random numbers, seeded from torch's seed when the model is
+        #: made (the seed of its initial weights): a training is a function of that seed and the
+        #: batches alone, whatever else draws from torch's global generator meanwhile (so a
+        #: seed trained alone equals the same seed trained in an ensemble, bivo.models.ensemble).
+        self.restart_rng = torch.Generator().manual_seed(torch.initial_seed())
 
     # -- the math -------------------------------------------------------------------------
     def losses(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The loss and the bound's terms of a batch (`GeneratorDataModule`'s: `traj`, `road`,
+        `cond` and `cls`, the road-user class codes; a batch without `cls` is all vehicles)."""
         net = self.net
         x = batch["traj"]
+        cls = batch.get("cls")
+        cls = torch.zeros(len(x), dtype=torch.long, device=x.device) if cls is None else cls
         c, maps, logits = net.features(batch["road"], batch["cond"])
         cell = net.cells_of(x[:, 0])  # [B]
-        start_nll = -F.log_softmax(logits, -1).gather(1, cell[:, None])[:, 0]
-        start_nll = start_nll + 2.0 * math.log(net.grid.resolution_m)  # uniform inside the cell (m^-2)
+        hw = logits.shape[-1] // net.classes
+        log_joint = F.log_softmax(logits, -1)  # [B, classes * HW]
+        log_cell = torch.logsumexp(log_joint.view(len(x), net.classes, hw), 1).gather(1, cell[:, None])[:, 0]
+        # "where": -log p(cell) + log(cell area) (uniform inside the cell, m^-2); "which": -log p(class | cell)
+        start_nll = -log_cell + 2.0 * math.log(net.grid.resolution_m)
+        class_nll = log_cell - log_joint.gather(1, (cls * hw + cell)[:, None])[:, 0]
         hs = net.cell_features(maps, cell[:, None])  # [B, 1, D]: one sample per context
-        z_e = net.encoder(torch.cat([x.flatten(1)[:, None] / POS_SCALE, hs], -1), c)[:, 0]
+        onehot = net.one_hot(cls, x.dtype)[:, None]
+        z_e = net.encoder(torch.cat([x.flatten(1)[:, None] / POS_SCALE, hs, onehot], -1), c)[:, 0]
         k, z_q = net.quantize(z_e)
         z_st = z_e + (z_q - z_e).detach()  # straight-through
         start = x[:, None, 0]
-        local = net.local(hs, start)
+        local = net.local(hs, start, cls[:, None])
         mu, log_sigma = net.decode(z_st[:, None], local, c, start)
         motion_nll = MOTION_NLL[self.hparams.motion_likelihood](x, mu[:, 0], log_sigma[:, 0])
         prior_nll = -F.log_softmax(net.prior(local, c)[:, 0], -1).gather(1, k[:, None])[:, 0]
         vq = F.mse_loss(z_q, z_e.detach()) + self.hparams.commitment * F.mse_loss(z_e, z_q.detach())
-        neg_elbo = start_nll + motion_nll + prior_nll
+        neg_elbo = start_nll + class_nll + motion_nll + prior_nll
         loss = neg_elbo.mean() + vq
         return {"loss": loss, "neg_elbo": neg_elbo.mean(), "start_nll": start_nll.mean(),
-                "motion_nll": motion_nll.mean(), "prior_nll": prior_nll.mean(), "vq": vq,
-                "codes_used": torch.tensor(float(torch.unique(k).numel())), "k": k, "z_e": z_e,
-                "per_sample": neg_elbo.detach(), "per_sample_start": start_nll.detach()}
+                "class_nll": class_nll.mean(), "motion_nll": motion_nll.mean(), "prior_nll": prior_nll.mean(),
+                "vq": vq, "k": k, "z_e": z_e, "per_sample": neg_elbo.detach(),
+                "per_sample_start": start_nll.detach(), "per_sample_class": class_nll.detach()}
 
     @torch.no_grad()
     def neg_elbo(self, batch: dict[str, Tensor]) -> Tensor:
@@ -405,7 +452,8 @@ class TrajectoryGenerator(L.LightningModule):
         """n trajectories per context with their probabilities, impossible ones dropped.
 
         `context` holds `road`, `cond` and `obs` of a batch (as the DataModule gives them).
-        Returns (traj [B, n, 11, 2], accepted [B, n], prob [B, n], acceptance rate).
+        Returns `bivo.data.trajectories.Samples` (traj [B, n, 11, 2], accepted [B, n], prob [B, n],
+        acceptance rate, cls [B, n]).
         """
         return sample_from_model(self, context["road"], context["cond"], context["obs"], cell_to_frame, n,
                                  generator=generator)
@@ -427,8 +475,9 @@ class TrajectoryGenerator(L.LightningModule):
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         out = self.losses(batch)
         bs = batch["traj"].shape[0]
-        keys = ("loss", "neg_elbo", "start_nll", "motion_nll", "prior_nll", "vq", "codes_used")
-        self.log_dict({f"train/{k}": out[k] for k in keys}, batch_size=bs)
+        keys = ("loss", "neg_elbo", "start_nll", "class_nll", "motion_nll", "prior_nll", "vq")
+        self.log_dict({f"train/{k}": out[k] for k in keys} | {"train/codes_used": codes_used(out["k"])},
+                      batch_size=bs)
         self.log("elbo", out["neg_elbo"], prog_bar=True, batch_size=bs, logger=False)
         if batch_idx == 0:
             self._restart_dead_codes(out["k"], out["z_e"])
@@ -437,18 +486,13 @@ class TrajectoryGenerator(L.LightningModule):
     @torch.no_grad()
     def _restart_dead_codes(self, k: Tensor, z_e: Tensor) -> None:
         """Moves codes no sample chose onto random encoder outputs (keeps the codebook alive)."""
-        used = torch.zeros(self.net.codebook.shape[0], dtype=torch.bool, device=k.device)
-        used[k] = True
-        dead = torch.nonzero(~used)[:, 0]
-        if len(dead) and len(z_e):
-            pick = torch.randint(len(z_e), (len(dead),), device=z_e.device)
-            self.net.codebook.data[dead] = z_e[pick].detach() + 0.01 * torch.randn_like(z_e[pick])
+        restart_dead_codes(self.net.codebook.data, k, z_e, self.restart_rng)
 
     def _eval(self, batch: dict[str, Tensor], stage: str) -> None:
         out = self.losses(batch)
         bs = batch["traj"].shape[0]
-        self.log_dict({f"{stage}/{k}": out[k] for k in ("neg_elbo", "start_nll", "motion_nll", "prior_nll",
-                                                         "codes_used")},
+        keys = ("neg_elbo", "start_nll", "class_nll", "motion_nll", "prior_nll")
+        self.log_dict({f"{stage}/{k}": out[k] for k in keys} | {f"{stage}/codes_used": codes_used(out["k"])},
                       batch_size=bs, prog_bar=stage == "val")
 
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
@@ -506,10 +550,8 @@ class SimpleCVAE(TrajectoryGenerator):
 
 
 def sample_from_model(model: TrajectoryGenerator, road: Tensor, cond: Tensor, obs: Tensor, cell_to_frame: Tensor,
-                      n: int, limits: Any = None, generator: torch.Generator | None = None):
-    """`bivo.data.trajectories.sample` on a LightningModule's own networks (see that function)."""
-    from bivo.data.trajectories import VEHICLE_LIMITS, sample
-
+                      n: int, generator: torch.Generator | None = None) -> Samples:
+    """`bivo.data.trajectories.sample` on a LightningModule's own networks (see that function):
+    each sample is held to its own class's limits."""
     with torch.no_grad():
-        return sample(model.sampler(), road, cond, obs, cell_to_frame, n, limits or VEHICLE_LIMITS,
-                      generator=generator)
+        return sample(model.sampler(), road, cond, obs, cell_to_frame, n, generator=generator)

@@ -2,9 +2,10 @@
 
 Loads `bivo export`'s artifact with torch alone, feeds it the frame's road raster and its
 conditioning map (M_ego for BiVO, M_obs for the Trajectory CVAE, as recorded in the
-artifact's `model.json`), draws `n_samples` trajectories per frame and drops those that
-start outside occluded space or break the vehicle limits (`bivo.data.trajectories.sample`).
-The planner then weighs each accepted sample pi_e / K.
+artifact's `model.json`), draws `n_samples` samples (road-user class and trajectory) per
+frame and drops those that start outside occluded space or break their class's limits
+(`class_limits` in `model.json`; `bivo.data.trajectories.sample`). The planner then weighs
+each accepted sample pi_e / K, whatever its class.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import torch
 from torch import Tensor
 
 from bivo.data.grid import GridSpec
-from bivo.data.trajectories import DynamicLimits, sample
+from bivo.data.trajectories import CLASS_LIMITS, ROAD_USER_CLASSES, DynamicLimits, sample
 from bivo.plan.artifacts import load_artifact
 from bivo.plan.methods import OcclusionModel, generator_grids
 
@@ -31,19 +32,27 @@ class GeneratorOcclusionModel(OcclusionModel):
         self.conditioning = meta.get("conditioning", "fused")
         self.needs_fused = self.conditioning == "fused"
         self.name = {"fused": "BiVO", "obs": "Trajectory CVAE"}.get(self.conditioning, meta.get("kind", "generator"))
-        self.limits = DynamicLimits(**meta["class_limits"]["vehicle"]) if "class_limits" in meta else DynamicLimits()
+        limits = meta.get("class_limits") or {}
+        if list(meta.get("classes", ROAD_USER_CLASSES)) != list(ROAD_USER_CLASSES):
+            raise ValueError(f"{artifact_dir}: classes {meta.get('classes')} differ from {list(ROAD_USER_CLASSES)}")
+        self.class_limits = {c: DynamicLimits(**limits[c]) if c in limits else CLASS_LIMITS[c]
+                             for c in ROAD_USER_CLASSES}
+        self.limits = self.class_limits["vehicle"]  # for an artifact without a class output (vehicles)
         self.cell_to_frame = torch.tensor(grid.cell_to_frame(), dtype=torch.float32)
         self.n_samples = n_samples
         self.generator = torch.Generator().manual_seed(seed)
         self.acceptance: list[float] = []
+        #: The road-user class [B, K] of the last call's samples (codes into ROAD_USER_CLASSES).
+        self.last_cls: Tensor | None = None
 
     def sample(self, frames_batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         g = generator_grids(frames_batch, self.conditioning)
-        traj, ok, _, rate = sample(self.artifact, g["road"], g["cond"], g["obs"], self.cell_to_frame.to(g["road"]),
-                                   self.n_samples, self.limits, generator=self.generator)
-        self.acceptance.append(rate)
-        mask = ok[..., None].expand(*ok.shape, traj.shape[2])
-        return traj, mask
+        s = sample(self.artifact, g["road"], g["cond"], g["obs"], self.cell_to_frame.to(g["road"]), self.n_samples,
+                   self.limits, generator=self.generator, class_limits=self.class_limits)
+        self.acceptance.append(s.rate)
+        self.last_cls = s.cls
+        mask = s.accepted[..., None].expand(*s.accepted.shape, s.traj.shape[2])
+        return s.traj, mask
 
     def describe(self) -> dict[str, Any]:
         rate = sum(self.acceptance) / len(self.acceptance) if self.acceptance else None

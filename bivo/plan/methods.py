@@ -41,6 +41,7 @@ from torch import Tensor
 
 from bivo.data.grid import GridSpec
 from bivo.data.splits import split_scenes
+from bivo.data.trajectories import ROAD_USER_CLASSES, class_codes, road_user_categories
 from bivo.plan.lanes import LaneRows, interpolate_rows, project_onto_rows
 
 #: ``frames/obs_ogm`` code of occluded space.
@@ -54,8 +55,9 @@ def split_scene_rows(scene_splits: Sequence[str] | np.ndarray, policy: str = "of
 
 
 def generator_categories(names: Sequence[str]) -> list[str]:
-    """The generator's subject: ``vehicle.*`` except ``vehicle.bicycle`` (as ``GeneratorDataModule``)."""
-    return [n for n in names if n.startswith("vehicle.") and n != "vehicle.bicycle"]
+    """The generator's subjects, every road user (vehicles, cyclists, pedestrians; as ``GeneratorDataModule``):
+    :func:`bivo.data.trajectories.road_user_categories`."""
+    return road_user_categories(names)
 
 
 # --------------------------------------------------------------------------------------------
@@ -258,7 +260,7 @@ def start_in_occluded(xy0: Tensor, obs_ogm: Tensor, grid: GridSpec) -> Tensor:
 
 
 #: Names of :func:`sample_quality`'s per-frame statistics.
-SAMPLE_QUALITY = ("truth_vehicles", "start_precision", "start_recall", "min_ade_m")
+SAMPLE_QUALITY = ("truth_agents", "start_precision", "start_recall", "min_ade_m")
 
 
 def sample_quality(
@@ -270,14 +272,14 @@ def sample_quality(
     category_codes: Sequence[int],
     radius_m: float = 2.0,
 ) -> dict[str, Tensor]:
-    """How well a method's samples match the frame's true occluded vehicles, per frame [B] (float64).
+    """How well a method's samples match the frame's true occluded road users, per frame [B] (float64).
 
     Truth: the hidden agents a generator is trained on (``category_codes``, full 11-state
     future, start in an occluded cell of ``obs_ogm``). Samples: ``samples_xy`` [B, S, 11, 2]
     with ``samples_mask`` [B, S, 11] and ``samples_weight`` [B, S] (those of weight 0 or
     without a valid start are left out). Returns
 
-    - ``truth_vehicles``: the number of truth agents;
+    - ``truth_agents``: the number of truth agents;
     - ``start_precision``: the share of the sample weight whose start (t) lies within
       ``radius_m`` of a truth agent's start (nan: no samples);
     - ``start_recall``: the share of truth agents with a sample start within ``radius_m``
@@ -297,7 +299,7 @@ def sample_quality(
     nan = torch.full((batch.size,), math.nan, dtype=dt, device=xy.device)
     n_truth = truth.sum(1).to(dt)
     if sx.shape[1] == 0:
-        return {"truth_vehicles": n_truth, "start_precision": nan, "start_recall": nan.clone(),
+        return {"truth_agents": n_truth, "start_precision": nan, "start_recall": nan.clone(),
                 "min_ade_m": nan.clone()}
     s0 = torch.where(alive[..., None], sx[:, :, 0], torch.zeros((), dtype=dt, device=xy.device))
     close = (torch.cdist(s0, xy[:, :, 0]) <= radius_m) & alive[:, :, None] & truth[:, None, :]  # [B, S, N]
@@ -313,7 +315,7 @@ def sample_quality(
         dist = (a[:, None] - t[None]).norm(dim=-1)  # [S, N, 11]; truth states are all known
         per = torch.where(am[:, None], dist, torch.zeros_like(dist)).sum(-1) / am.sum(-1, keepdim=True).clamp_min(1)
         ade[b] = per.min(0).values.mean()
-    return {"truth_vehicles": n_truth, "start_precision": prec, "start_recall": rec, "min_ade_m": ade}
+    return {"truth_agents": n_truth, "start_precision": prec, "start_recall": rec, "min_ade_m": ade}
 
 
 class SampledMethod(Method):
@@ -423,7 +425,7 @@ class ReplayOcclusionModel(OcclusionModel):
 
     ``categories`` (category codes; None: all) and ``full_future`` (only agents whose 11
     states are all known) restrict the samples to what a generator is trained on
-    (:func:`generator_categories`, full 5 s futures): :meth:`generator_subject` builds that
+    (:func:`generator_categories`: every road user; full 5 s futures): :meth:`generator_subject` builds that
     model for a cache's category names. With ``SampledMethod``'s start filter the samples
     are also limited to agents that start in an occluded cell, as generated samples are.
     """
@@ -663,7 +665,8 @@ DEFAULT_PI_E_DEFINITION = "count"
 def pi_e_statistics(cache_or_path: Any, split: str = "train", policy: str = "official") -> dict[str, Any]:
     """The counts behind :func:`estimate_pi_e`, for every definition (recorded in the results).
 
-    ``count_given_any`` is the mean number of generator subjects in the frames that have one.
+    ``count_given_any`` is the mean number of generator subjects in the frames that have one;
+    ``count_by_class`` the mean number per frame of each road-user class (they sum to ``count``).
     """
     cache = _cache(cache_or_path)
     frames = split_frame_rows(cache, split, policy)
@@ -677,10 +680,13 @@ def pi_e_statistics(cache_or_path: Any, split: str = "train", policy: str = "off
     cat = cache.agents["category"][:][occ_agent]
     full = cache.agents["future_mask"][:][occ_agent].all(1)
     subject = full & np.isin(cat, codes)
+    cls = class_codes(names)[cat]
     n = max(len(frames), 1)
     has_gen = np.isin(frames, occ_frame[subject])
     has_any = np.isin(frames, occ_frame)
     per_frame = np.bincount(occ_frame[subject], minlength=len(start))[frames]
+    by_class = {c: float(np.bincount(occ_frame[subject & (cls == i)], minlength=len(start))[frames].sum() / n)
+                for i, c in enumerate(ROAD_USER_CLASSES)}
     return {
         "split": split,
         "frames": int(len(frames)),
@@ -691,6 +697,7 @@ def pi_e_statistics(cache_or_path: Any, split: str = "train", policy: str = "off
         "any": float(has_any.sum() / n),
         "count": float(per_frame.sum() / n),
         "count_given_any": float(per_frame.sum() / max(int(has_gen.sum()), 1)),
+        "count_by_class": by_class,
         "generator_categories": generator_categories(names),
     }
 
@@ -734,8 +741,9 @@ def estimate_typical_speed(
 ) -> dict[str, Any]:
     """The DriverSensor heuristic's speed: median speed (m/s) at t of the split's moving occluded vehicles.
 
-    Occluded vehicles are rows of the ``occluded`` group with a ``vehicle.*`` category
-    (bicycles excluded, as for the generator); "moving" is speed >= ``min_speed_mps``. Most
+    Occluded vehicles are rows of the ``occluded`` group of the road-user class "vehicle"
+    (``vehicle.*`` but bicycles and motorcycles: the heuristic places cars); "moving" is speed
+    >= ``min_speed_mps``. Most
     occluded vehicles are parked (the median of all is 0 m/s on nuScenes-like data), and a
     heuristic of parked vehicles would never model one that emerges, so the moving ones set
     the speed. Returns ``speed_mps`` and the statistics behind it (recorded in the results).
@@ -743,7 +751,7 @@ def estimate_typical_speed(
     cache = _cache(cache_or_path)
     frames = split_frame_rows(cache, split, policy)
     names = list(cache.attrs["category_names"])
-    codes = np.array([names.index(n) for n in generator_categories(names)], np.int64)
+    codes = np.array([names.index(n) for n in road_user_categories(names, ("vehicle",))], np.int64)
     occ_agent = cache.occluded["agent"][:]
     start, stop = cache.frames["occluded_start"][:], cache.frames["occluded_stop"][:]
     occ_frame = np.repeat(np.arange(len(start), dtype=np.int64), stop - start)

@@ -116,7 +116,7 @@ class ReplayConfig:
     seed: int = 0
     split_policy: str = "official"
     max_scenes: int | None = None  # first this many scenes of the split (None: all)
-    sample_radius_m: float = 2.0  # a sample "finds" a true occluded vehicle starting this close (sample_quality)
+    sample_radius_m: float = 2.0  # a sample "finds" a true occluded road user starting this close (sample_quality)
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -882,7 +882,7 @@ def summarize(
             "mean_visible": _mean(open_loop.n_visible),
             "mean_hidden": _mean(open_loop.n_hidden),
             **(
-                {"mean_truth_vehicles": _mean(next(iter(open_loop.sample_quality.values()))["truth_vehicles"])}
+                {"mean_truth_agents": _mean(next(iter(open_loop.sample_quality.values()))["truth_agents"])}
                 if open_loop.sample_quality
                 else {}
             ),
@@ -1000,8 +1000,8 @@ def evaluate(
             "collisions": "distinct (scene, agent) pairs whose box overlaps the ego's box at an executed keyframe",
             "min_distance_m": "mean over scenes of the minimum ego-agent centre distance at executed keyframes",
             "sample_quality": "sampled methods, mean over frames where defined: start_precision = share of sample "
-            "weight starting within sample_radius_m of a true occluded vehicle (generator categories, full future, "
-            "occluded start), start_recall = share of those vehicles with such a sample, min_ade_m = mean over them "
+            "weight starting within sample_radius_m of a true occluded road user (generator categories, full future, "
+            "occluded start), start_recall = share of those agents with such a sample, min_ade_m = mean over them "
             "of the smallest average displacement of any sample (bivo.plan.methods.sample_quality)",
             "pi_e": "the weight K samples share (pi_k = pi_e / K); the value each method used and how it was "
             "estimated are in methods[].pi_e / pi_e_definition; see bivo.plan.methods.estimate_pi_e",

@@ -96,8 +96,8 @@ def format_table(results: dict[str, Any]) -> str:
     sampled = [r for r in rows if r.get("sample_start_precision") is not None or r.get("sample_min_ade_m") is not None]
     if sampled:
         radius = (results.get("replay") or {}).get("sample_radius_m", 2.0)
-        out.append(f"samples against the true occluded vehicles (start within {radius:g} m; mean over frames; "
-                   f"{_num(counts.get('mean_truth_vehicles'), '{:.2f}')} such vehicles per frame):")
+        out.append(f"samples against the true occluded road users (start within {radius:g} m; mean over frames; "
+                   f"{_num(counts.get('mean_truth_agents'), '{:.2f}')} such agents per frame):")
         for r in sampled:
             prec, rec = _num(r.get("sample_start_precision"), "{:.3f}"), _num(r.get("sample_start_recall"), "{:.3f}")
             out.append(f"  {r['method']}: precision {prec}, recall {rec}, "

@@ -1,0 +1,166 @@
+"""Training the seeds of one generator together, as one batched ensemble in one process.
+
+`train_ensemble` makes one model per seed (torch seeded with it first, so each starts from
+the weights a training of that seed alone starts from), stacks their parameters
+(`torch.func.stack_module_state`) and trains them as one: every step takes each seed's own
+next batch (one `GeneratorDataModule` per seed, shuffled by its seed), evaluates every
+member's loss at once with `torch.func.vmap` over (parameters, batch), and steps one Adam
+over the stacked parameters (Adam is elementwise, so that is one Adam per member). Dead-code
+restarts run per member, on the member's own generator (`TrajectoryGenerator.restart_rng`).
+Member s therefore does the arithmetic of `TrajectoryGenerator` trained alone by Lightning
+on seed s (`Trainer.fit`, automatic optimisation), up to the rounding of the batched
+kernels; `tests/test_generator.py` checks the two agree, and docs/models.md has the
+measured difference after whole trainings and the time saved.
+
+Each member is saved as a Lightning checkpoint (`save_checkpoint`) that
+`TrajectoryGenerator.load_from_checkpoint` and `bivo export` read like one of `Trainer`.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call, stack_module_state, vmap
+from tqdm.auto import tqdm
+
+from bivo.data.cache import open_cache
+from bivo.data.datamodules import GeneratorDataModule
+from bivo.errors import BivoError
+from bivo.models.generator import TrajectoryGenerator, grid_dict, restart_dead_codes
+
+#: What a step reads of a batch (stacked over members) and what it reports per member.
+BATCH_KEYS = ("traj", "road", "cond", "cls")
+LOGGED = ("loss", "neg_elbo", "start_nll", "class_nll", "motion_nll", "prior_nll", "vq")
+
+
+class _Losses(nn.Module):
+    """forward(batch) -> the tensors of `TrajectoryGenerator.losses` a step needs (for functional_call)."""
+
+    def __init__(self, model: TrajectoryGenerator) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        out = self.model.losses(batch)
+        return {k: out[k] for k in (*LOGGED, "k", "z_e")}
+
+
+def _check_grid(model: TrajectoryGenerator, cache: str) -> None:
+    """The cache's ego grid must be the model's (what `TrajectoryGenerator.setup` checks under a Trainer)."""
+    g = grid_dict(open_cache(cache).ego_grid)
+    if g != model.hparams["ego_grid"]:
+        raise BivoError(f"{cache}: ego grid {g} differs from the model's {model.hparams['ego_grid']}")
+
+
+def train_ensemble(cls: type[TrajectoryGenerator], seeds: Sequence[int], cache: str, conditioning: str,
+                   max_epochs: int, batch_size: int = 128, progress: bool = True, log_dir: Path | None = None,
+                   **model_kwargs: Any) -> tuple[list[TrajectoryGenerator], dict[str, Any]]:
+    """Trains one `cls(**model_kwargs)` per seed, all in one batched ensemble (module docstring).
+
+    Returns the trained models (eval mode, CPU, in `seeds` order) and a record: steps,
+    wall time, per-member mean training losses per epoch (also written to
+    `log_dir/<seed>/metrics.csv` when given).
+    """
+    if not seeds:
+        raise ValueError("train_ensemble needs at least one seed")
+    members = []
+    for s in seeds:
+        L.seed_everything(s, workers=True, verbose=False)  # what a training of this seed alone starts with
+        members.append(cls(**model_kwargs))
+    _check_grid(members[0], cache)
+    dms = [GeneratorDataModule(cache, batch_size=batch_size, conditioning=conditioning, seed=s) for s in seeds]
+    loaders = [dm.loader("train") for dm in dms]
+    steps_per_epoch = len(loaders[0])
+    if any(len(ld) != steps_per_epoch for ld in loaders):
+        raise RuntimeError("the seeds' training loaders disagree on the number of batches")
+    wrappers = [_Losses(m).train() for m in members]
+    params, buffers = stack_module_state(wrappers)
+    base = _Losses(cls(**model_kwargs)).to("meta")  # the structure functional_call runs on
+
+    def member_loss(p: dict[str, Tensor], b: dict[str, Tensor], batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        return functional_call(base, (p, b), (batch,))
+
+    step_all = vmap(member_loss)
+    hp = members[0].hparams
+    opt = torch.optim.Adam(list(params.values()), lr=hp.lr)
+    sched = None
+    if hp.get("lr_schedule", "constant") == "cosine":
+        total = max_epochs * steps_per_epoch
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total)))
+    codebook = params["model.net.codebook"]
+    history: list[dict[str, list[float]]] = [{k: [] for k in LOGGED} for _ in seeds]
+    t0 = time.perf_counter()
+    bar = tqdm(total=max_epochs * steps_per_epoch, disable=not progress, unit="step",
+               desc=f"{cls.__name__} seeds {list(seeds)}")
+    for epoch in range(max_epochs):
+        sums = torch.zeros(len(seeds), len(LOGGED), dtype=torch.float64)
+        n = 0
+        for ld in loaders:
+            ld.dataset.set_epoch(epoch)  # as Lightning sets it from trainer.current_epoch
+        for i, batches in enumerate(zip(*loaders, strict=True)):
+            batch = {k: torch.stack([b[k] for b in batches]) for k in BATCH_KEYS}
+            out = step_all(params, buffers, batch)
+            if i == 0:  # as TrajectoryGenerator.training_step: before the backward pass, per member
+                for s, m in enumerate(members):
+                    restart_dead_codes(codebook.data[s], out["k"][s], out["z_e"][s].detach(), m.restart_rng)
+            opt.zero_grad(set_to_none=True)
+            out["loss"].sum().backward()
+            opt.step()
+            if sched is not None:
+                sched.step()
+            rows = len(batches[0]["traj"])
+            sums += rows * torch.stack([out[k].detach().double() for k in LOGGED], 1)
+            n += rows
+            bar.update(1)
+        for s in range(len(seeds)):
+            for j, k in enumerate(LOGGED):
+                history[s][k].append(float(sums[s, j] / max(n, 1)))
+    bar.close()
+    wall = time.perf_counter() - t0
+    with torch.no_grad():
+        for s, w in enumerate(wrappers):
+            w.load_state_dict({k: v[s].detach().clone() for k, v in params.items()})
+    record = {"seeds": list(seeds), "members": len(seeds), "epochs": max_epochs, "steps": max_epochs * steps_per_epoch,
+              "wall_s": wall, "history": history}
+    if log_dir is not None:
+        for s, h in zip(seeds, history):
+            _write_metrics(Path(log_dir) / f"seed{s}" / "metrics.csv", h)
+    return [m.eval() for m in members], record
+
+
+def _write_metrics(path: Path, history: dict[str, list[float]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["epoch", *(f"train/{k}" for k in history)])
+        for e in range(len(next(iter(history.values())))):
+            w.writerow([e, *(history[k][e] for k in history)])
+
+
+def save_checkpoint(model: TrajectoryGenerator, path: Path, epochs: int, steps: int,
+                    datamodule_hparams: dict[str, Any] | None = None) -> Path:
+    """Writes `model` as a Lightning checkpoint (what `Trainer.save_checkpoint` writes for it:
+    state_dict, hyper_parameters, epoch, global_step), atomically (temp file, rename)."""
+    ckpt = {"epoch": epochs, "global_step": steps, "pytorch-lightning_version": L.__version__,
+            "state_dict": model.state_dict(), "hyper_parameters": dict(model.hparams),
+            "datamodule_hyper_parameters": dict(datamodule_hparams or {})}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
