@@ -112,15 +112,17 @@ def run(args) -> int:
     elbo = evaluate_elbo(cache, ev, seeds=tuple(args.seeds), max_epochs=args.gen_epochs, progress=False)
     st.done(t)
 
-    t = st.start("export the DriverSensor, BiVO and the Trajectory CVAE (bivo export)")
+    t = st.start(f"export the DriverSensor, and BiVO and the Trajectory CVAE of seeds {args.seeds} (bivo export)")
     from bivo.models.eval_elbo import checkpoint_path
     from bivo.models.export import export_checkpoint
 
     arts = out / "artifacts"
     s0 = args.seeds[0]
-    for name, ck in (("driver-sensor", ds_ckpt), ("generator", checkpoint_path(ev, "generator", s0)),
-                     ("traj-cvae", checkpoint_path(ev, "traj-cvae", s0))):
-        export_checkpoint(ck, arts / name, cache=cache, overwrite=True)
+    export_checkpoint(ds_ckpt, arts / "driver-sensor", cache=cache, overwrite=True)
+    for seed in args.seeds:  # one artifact set per training: Table II over the seeds
+        for name in ("generator", "traj-cvae"):
+            export_checkpoint(checkpoint_path(ev, name, seed), arts / f"seed{seed}" / name, cache=cache,
+                              overwrite=True)
     st.done(t, str(arts))
 
     t = st.start("evaluate the DriverSensor on occluded cells (bivo evaluate driver-sensor)")
@@ -131,6 +133,7 @@ def run(args) -> int:
     st.done(t)
 
     t = st.start(f"plan with every method in open and closed loop, {args.samples} samples per frame (Table II)")
+    from bivo.plan.protocol import format_seed_summary, json_safe, seed_summary
     from bivo.plan.replay import evaluate as evaluate_plan
     from bivo.plan.report import format_table as format_plan
 
@@ -138,6 +141,8 @@ def run(args) -> int:
 
     methods = plan_methods(cache, arts, args.samples)
     plan = evaluate_plan(cache, methods, ev / "plan", split="test")
+    seeds_summary = seed_summary(plan)
+    (ev / "plan" / "plan_seeds.json").write_text(json.dumps(json_safe(seeds_summary), indent=2))
     st.done(t)
 
     t = st.start("render a critical frame with every method's plan (bivo render)")
@@ -146,10 +151,10 @@ def run(args) -> int:
     from .render import render
 
     frame, why = pick_frame(ev / "plan" / "plan_frames.csv")
-    fig = render(cache, out / "figures" / "render_frame.png", frame=frame, artifacts=arts, samples=args.samples,
-                 seed=args.seed)
+    fig = render(cache, out / "figures" / "render_frame.png", frame=frame, artifacts=arts / f"seed{s0}",
+                 samples=args.samples, seed=args.seed)
     render_info = {"path": fig["path"], "frame": frame, "why": why,
-                   "command": f"bivo render --cache {cache} --frame {frame} --artifacts {arts} "
+                   "command": f"bivo render --cache {cache} --frame {frame} --artifacts {arts / f'seed{s0}'} "
                               f"--samples {args.samples} --seed {args.seed} --out {fig['path']}"}
     st.done(t, f"{fig['path']} (frame {frame}, {why})")
 
@@ -159,6 +164,8 @@ def run(args) -> int:
     print(format_ds(ds))
     print()
     print(format_plan(plan))
+    print()
+    print(format_seed_summary(seeds_summary))
     files = elbo["files"] + ds["files"] + [str(p) for p in sorted((ev / "plan").rglob("*")) if p.is_file()]
     files.append(fig["path"])
     (out / "demo.json").write_text(json.dumps({"elbo": elbo, "driver_sensor": ds, "plan_results": str(ev / "plan"),

@@ -33,13 +33,18 @@ def add_parser(sub) -> None:
     el.set_defaults(run=run_elbo)
     pl = ev.add_parser("plan", help="Table II: hindsight cost of the planners in open and closed loop")
     pl.add_argument("--cache", required=True, help="the cache (with fused/ego_ogm for the DriverSensor baseline)")
-    pl.add_argument("--artifacts", required=True, help="folder with generator/ and traj-cvae/ from bivo export")
+    pl.add_argument("--artifacts", required=True,
+                    help="folder with generator/ and traj-cvae/ from bivo export (one training), or with one such "
+                    "set per training in seed<S>/ subfolders (each seed's BiVO and Trajectory CVAE plan as rows of "
+                    "their own, then a summary over seeds with paired 95 %% intervals)")
     pl.add_argument("--out", default="runs/evaluate/plan", help="folder for plan_results.{json,csv} and figures")
     pl.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
     pl.add_argument("--samples", type=int, default=1000, help="generator samples per frame (paper: up to 1000)")
-    pl.add_argument("--pi-e", default=None, choices=["count", "generator", "any"],
-                    help="how pi_e (the weight the samples share) is estimated on the training split "
-                    "(default count: expected occluded vehicles per frame; see bivo.plan.methods.estimate_pi_e)")
+    pl.add_argument("--pi-e", nargs="+", default=None, choices=["count", "generator", "any"],
+                    help="how pi_e (the weight the samples share) is estimated on the training split: count "
+                    "(expected occluded road users per frame), generator (the probability that a frame hides one: "
+                    "the paper's existence prior) or any; the first is every sampled method's, each further one "
+                    "adds BiVO rows with it (default: bivo.plan.methods.DEFAULT_PI_E_DEFINITION)")
     pl.add_argument("--no-upper-bound", action="store_true",
                     help="leave out the extra row planning with the true occluded road users as samples")
     pl.add_argument("--quiet", action="store_true", help="no progress lines (on stderr)")
@@ -71,20 +76,41 @@ def run_elbo(args) -> int:
 UPPER_BOUND = "Upper bound (true occluded road users)"
 
 
-def plan_methods(cache_path, artifacts, samples: int, pi_e_definition: str | None = None,
-                 upper_bound: bool = True) -> list:
-    """Table II's learned methods from an artifacts folder (generator/, traj-cvae/), the heuristic, the bound.
-
-    Every sampled method weights its K samples ``pi_e / K`` with ``pi_e`` estimated on the
-    training split (``bivo.plan.methods.estimate_pi_e``, ``pi_e_definition``; None: its
-    default). ``upper_bound`` adds a row whose "samples" are the frame's true occluded
-    vehicles (``ReplayOcclusionModel.generator_subject``: the generator's categories, full
-    futures, start filter, same ``pi_e / K``): what a perfect generator would score.
-    """
+def artifact_sets(artifacts) -> list:
+    """[(seed or None, folder)]: ``artifacts`` itself when it holds generator/ or traj-cvae/, else its
+    ``seed<S>/`` subfolders that do (ascending seeds)."""
+    import re
     from pathlib import Path
 
-    from bivo.data.cache import open_cache
     from bivo.errors import BivoError
+
+    arts = Path(artifacts)
+
+    def has(d: Path) -> bool:
+        return any((d / sub / "model.json").is_file() for sub in ("generator", "traj-cvae"))
+
+    if has(arts):
+        return [(None, arts)]
+    sets = sorted((int(m[1]), d) for d in (arts.iterdir() if arts.is_dir() else [])
+                  if (m := re.fullmatch(r"seed(-?\d+)", d.name)) and has(d))
+    if not sets:
+        raise BivoError(f"no generator artifacts in {arts} (expected {arts}/generator and {arts}/traj-cvae from "
+                        "bivo export, or seed<S>/generator ... per training)")
+    return sets
+
+
+def plan_methods(cache_path, artifacts, samples: int, pi_e_definitions=None, upper_bound: bool = True) -> list:
+    """Table II's learned methods from an artifacts folder (`artifact_sets`), the heuristic, the bound.
+
+    Every sampled method weights its K samples ``pi_e / K`` with ``pi_e`` estimated on the
+    training split (``bivo.plan.methods.estimate_pi_e``) by the first of ``pi_e_definitions``
+    (None: its default); each further definition adds BiVO rows "BiVO (pi_e <definition>)".
+    With several artifact sets, each seed's rows are named "<method> [seed S]". ``upper_bound``
+    adds a row whose "samples" are the frame's true occluded road users
+    (``ReplayOcclusionModel.generator_subject``: every road-user class, full futures, start
+    filter, same ``pi_e / K``): what a perfect generator would score.
+    """
+    from bivo.data.cache import open_cache
     from bivo.plan.generator_model import GeneratorOcclusionModel
     from bivo.plan.methods import (
         DEFAULT_PI_E_DEFINITION,
@@ -93,32 +119,45 @@ def plan_methods(cache_path, artifacts, samples: int, pi_e_definition: str | Non
         SampledMethod,
         estimate_pi_e,
     )
+    from bivo.plan.protocol import seed_name
 
     c = open_cache(cache_path)
-    definition = pi_e_definition or DEFAULT_PI_E_DEFINITION
-    grid, pi_e, arts = c.ego_grid, estimate_pi_e(c, definition=definition), Path(artifacts)
-    kw = {"grid": grid, "pi_e_definition": definition}
+    defs = list(pi_e_definitions or [DEFAULT_PI_E_DEFINITION])
+    grid, first = c.ego_grid, defs[0]
+    pi_e = {d: estimate_pi_e(c, definition=d) for d in defs}
     methods = []
-    for sub, name in (("generator", "BiVO"), ("traj-cvae", "Trajectory CVAE")):
-        if (arts / sub / "model.json").is_file():
-            methods.append(SampledMethod(name, GeneratorOcclusionModel(arts / sub, grid, samples), pi_e, **kw))
-    if not methods:
-        raise BivoError(f"no generator artifacts in {arts} (expected {arts}/generator and {arts}/traj-cvae "
-                        "from bivo export)")
+    for seed, arts in artifact_sets(artifacts):
+        for sub, name in (("generator", "BiVO"), ("traj-cvae", "Trajectory CVAE")):
+            if not (arts / sub / "model.json").is_file():
+                continue
+            variants = defs if sub == "generator" else [first]
+            for d in variants:
+                label = name if d == first else f"{name} (pi_e {d})"
+                model = GeneratorOcclusionModel(arts / sub, grid, samples)
+                methods.append(SampledMethod(seed_name(label, seed), model, pi_e[d], grid=grid, pi_e_definition=d))
+    kw = {"grid": grid, "pi_e_definition": first}
     if c.fused is not None:
-        methods.append(SampledMethod("DriverSensor", DriverSensorHeuristic.from_cache(c), pi_e, **kw))
+        methods.append(SampledMethod("DriverSensor", DriverSensorHeuristic.from_cache(c), pi_e[first], **kw))
     if upper_bound:
         bound = ReplayOcclusionModel.generator_subject(list(c.attrs["category_names"]))
-        methods.append(SampledMethod(UPPER_BOUND, bound, pi_e, **kw))
+        methods.append(SampledMethod(UPPER_BOUND, bound, pi_e[first], **kw))
     return methods
 
 
 def run_plan(args) -> int:
+    import json
+    from pathlib import Path
+
+    from bivo.plan.protocol import format_seed_summary, json_safe, seed_summary
     from bivo.plan.replay import evaluate
     from bivo.plan.report import format_table
 
     methods = plan_methods(args.cache, args.artifacts, args.samples, args.pi_e, not args.no_upper_bound)
     res = evaluate(args.cache, methods, args.out, split=args.split, progress=not args.quiet)
     print(format_table(res))
-    print(f"wrote {args.out}/plan_results.json, plan_results.csv and figures/")
+    summary = seed_summary(res)
+    (Path(args.out) / "plan_seeds.json").write_text(json.dumps(json_safe(summary), indent=2))
+    print()
+    print(format_seed_summary(summary))
+    print(f"wrote {args.out}/plan_results.json, plan_results.csv, plan_seeds.json and figures/")
     return 0

@@ -96,6 +96,7 @@ from bivo.plan.methods import (
     split_scene_rows,
 )
 from bivo.plan.planner import Planner
+from bivo.plan.protocol import per_scene_costs
 
 ORACLE = "Oracle"
 AGNOSTIC = "Occlusion agnostic"
@@ -916,7 +917,8 @@ def evaluate(
     ``methods``: :class:`Method` objects (Oracle and Occlusion agnostic are added when
     missing). ``split``: train / val / test / all (``bivo.data.datamodules``' official
     policy). ``overrides`` replace fields of ``config``. Writes ``plan_results.json`` (all
-    numbers, settings, pi_e and speed statistics of the training split), ``plan_results.csv``
+    numbers, settings, pi_e and speed statistics of the training split, per-scene cost sums
+    for :mod:`bivo.plan.protocol`), ``plan_results.csv``
     (the table), ``plan_frames.csv`` (per frame and method), ``plan_text.txt`` (the printed
     table) and ``figures/critical_<scene>.png``. Returns the JSON dict (plus ``text``).
     """
@@ -965,6 +967,7 @@ def evaluate(
         }
     t_closed = time.perf_counter() - t0
     summary = summarize(ol, closed, names, config.critical_tol, cache.scene_names)
+    summary["per_scene"] = per_scene_costs(ol, closed, np.asarray(summary["critical_scenes"], np.int64))
     if logged_ego is not None:
         summary["closed_loop_logged_ego"] = logged_ego
     out = Path(out_dir)
