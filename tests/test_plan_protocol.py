@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from bivo.intervals import paired_interval
+from bivo.plan.intervals import paired_interval
 from bivo.plan.protocol import format_seed_summary, groups, seed_name, seed_summary, split_seed_name
 
 

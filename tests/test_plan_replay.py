@@ -104,7 +104,10 @@ def test_split_rows_match_the_datamodules(fused_cache):
 def test_pi_e_and_typical_speed_by_hand(fused_cache):
     c = fused_cache
     names = list(c.attrs["category_names"])
-    subject = {i for i, n in enumerate(names) if n.startswith("vehicle.") and n != "vehicle.bicycle"}
+    # Generator subjects: every road user (vehicles, cyclists, pedestrians); the heuristic's speed: cars.
+    subject = {i for i, n in enumerate(names) if n.startswith(("vehicle.", "human.pedestrian."))}
+    cars = {i for i, n in enumerate(names) if n.startswith("vehicle.") and n not in ("vehicle.bicycle",
+                                                                                     "vehicle.motorcycle")}
     train = split_scene_rows(c.scene_splits)["train"]
     ego_full = c.frames["ego_future_mask"][:].all(1)
     frames = [f for s in train for f in c.scene_frames(int(s)) if ego_full[f]]
@@ -118,7 +121,7 @@ def test_pi_e_and_typical_speed_by_hand(fused_cache):
         n_subject += int((keep & occ["future_mask"].all(1)).sum())
     for s in train:
         occ = c.occluded_trajectories(c.scene_frames(int(s)))
-        keep = np.isin(occ["category"], list(subject))
+        keep = np.isin(occ["category"], list(cars))
         speeds += list(np.hypot(occ["state"][keep, 3], occ["state"][keep, 4]))
     assert estimate_pi_e(c, "train", "generator") == pytest.approx(with_subject / len(frames))
     assert estimate_pi_e(c, "train") == estimate_pi_e(c, "train", "count") == pytest.approx(n_subject / len(frames))
@@ -126,6 +129,8 @@ def test_pi_e_and_typical_speed_by_hand(fused_cache):
     assert estimate_pi_e(c, "train", "any") == pytest.approx(with_any / len(frames))
     st = pi_e_statistics(c, "train")
     assert st["frames"] == len(frames) and 0 < st["generator"] <= st["any"] <= 1
+    assert sum(st["count_by_class"].values()) == pytest.approx(st["count"])
+    assert st["count_by_class"]["pedestrian"] > 0  # the synthetic scenes hide pedestrians too
     speeds = np.array(speeds)
     sp = estimate_typical_speed(c, "train")
     assert sp["occluded_vehicles"] == len(speeds)
@@ -308,7 +313,9 @@ def test_sample_quality_by_hand():
     from bivo.plan.methods import sample_quality
 
     q = sample_quality(batch, sx, sm, sw, grid, category_codes=[0], radius_m=2.0)
-    assert q["truth_vehicles"].tolist() == [1.0]  # only A: B starts in free space, C is not a vehicle, D is seen
+    assert q["truth_agents"].tolist() == [1.0]  # only A: B starts in free space, C is not a subject, D is seen
+    # With category 1 among the subjects (every road user), C counts too.
+    assert sample_quality(batch, sx, sm, sw, grid, category_codes=[0, 1])["truth_agents"].tolist() == [2.0]
     assert q["start_precision"].item() == pytest.approx(0.75)  # 0.3 of 0.4 within 2 m of A
     assert q["start_recall"].item() == 1.0 and q["min_ade_m"].item() == pytest.approx(1.0)
     q = sample_quality(batch, sx[:, 1:2], sm[:, 1:2], sw[:, 1:2], grid, category_codes=[0], radius_m=2.0)
@@ -386,13 +393,13 @@ def test_replay_double_reproduces_the_oracle(open_loop, fused_cache, logged):
         assert (a.slot[one] == b.slot[one]).all()
 
 
-def test_replay_generator_subject_keeps_hidden_vehicles_with_full_futures(fused_cache, logged):
+def test_replay_generator_subject_keeps_hidden_road_users_with_full_futures(fused_cache, logged):
     names = list(fused_cache.attrs["category_names"])
     local = np.arange(len(logged.frame_rows))[logged.ego_future_mask.all(1)][:16]
     batch = collate([logged.frame_data(int(i)) for i in local], torch.float64, "cpu")
     model = ReplayOcclusionModel.generator_subject(names)
     xy, mask = model.sample(batch.model_inputs())
-    veh = np.array([n.startswith("vehicle.") and n != "vehicle.bicycle" for n in names])
+    veh = np.array([n.startswith(("vehicle.", "human.pedestrian.")) for n in names])  # every road user
     cat = batch.agents_category.numpy()
     want = batch.hidden.numpy() & veh[cat] & batch.agents_mask.all(-1).numpy()
     assert want.any() and (~want & batch.hidden.numpy()).any()  # some hidden agents are left out

@@ -318,3 +318,37 @@ def test_pick_frame_prefers_critical_then_hidden(tmp_path):
     assert frame == 11 and "hidden" in why
     p.write_text(head + "0,s,12,Oracle,0,0.0\n0,s,11,Oracle,0,0.0\n")
     assert R.pick_frame(p)[0] == 11
+
+
+def test_evaluate_plan_over_seed_folders_and_pi_e_definitions(fused_cache, artifacts, tmp_path, capsys):
+    """`bivo evaluate plan` with one artifact set per seed and two pi_e definitions: per-seed rows,
+    the pi_e rows, and the summary over seeds with paired intervals (plan_seeds.json)."""
+    import json
+    import shutil
+
+    from bivo.plan.methods import estimate_pi_e
+
+    for s in (0, 1):
+        shutil.copytree(artifacts / "generator", tmp_path / "arts" / f"seed{s}" / "generator")
+    out = tmp_path / "plan"
+    rc = main(["evaluate", "plan", "--cache", str(fused_cache), "--artifacts", str(tmp_path / "arts"), "--split",
+               "val", "--samples", "20", "--pi-e", "count", "generator", "--out", str(out), "--quiet"])
+    text = capsys.readouterr().out
+    assert rc == 0
+    res = json.loads((out / "plan_results.json").read_text())
+    methods = {m["name"]: m for m in res["methods"]}
+    assert {"BiVO [seed 0]", "BiVO [seed 1]", "BiVO (pi_e generator) [seed 0]"} <= set(methods)
+    c = open_cache(fused_cache)
+    assert methods["BiVO [seed 1]"]["pi_e"] == pytest.approx(estimate_pi_e(c, definition="count"))
+    assert methods["BiVO (pi_e generator) [seed 1]"]["pi_e"] == pytest.approx(estimate_pi_e(c, definition="generator"))
+    summary = json.loads((out / "plan_seeds.json").read_text())
+    rows = {r["method"]: r for r in summary["table"]}
+    assert rows["BiVO"]["seeds"] == [0, 1] and rows["Oracle"]["seeds"] == []
+    # The two seed folders hold the same artifact and sample with the same seed: the same numbers.
+    assert rows["BiVO"]["open_loop_all_se"] == pytest.approx(0.0, abs=1e-9)
+    per_seed = [r["open_loop_all"] for r in res["table"] if r["method"].startswith("BiVO [seed")]
+    assert rows["BiVO"]["open_loop_all"] == pytest.approx(np.mean(per_seed))
+    diff = {d["pair"]: d for d in summary["differences"]}["BiVO - Occlusion agnostic"]["open_loop_all"]
+    agn = next(r["open_loop_all"] for r in res["table"] if r["method"] == "Occlusion agnostic")
+    assert diff["mean"] == pytest.approx(rows["BiVO"]["open_loop_all"] - agn)
+    assert "paired differences" in text and "BiVO (2 seeds)" in text

@@ -20,7 +20,7 @@ starting with ``truth_`` hold the hidden agents too; only test doubles may read 
 batches (``road``, ``obs``, ``cond``), for wrapping an exported generator.
 
 Also here: :func:`estimate_pi_e` (the weight the K samples share: by default the expected
-number of occluded vehicles per frame), :func:`estimate_typical_speed` (the DriverSensor
+number of occluded road users per frame), :func:`estimate_typical_speed` (the DriverSensor
 heuristic's speed) and :func:`estimate_heuristic_threshold` (its M_ego threshold), all from
 the training split of a cache. This module imports torch, numpy and ``bivo.plan``; the cache reader is
 imported inside the functions that read a cache (``bivo.plan`` must stay importable without
@@ -713,7 +713,9 @@ def estimate_pi_e(
     Counted on the ``split`` scenes' frames with a full ego future (the frames a planner is
     evaluated on), over *generator subjects*: occluded-start agents (rows of the cache's
     ``occluded`` group: centre in an occluded cell, not in line of sight) of the generator's
-    categories (``vehicle.*`` but bicycles) with a full 5 s future. Definitions:
+    categories (every road user: vehicles, cyclists, pedestrians; one ``pi_e`` over all
+    classes, as one generator's K samples are draws over all of them) with a full 5 s future.
+    Definitions:
 
     - ``"count"`` (default, :data:`DEFAULT_PI_E_DEFINITION`): the mean number of generator
       subjects per frame. Why: the generator is trained on one subject per example, so its K
