@@ -396,12 +396,13 @@ def _train_alone(cls, seed, cache, cond, epochs, **kw):
 
 
 def test_an_ensemble_member_equals_its_seed_trained_alone(cache_path):
-    """Member s of the ensemble does the arithmetic of seed s trained alone by Lightning: same initial
-    weights, batches, restarts and Adam steps. The motion level ("how") agrees to float rounding. The
-    start head's first convolutions get gradients that nearly cancel (a softmax over 19200 (class, cell)
-    logits, behind heads that start at zero), and Adam turns rounding-sized differences of such
-    gradients into steps of up to lr, so there the two trainings drift apart by a small, measured
-    amount (docs/models.md): checked here on the bound's start terms."""
+    """Member s of the ensemble does the arithmetic of seed s trained alone by Lightning (same initial
+    weights, batches, restarts and Adam steps): bit for bit, when the members are evaluated one after
+    the other (the default). Vectorized (vmap), the motion level ("how") agrees to float rounding; the
+    start head's first convolutions get gradients that nearly cancel (a softmax over 19200 (class,
+    cell) logits, behind heads that start at zero), and Adam turns rounding-sized differences of such
+    gradients into steps of up to lr, so there the trainings drift apart by a small amount, checked
+    on the bound's start terms."""
     from bivo.data.datamodules import GeneratorDataModule
     from bivo.models.ensemble import train_ensemble
 
@@ -409,18 +410,22 @@ def test_an_ensemble_member_equals_its_seed_trained_alone(cache_path):
     members, rec = train_ensemble(TrajectoryCVAE, [0, 1], str(cache_path), "obs", max_epochs=1, batch_size=32,
                                   progress=False, **kw)
     assert rec["steps"] > 4 and len(members) == 2
-    dm = GeneratorDataModule(str(cache_path), batch_size=256, conditioning="obs")
-    dm.setup("fit")
-    batch = next(iter(dm.loader("train")))
     for seed, member in zip((0, 1), members):
         alone = _train_alone(TrajectoryCVAE, seed, cache_path, "obs", 1, **kw).eval()
         got, want = member.state_dict(), alone.state_dict()
-        assert set(got) == set(want)
+        assert set(got) == set(want) and all(torch.equal(got[n], want[n]) for n in want)
+    # The two members are different trainings (seeds: weights and batch order).
+    assert not torch.allclose(members[0].net.decoder.local.weight, members[1].net.decoder.local.weight)
+    vec, _ = train_ensemble(TrajectoryCVAE, [0, 1], str(cache_path), "obs", max_epochs=1, batch_size=32,
+                            progress=False, vectorize=True, **kw)
+    dm = GeneratorDataModule(str(cache_path), batch_size=256, conditioning="obs")
+    dm.setup("fit")
+    batch = next(iter(dm.loader("train")))
+    for v, m in zip(vec, members):
+        got, want = v.state_dict(), m.state_dict()
         for name in (n for n in want if not n.startswith("net.start.")):
             torch.testing.assert_close(got[name], want[name], atol=1e-5, rtol=1e-4)
         with torch.no_grad():
-            a, b = member.losses(batch), alone.losses(batch)
+            a, b = v.losses(batch), m.losses(batch)
         where = (a["per_sample_start"] + a["per_sample_class"]) - (b["per_sample_start"] + b["per_sample_class"])
         assert where.abs().max() < 0.1  # nats, of about 6.5
-    # The two members are different trainings (seeds: weights and batch order).
-    assert not torch.allclose(members[0].net.decoder.local.weight, members[1].net.decoder.local.weight)

@@ -4,13 +4,14 @@
 the weights a training of that seed alone starts from), stacks their parameters
 (`torch.func.stack_module_state`) and trains them as one: every step takes each seed's own
 next batch (one `GeneratorDataModule` per seed, shuffled by its seed), evaluates every
-member's loss at once with `torch.func.vmap` over (parameters, batch), and steps one Adam
-over the stacked parameters (Adam is elementwise, so that is one Adam per member). Dead-code
+member's loss (one after the other on its slice of the stacked parameters, or all at once
+with `torch.func.vmap` over (parameters, batch): `vectorize`), and steps one Adam over the
+stacked parameters (Adam is elementwise, so that is one Adam per member). Dead-code
 restarts run per member, on the member's own generator (`TrajectoryGenerator.restart_rng`).
 Member s therefore does the arithmetic of `TrajectoryGenerator` trained alone by Lightning
 on seed s (`Trainer.fit`, automatic optimisation), up to the rounding of the batched
-kernels; `tests/test_generator.py` checks the two agree, and docs/models.md has the
-measured difference after whole trainings and the time saved.
+kernels when vectorized; `tests/test_generator.py` checks the two agree, and
+docs/models.md has the measured times.
 
 Each member is saved as a Lightning checkpoint (`save_checkpoint`) that
 `TrajectoryGenerator.load_from_checkpoint` and `bivo export` read like one of `Trainer`.
@@ -64,8 +65,14 @@ def _check_grid(model: TrajectoryGenerator, cache: str) -> None:
 
 def train_ensemble(cls: type[TrajectoryGenerator], seeds: Sequence[int], cache: str, conditioning: str,
                    max_epochs: int, batch_size: int = 128, progress: bool = True, log_dir: Path | None = None,
-                   **model_kwargs: Any) -> tuple[list[TrajectoryGenerator], dict[str, Any]]:
-    """Trains one `cls(**model_kwargs)` per seed, all in one batched ensemble (module docstring).
+                   vectorize: bool = False, **model_kwargs: Any) -> tuple[list[TrajectoryGenerator], dict[str, Any]]:
+    """Trains one `cls(**model_kwargs)` per seed, all in one ensemble (module docstring).
+
+    `vectorize=True` evaluates the members at once with `torch.func.vmap` (batched matrix
+    products, grouped convolutions); `False` (default) evaluates them one after the other on
+    their slices of the stacked parameters, which is the arithmetic of a training alone
+    exactly. On a CPU the grouped convolutions' backward pass made a vmapped step of three
+    members 7.6 times slower than one member's step (docs/models.md), so the default loops.
 
     Returns the trained models (eval mode, CPU, in `seeds` order) and a record: steps,
     wall time, per-member mean training losses per epoch (also written to
@@ -109,8 +116,12 @@ def train_ensemble(cls: type[TrajectoryGenerator], seeds: Sequence[int], cache: 
         for ld in loaders:
             ld.dataset.set_epoch(epoch)  # as Lightning sets it from trainer.current_epoch
         for i, batches in enumerate(zip(*loaders, strict=True)):
-            batch = {k: torch.stack([b[k] for b in batches]) for k in BATCH_KEYS}
-            out = step_all(params, buffers, batch)
+            if vectorize:
+                out = step_all(params, buffers, {k: torch.stack([b[k] for b in batches]) for k in BATCH_KEYS})
+            else:
+                outs = [member_loss({k: v[s] for k, v in params.items()}, {k: v[s] for k, v in buffers.items()},
+                                    {k: b[k] for k in BATCH_KEYS}) for s, b in enumerate(batches)]
+                out = {k: torch.stack([o[k] for o in outs]) for k in outs[0]}
             if i == 0:  # as TrajectoryGenerator.training_step: before the backward pass, per member
                 for s, m in enumerate(members):
                     restart_dead_codes(codebook.data[s], out["k"][s], out["z_e"][s].detach(), m.restart_rng)
@@ -132,7 +143,7 @@ def train_ensemble(cls: type[TrajectoryGenerator], seeds: Sequence[int], cache: 
         for s, w in enumerate(wrappers):
             w.load_state_dict({k: v[s].detach().clone() for k, v in params.items()})
     record = {"seeds": list(seeds), "members": len(seeds), "epochs": max_epochs, "steps": max_epochs * steps_per_epoch,
-              "wall_s": wall, "history": history}
+              "wall_s": wall, "vectorize": vectorize, "history": history}
     if log_dir is not None:
         for s, h in zip(seeds, history):
             _write_metrics(Path(log_dir) / f"seed{s}" / "metrics.csv", h)
