@@ -29,7 +29,8 @@ SEED_NAME = re.compile(r"^(?P<base>.*) \[seed (?P<seed>-?\d+)\]$")
 COLUMNS = (("open_loop_all", "open_loop", "all"), ("open_loop_critical", "open_loop", "critical"),
            ("closed_loop_all", "closed_loop", "all"))
 #: The paired differences reported, by method base name (those present).
-PAIRS = (("BiVO", "Trajectory CVAE"), ("BiVO", "Occlusion agnostic"), ("Trajectory CVAE", "Occlusion agnostic"))
+PAIRS = (("BiVO", "Trajectory CVAE"), ("BiVO", "Occlusion agnostic"), ("Trajectory CVAE", "Occlusion agnostic"),
+         ("BiVO (pi_e generator)", "BiVO"), ("BiVO (pi_e count)", "BiVO"))
 
 
 def seed_name(name: str, seed: int | None) -> str:
