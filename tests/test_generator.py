@@ -307,8 +307,9 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
         v = np.array(row["test"]["per_seed"])
         assert len(v) == 2 and np.isfinite(v).all()
         assert row["test"]["se"] == pytest.approx(v.std(ddof=1) / np.sqrt(2))
-    # Same seed, same motion: BiVO and the Trajectory CVAE differ only in the start term.
-    bivo, traj = (np.subtract(table[m]["test"]["per_seed"], table[m]["test_start"]["per_seed"])
+    # Same seed, same motion: BiVO and the Trajectory CVAE differ only in the "where" level (start and class).
+    bivo, traj = (np.subtract(table[m]["test"]["per_seed"], np.add(table[m]["test_start"]["per_seed"],
+                                                                   table[m]["test_class"]["per_seed"]))
                   for m in ("generator", "traj-cvae"))
     np.testing.assert_allclose(bivo, traj, rtol=0, atol=1e-4)
     gap = res["gaps"]["generator - traj-cvae"]
@@ -335,7 +336,9 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
             _, _, logits = m.net.features(b["road"], b["cond"])
             x0 = b["traj"][:, 0]
             cell = ((40.0 - x0[:, 1]) // 1).long() * 80 + ((x0[:, 0] + 20.0) // 1).long()
-            nll.append(-torch.log_softmax(logits, -1).gather(1, cell[:, None])[:, 0])
+            # p(cell): the joint (class, cell) distribution summed over the 3 classes.
+            log_cell = torch.logsumexp(torch.log_softmax(logits, -1).view(len(x0), 3, 6400), 1)
+            nll.append(-log_cell.gather(1, cell[:, None])[:, 0])
     want = torch.cat(nll).mean().item()
     assert table["traj-cvae"]["test_start"]["per_seed"][0] == pytest.approx(want, rel=1e-4)
     # A second call loads the checkpoints instead of training, and gives the same numbers.
