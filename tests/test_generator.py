@@ -318,7 +318,7 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
     # The interval over seeds and scenes is centred on the same gap (trajectory-weighted scenes).
     assert gap["interval"]["mean"] == pytest.approx(d.mean()) and gap["interval"]["seeds"] == 2
     assert gap["interval"]["lo"] <= gap["interval"]["mean"] <= gap["interval"]["hi"]
-    assert "BiVO - Trajectory CVAE" in format_table(res)
+    assert "BiVO (motion map observed) - Trajectory CVAE" in format_table(res)
     # Every road user is a subject: the class term is part of the bound and a proper log-probability.
     for row in table.values():
         assert all(v >= 0 for v in row["test_class"]["per_seed"])
