@@ -8,13 +8,18 @@ the constant-speed point, ``--visible`` agents driving along the lanes (weight 1
 ``--samples`` sampled occluded trajectories (weight pi_e / K), 11 states each.
 
 Sides, measured in the same run on the same inputs:
-  batched:   ``Planner.plan`` (generate, compact, cost every valid candidate at once);
+  batched:   ``Planner.plan`` (generate, compact, cost every valid candidate at once), on a new
+             frame (``frame_cache=0``: nothing reused), and again on the same frame tensors
+             with the candidates and agent-independent terms kept (``Planner``'s frame cache:
+             the replay's case, where every method plans the same frames with its own agents);
   loop:      the same candidates, then the cost of one candidate at a time (a Python loop over
              candidates, each call vectorised over agents and steps), then the argmin.
-Prints, per torch thread count, median (and best) ms per step for one frame and frames/s for
-``--frames`` frames in one batch (against ``--frames`` single-frame calls), the speed-ups, and
-whether both sides chose the same plans. On a small, shared CPU one intra-op thread is usually
-fastest for a single frame (the ops are small); more threads pay off for batches.
+Prints the load average, per torch thread count the median (and best) ms per step for one
+frame and frames/s for ``--frames`` frames in one batch (against ``--frames`` single-frame
+calls), the speed-ups over the loop, and whether both sides chose the same plans. On a small,
+shared CPU one intra-op thread is usually fastest for a single frame (the ops are small); more
+threads pay off for batches. The code is device-agnostic: ``--device cuda`` runs the same step
+on a GPU.
 """
 
 from __future__ import annotations
@@ -140,14 +145,15 @@ def main() -> None:
     )
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
-    planner = Planner(PlannerConfig())
+    planner = Planner(PlannerConfig(frame_cache=0))  # every call plans new frames
+    cached = Planner(PlannerConfig())  # keeps the frames' candidates between calls
     dev = torch.device(args.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     batch = [x.to(dev) for x in make_frames(args.frames, args.visible, args.samples, planner.config.pi_e)]
     one = [x[:1] for x in batch]
 
-    def run(inputs):
-        out = planner.plan(*inputs)
+    def run(inputs, p=planner):
+        out = p.plan(*inputs)
         sync()
         return out
 
@@ -165,11 +171,14 @@ def main() -> None:
     sub = slice(0, min(8, args.frames))  # the loop reference is slow; check its choice on a few frames
     same1 = bool((loop_plan(planner, *one) == res1.slot.cpu()).all())
     same_b = bool((loop_plan(planner, *[x[sub] for x in batch]) == resb.slot[sub].cpu()).all())
-    print(f"same plans as the per-candidate loop: 1 frame {same1}, first {sub.stop} frames of the batch {same_b}")
+    same_c = bool((run(one, cached).slot == res1.slot).all() and (run(one, cached).slot == res1.slot).all())
+    print(f"same plans as the per-candidate loop: 1 frame {same1}, first {sub.stop} frames of the batch {same_b}; "
+          f"cached frame {same_c}")
     for threads in args.threads:
         torch.set_num_threads(threads)
         t_gen, b_gen = timings(lambda: (planner.candidates(*one[:4], only_in_use=True).compact(), sync()), args.repeats)
         t_plan, b_plan = timings(lambda: run(one), args.repeats)
+        t_warm, b_warm = timings(lambda: run(one, cached), args.repeats)
         t_loop, b_loop = timings(lambda: loop_plan(planner, *one), max(3, args.repeats // 10))
         t_batch, b_batch = timings(lambda: run(batch), max(3, args.repeats // 5))
         t_singles, b_singles = timings(lambda: [run([x[b : b + 1] for x in batch]) for b in range(args.frames)], 3)
@@ -178,14 +187,16 @@ def main() -> None:
         print(f"{'':44s} {'median ms':>10s} {'best ms':>9s} {'frames/s':>9s}")
         rows = [
             ("1 frame: candidates (generate + compact)", t_gen, b_gen, 1),
-            ("1 frame: Planner.plan (batched torch)", t_plan, b_plan, 1),
+            ("1 frame: Planner.plan, new frame", t_plan, b_plan, 1),
+            ("1 frame: Planner.plan, same frame again", t_warm, b_warm, 1),
             ("1 frame: per-candidate loop", t_loop, b_loop, 1),
             (f"{args.frames} frames: one Planner.plan call", t_batch, b_batch, args.frames),
             (f"{args.frames} frames: {args.frames} single-frame calls", t_singles, b_singles, args.frames),
         ]
         for name, med, best, n in rows:
             print(f"{name:44s} {med:10.2f} {best:9.2f} {1e3 * n / med:9.0f}")
-        print(f"speed-up of Planner.plan over the per-candidate loop (1 frame, medians): {t_loop / t_plan:6.1f}x")
+        print(f"speed-up of Planner.plan over the per-candidate loop (1 frame, medians): {t_loop / t_plan:6.1f}x "
+              f"(new frame), {t_loop / t_warm:6.1f}x (same frame again)")
         print(
             f"speed-up of one {args.frames}-frame call over single-frame calls (medians): {t_singles / t_batch:6.1f}x"
         )

@@ -151,3 +151,33 @@ def test_no_lane_frame_has_no_lane_terms():
     traj = line_traj(v=10.0, y=3.0, yaw=0.2)
     terms = trajectory_cost(traj, torch.tensor([[50.0, 3.0]], dtype=F64), lanes, lmask, *no_agents(), CFG)
     assert terms.lane.item() == 0.0 and terms.heading.item() == 0.0
+
+
+def test_pruned_agents_change_nothing_and_reach_is_exact():
+    """Agents far from every candidate are left out; the sum equals the dense one over all pairs."""
+    g = torch.Generator().manual_seed(1)
+    b, j, n = 2, 9, 300
+    ego = torch.randn(b, j, K, 2, generator=g, dtype=F64) * 3 + torch.arange(K, dtype=F64)[:, None] * 4.0
+    ego[1, 3] = float("nan")  # an unused slot: must not widen the reach box
+    agents = torch.rand(b, n, K, 2, generator=g, dtype=F64) * 160 - 60  # most far away
+    mask = torch.rand(b, n, K, generator=g) > 0.1
+    weight = torch.rand(b, n, generator=g, dtype=F64)
+    weight[:, :5] = 0.0
+    d2 = ((ego[:, :, None, 1:] - agents[:, None, :, 1:]) ** 2).sum(-1)
+    ref = (weight[:, None, :, None] * mask[:, None, :, 1:] * torch.exp(-d2 / 4.0)).sum((-1, -2))
+    got = collision_term(ego, agents, mask, weight, CFG)
+    fin = torch.isfinite(ref)
+    assert (~fin).sum() == 1 and torch.isnan(got[1, 3])
+    torch.testing.assert_close(got[fin], ref[fin], rtol=1e-12, atol=1e-15)
+    # Some agents are pruned, and a single one within reach of a candidate is not.
+    from bivo.plan.cost import PRUNE_EXPONENT, _near_agents
+
+    ok = mask[:, :, 1:]
+    near = _near_agents(ego[:, :, 1:], agents[:, :, 1:], ok, 2 * CFG.rbf_sigma2_m2 * PRUNE_EXPONENT)
+    assert 0 < near.float().mean() < 0.6
+    reach = (2 * CFG.rbf_sigma2_m2 * PRUNE_EXPONENT) ** 0.5
+    close = ego[0, 0, 1:] + torch.tensor([reach - 0.01, 0.0], dtype=F64)  # just inside the reach of slot 0
+    far = ego[0, :, 1:].amax(0) + torch.tensor([reach + 0.01, 0.0], dtype=F64)  # outside the box's reach
+    two = torch.stack([close, far])[None]
+    near2 = _near_agents(ego[:1, :, 1:], two, torch.ones(1, 2, K - 1, dtype=torch.bool), reach**2)
+    assert near2[0, :, 0].all() and not near2[0, :, 1].any()

@@ -285,3 +285,60 @@ def test_plan_is_standalone_without_lightning_or_models():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "standalone" in out.stdout
+
+
+def _random_frames(b: int, n_samples: int, seed: int):
+    """Frames as benchmarks/planner.py makes them (float32, lanes, 20 visible agents, samples)."""
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parents[1] / "benchmarks"))
+    from planner import make_frames
+
+    return make_frames(b, 20, n_samples, 1.0, seed=seed)
+
+
+def test_plans_equal_a_dense_reference_on_random_frames():
+    """Candidates costed as the previous implementation did (every agent, every pair, float64)."""
+    from bivo.plan.cost import trajectory_cost
+
+    for seed in (0, 1):
+        ego_, goal, lanes, mask, xy, am, w = _random_frames(6, 1000, seed)
+        planner = Planner()
+        res = planner.plan(ego_, goal, lanes, mask, xy, am, w)
+        cand = planner.candidates(ego_, goal, lanes, mask)
+        traj = cand.traj.double()
+        base = trajectory_cost(traj, goal.double(), lanes.double(), mask, xy[:, :0].double(), am[:, :0],
+                               w[:, :0].double(), CFG).total
+        d2 = ((traj[:, :, None, 1:, :2] - xy[:, None, :, 1:].double()) ** 2).sum(-1)
+        col = (w[:, None, :, None].double() * am[:, None, :, 1:] * torch.exp(-d2 / 4.0)).sum((-1, -2))
+        total = torch.where(cand.valid, base + CFG.w_collision * col, torch.inf)
+        assert res.slot.tolist() == cand.slot.gather(1, total.argmin(1, keepdim=True))[:, 0].tolist()
+        # float32 planning against float64: the RBF's |e|^2 + |a|^2 - 2 e.a expansion rounds (as before).
+        torch.testing.assert_close(res.cost.double(), total.min(1).values, rtol=1e-4, atol=1e-3)
+        # Every valid candidate's cost, matched by slot.
+        for i in range(6):
+            v = res.candidates.valid[i]
+            torch.testing.assert_close(res.costs[i, v].double(), total[i, res.candidates.slot[i, v]], rtol=1e-4,
+                                       atol=1e-3)
+
+
+def test_frame_cache_reuses_candidates_only_for_the_same_unchanged_frames():
+    ego_, goal, lanes, mask, xy, am, w = _random_frames(3, 200, 2)
+    planner, fresh = Planner(), Planner(replace(CFG, frame_cache=0))
+    first = planner.plan(ego_, goal, lanes, mask, xy, am, w)
+    other_agents = (xy.flip(1), am, w.flip(1))
+    again = planner.plan(ego_, goal, lanes, mask, *other_agents)
+    assert again.candidates is first.candidates  # reused
+    ref = fresh.plan(ego_, goal, lanes, mask, *other_agents)
+    assert again.slot.tolist() == ref.slot.tolist()
+    torch.testing.assert_close(again.costs, ref.costs)
+    torch.testing.assert_close(again.all_terms.collision, ref.all_terms.collision)
+    # Changed in place (same object): recomputed, as a fresh planner would.
+    goal[:, 1] += 3.5
+    moved = planner.plan(ego_, goal, lanes, mask, xy, am, w)
+    assert moved.candidates is not first.candidates
+    ref = fresh.plan(ego_, goal, lanes, mask, xy, am, w)
+    assert moved.slot.tolist() == ref.slot.tolist()
+    torch.testing.assert_close(moved.costs, ref.costs)
+    # Equal values in another tensor are not the same frames: recomputed (and equal).
+    copy = planner.plan(ego_.clone(), goal, lanes, mask, xy, am, w)
+    assert copy.candidates is not moved.candidates
+    torch.testing.assert_close(copy.costs, moved.costs)

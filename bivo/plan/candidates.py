@@ -51,7 +51,7 @@ import torch
 from torch import Tensor
 
 from bivo.plan.config import PlannerConfig
-from bivo.plan.lanes import LaneRows, interpolate_rows, project_onto_rows, wrap_angle
+from bivo.plan.lanes import LaneRows, RowProjection, interpolate_rows, project_onto_rows, wrap_angle
 from bivo.plan.spline import feasible, spline_trajectories
 
 
@@ -103,27 +103,35 @@ def start_speed(ego_state: Tensor) -> Tensor:
 
 def goal_lanes(rows: LaneRows, goal: Tensor, config: PlannerConfig) -> Tensor:
     """Which rows are goal lanes, bool [B, L] (module docstring); ``goal`` [B, >=3]."""
-    proj = project_onto_rows(rows, goal[:, None, :2])
-    dyaw = wrap_angle(goal[:, None, None, 2] - proj.yaw)
+    return _goal_lanes_of(rows, project_onto_rows(rows, goal[:, None, :2]), goal, config)
+
+
+def _goal_lanes_of(rows: LaneRows, proj: RowProjection, goal: Tensor, config: PlannerConfig) -> Tensor:
+    """`goal_lanes` from the goal's projection ``proj`` (its first point) onto the rows."""
+    dyaw = wrap_angle(goal[:, None, 2] - proj.yaw[..., 0])
     ok = (
-        (proj.dist <= config.goal_lane_range_m)
-        & (proj.lateral < config.goal_lane_max_lateral_m)
+        (proj.dist[..., 0] <= config.goal_lane_range_m)
+        & (proj.lateral[..., 0] < config.goal_lane_max_lateral_m)
         & (dyaw.abs() < config.goal_lane_max_heading_rad)
     )
-    return ok[..., 0] & rows.row_valid
+    return ok & rows.row_valid
 
 
 def lane_terminals(
-    rows: LaneRows, ego_state: Tensor, v0: Tensor, config: PlannerConfig
+    rows: LaneRows, ego_state: Tensor, v0: Tensor, config: PlannerConfig, s0: Tensor | None = None
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Terminal position and velocity [B, L*O*A, 2], offset and acceleration [B, L*O*A] per lane slot."""
+    """Terminal position and velocity [B, L*O*A, 2], offset and acceleration [B, L*O*A] per lane slot.
+
+    ``s0`` [B, L, 1]: the ego's arc length on each row, if already projected.
+    """
     b, l_, _ = rows.shape
     dtype, dev = ego_state.dtype, ego_state.device
     t = config.horizon_s
     acc = torch.tensor(config.accelerations, dtype=dtype, device=dev)
     off = torch.tensor(config.lane_offsets_m, dtype=dtype, device=dev)
     vf = (v0[:, None] + acc * t).clamp_min(0.0)  # [B, A]
-    s0 = project_onto_rows(rows, ego_state[:, None, :2]).s  # [B, L, 1]
+    if s0 is None:
+        s0 = project_onto_rows(rows, ego_state[:, None, :2]).s  # [B, L, 1]
     s = s0 + ((v0[:, None] + vf) * 0.5 * t)[:, None, :]  # [B, L, A]
     xy, yaw, _ = interpolate_rows(rows, s, extrapolate=config.extrapolate_lanes)
     normal = torch.stack([-torch.sin(yaw), torch.cos(yaw)], -1)  # left of the lane
@@ -180,20 +188,30 @@ def generate_candidates(
     b = ego_state.shape[0]
     rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
     v0 = start_speed(ego_state)
-    sel = goal_lanes(rows, goal.to(dtype), config)  # [B, L]
+    goal = goal.to(dtype)
+    # The goal and the ego projected onto the rows at once (point 0: goal, 1: ego).
+    proj = project_onto_rows(rows, torch.stack([goal[:, :2], ego_state[:, :2]], 1))
+    sel = _goal_lanes_of(rows, proj, goal, config)  # [B, L]
     uses_lanes = sel.any(1)
-    lp, lv, loff, lacc = lane_terminals(rows, ego_state, v0, config)
-    gp, gv, goff, gacc = grid_terminals(ego_state, v0, config)
-    n_grid = gp.shape[1]
-    lane_idx = torch.arange(rows.shape[1], device=dev).repeat_interleave(config.candidates_per_lane)
-    pf = torch.cat([lp, gp], 1)  # [B, J, 2]
-    vf = torch.cat([lv, gv], 1)
-    family = torch.cat([sel[:, lane_idx], (~uses_lanes)[:, None].expand(b, n_grid)], 1)
+    n_lane = rows.shape[1] * config.candidates_per_lane
+    n_grid = config.fallback_candidates
+    # With only_in_use, a family no frame uses is never among the slots returned (the lane
+    # slots come first and number at least the grid's in use), so it is not computed.
+    need_lanes = not only_in_use or bool(uses_lanes.any())
+    need_grid = not only_in_use or not bool(uses_lanes.all())
+    parts = []
+    if need_lanes:
+        lp, lv, loff, lacc = lane_terminals(rows, ego_state, v0, config, s0=proj.s[..., 1:2])
+        lane_idx = torch.arange(rows.shape[1], device=dev).repeat_interleave(config.candidates_per_lane)
+        parts.append((lp, lv, loff, lacc, sel[:, lane_idx], lane_idx, 0))
+    if need_grid:
+        gp, gv, goff, gacc = grid_terminals(ego_state, v0, config)
+        parts.append((gp, gv, goff, gacc, (~uses_lanes)[:, None].expand(b, n_grid),
+                      torch.full((n_grid,), -1, device=dev), n_lane))
+    pf, vf, offset, accel, family = (torch.cat([p[i] for p in parts], 1) for i in range(5))
     j = pf.shape[1]
-    slot = torch.arange(j, device=dev).expand(b, j)
-    lane = torch.cat([lane_idx, torch.full((n_grid,), -1, device=dev)]).expand(b, j)
-    offset = torch.cat([loff, goff], 1)
-    accel = torch.cat([lacc, gacc], 1)
+    lane = torch.cat([p[5] for p in parts]).expand(b, j)
+    slot = torch.cat([torch.arange(p[6], p[6] + p[0].shape[1], device=dev) for p in parts]).expand(b, j)
     if only_in_use:
         order = _first_in_use(family)
         pf = pf.gather(1, order[..., None].expand(-1, -1, 2))

@@ -72,6 +72,9 @@ class PlannerConfig:
 
     # Drop invalid candidates before costing (same argmin, less work).
     compact: bool = True
+    # Batches of frames whose candidates and agent-independent cost terms Planner.plan keeps for
+    # the next call on the same input tensors (several agent sets per frame); 0: none (ours).
+    frame_cache: int = 2
     # Largest intermediate (elements) of the pairwise cost kernels: 2 MB of float32 stays in
     # cache on CPU (a 64-frame batch runs 1.7x faster than with 32 MB blocks) and bounds memory.
     max_chunk_elems: int = 1 << 19
@@ -87,6 +90,8 @@ class PlannerConfig:
             raise ValueError(f"step_reduction must be 'sum' or 'mean', got {self.step_reduction!r}")
         if not (self.standstill_speed_mps > 0 and self.rbf_sigma2_m2 > 0 and self.brake_decel_mps2 > 0):
             raise ValueError("standstill_speed_mps, rbf_sigma2_m2 and brake_decel_mps2 must be positive")
+        if self.frame_cache < 0:
+            raise ValueError(f"frame_cache must be >= 0, got {self.frame_cache}")
         if self.pi_e < 0:
             raise ValueError(f"pi_e must be >= 0, got {self.pi_e}")
 

@@ -31,7 +31,7 @@ weighted, so they add up to the total.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import Tensor
@@ -42,6 +42,8 @@ from bivo.plan.spline import kinematics
 
 TERMS: tuple[str, ...] = ("lane", "heading", "goal", "control", "collision")
 _EXP_FLOOR = -80.0
+#: Agents whose RBF exponent is below -PRUNE_EXPONENT at every candidate are left out of a step.
+PRUNE_EXPONENT = 40.0
 
 
 @dataclass(frozen=True)
@@ -95,13 +97,32 @@ def goal_term(traj: Tensor, goal: Tensor) -> Tensor:
     return ((traj[:, :, -1, :2] - goal[:, None, :2]) ** 2).sum(-1)
 
 
+def _near_agents(ego: Tensor, ag: Tensor, ok: Tensor, reach2: float) -> Tensor:
+    """bool [B, T, N]: agent n may come within ``sqrt(reach2)`` m of some candidate at step t.
+
+    ``ego`` [B, J, T, 2], ``ag`` [B, N, T, 2], ``ok`` [B, N, T]. The bound is the distance from
+    the agent to the bounding box of all candidates' positions at that step, a lower bound of
+    its distance to each of them; False is exact (no candidate is within reach there). Candidates
+    with non-finite positions (unused slots) do not widen the box.
+    """
+    fin = torch.isfinite(ego).all(-1, keepdim=True)
+    inf = torch.tensor(float("inf"), dtype=ego.dtype, device=ego.device)
+    lo = torch.where(fin, ego, inf).amin(1)[:, None]  # [B, 1, T, 2]
+    hi = torch.where(fin, ego, -inf).amax(1)[:, None]
+    gap = (lo - ag).clamp_min(0.0) + (ag - hi).clamp_min(0.0)
+    return (((gap * gap).sum(-1) < reach2) & ok).transpose(1, 2)
+
+
 def collision_term(
     ego_xy: Tensor, agents_xy: Tensor, agents_mask: Tensor, agents_weight: Tensor, config: PlannerConfig
 ) -> Tensor:
     """``sum_n sum_{k>=1} w_n exp(-d_nk^2 / (2 sigma^2))`` [B, J] (unweighted by ``w_collision``).
 
     ``ego_xy`` [B, J, K, 2], ``agents_xy`` [B, N, K, 2] (m, ego frame), ``agents_mask`` [B, N, K],
-    ``agents_weight`` [B, N]. Per chunk of (frame, step) pairs, one batched matmul gives the
+    ``agents_weight`` [B, N]. Per (frame, step), only the agents that can come within reach of a
+    candidate enter (``_near_agents``; reach: exp(-d^2 / (2 sigma^2)) = exp(-PRUNE_EXPONENT), so
+    the pairs left out add at most ``sum_n w_n (K - 1) e^-40`` to any candidate's term, below
+    float32 rounding of any cost). Per chunk of (frame, step) pairs, one batched matmul gives the
     exponents ``-(|e|^2 + |a|^2 - 2 e.a) / (2 sigma^2)`` and a second one the weighted sum over
     agents, so no loop runs over candidates or agents and the [J, N] block is touched 3 times.
     """
@@ -111,20 +132,27 @@ def collision_term(
         return ego_xy.new_zeros(b, j)
     ego = ego_xy[:, :, 1:]
     ag = agents_xy[:, :, 1:].to(ego.dtype)
-    ok = agents_mask[:, :, 1:].bool() & torch.isfinite(ag).all(-1)
-    w = torch.where(ok, agents_weight[:, :, None].to(ego.dtype), torch.zeros((), dtype=ego.dtype, device=ego.device))
-    ag = torch.where(ok[..., None], ag, torch.zeros((), dtype=ego.dtype, device=ego.device))
+    zero = torch.zeros((), dtype=ego.dtype, device=ego.device)
+    ok = agents_mask[:, :, 1:].bool() & torch.isfinite(ag).all(-1) & (agents_weight[:, :, None] != 0)
+    ag = torch.where(ok[..., None], ag, zero)
     t = k - 1
+    near = _near_agents(ego, ag, ok, 2.0 * config.rbf_sigma2_m2 * PRUNE_EXPONENT).reshape(b * t, n)
+    keep = int(near.sum(1).max())
+    if keep == 0:
+        return ego_xy.new_zeros(b, j)
+    # The agents in reach first, per (frame, step); the rest of the kept width has weight 0.
+    order = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :keep]  # [BT, n']
+    a = ag.permute(0, 2, 1, 3).reshape(b * t, n, 2).gather(1, order[..., None].expand(-1, -1, 2))
+    w = agents_weight.to(ego.dtype)[:, None, :].expand(b, t, n).reshape(b * t, n).gather(1, order)
+    wt = torch.where(near.gather(1, order), w, zero)[..., None]  # [BT, n', 1]
     scale = -0.5 / config.rbf_sigma2_m2
     e = ego.permute(0, 2, 1, 3).reshape(b * t, j, 2)
-    a = ag.permute(0, 2, 1, 3).reshape(b * t, n, 2)
-    wt = w.permute(0, 2, 1).reshape(b * t, n, 1)
     # scale * d^2 = [e, |e|^2, 1] . scale * [-2 a, 1, |a|^2]: one matmul gives the exponent.
     e_aug = torch.cat([e, (e * e).sum(-1, keepdim=True), torch.ones_like(e[..., :1])], -1)  # [BT, J, 4]
     a_aug = scale * torch.cat([-2.0 * a, torch.ones_like(a[..., :1]), (a * a).sum(-1, keepdim=True)], -1)
-    a_aug = a_aug.transpose(1, 2).contiguous()  # [BT, 4, N]
+    a_aug = a_aug.transpose(1, 2).contiguous()  # [BT, 4, n']
     out = torch.empty(b * t, j, 1, dtype=ego.dtype, device=ego.device)
-    step = max(1, config.max_chunk_elems // max(1, j * n))
+    step = max(1, config.max_chunk_elems // max(1, j * keep))
     for s in range(0, b * t, step):
         sl = slice(s, s + step)
         # The exponent is floored at -80 (phi >= 2e-35, nothing next to any real term): exp of
@@ -132,6 +160,40 @@ def collision_term(
         # slightly negative (phi a hair above 1); harmless, so no upper clamp.
         out[sl] = torch.bmm(torch.bmm(e_aug[sl], a_aug[sl]).clamp_min_(_EXP_FLOOR).exp_(), wt[sl])
     return out.reshape(b, t, j).sum(1)
+
+
+def frame_terms(traj: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor, config: PlannerConfig) -> CostTerms:
+    """The weighted terms of ``traj`` [B, J, K, 7] that do not depend on the agents (collision 0).
+
+    ``goal`` [B, >=2] (x, y first), ``lanes`` [B, L, P, 3] with ``lanes_mask`` [B, L, P]; ego frame
+    at t. A planner that costs one frame's candidates against several agent sets computes these once.
+    """
+    dtype = traj.dtype
+    rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
+    lane2, head2 = lane_terms(traj, rows, config)
+    ctrl = control_terms(traj, config)
+    red = 1.0 / traj.shape[2] if config.step_reduction == "mean" else 1.0
+    return CostTerms(
+        lane=config.w_lane * red * lane2.sum(-1),
+        heading=config.w_heading * red * head2.sum(-1),
+        goal=config.w_goal * config.goal_scale * red * goal_term(traj, goal.to(dtype)),
+        control=config.w_control * red * ctrl.sum(-1),
+        collision=traj.new_zeros(traj.shape[:2]),
+    )
+
+
+def with_collision(
+    terms: CostTerms,
+    traj: Tensor,
+    agents_xy: Tensor,
+    agents_mask: Tensor,
+    agents_weight: Tensor,
+    config: PlannerConfig,
+) -> CostTerms:
+    """``terms`` (from `frame_terms`) with the weighted collision term of ``traj`` against the agents."""
+    red = 1.0 / traj.shape[2] if config.step_reduction == "mean" else 1.0
+    col = collision_term(traj[..., :2], agents_xy, agents_mask, agents_weight, config)
+    return replace(terms, collision=config.w_collision * red * col)
 
 
 def trajectory_cost(
@@ -149,16 +211,5 @@ def trajectory_cost(
     ``goal`` [B, >=2] (x, y first), ``lanes`` [B, L, P, 3] with ``lanes_mask`` [B, L, P],
     agents as for :func:`collision_term`; all in the ego frame at t.
     """
-    dtype = traj.dtype
-    rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
-    lane2, head2 = lane_terms(traj, rows, config)
-    ctrl = control_terms(traj, config)
-    red = 1.0 / traj.shape[2] if config.step_reduction == "mean" else 1.0
-    col = collision_term(traj[..., :2], agents_xy, agents_mask, agents_weight, config)
-    return CostTerms(
-        lane=config.w_lane * red * lane2.sum(-1),
-        heading=config.w_heading * red * head2.sum(-1),
-        goal=config.w_goal * config.goal_scale * red * goal_term(traj, goal.to(dtype)),
-        control=config.w_control * red * ctrl.sum(-1),
-        collision=config.w_collision * red * col,
-    )
+    terms = frame_terms(traj, goal, lanes, lanes_mask, config)
+    return with_collision(terms, traj, agents_xy, agents_mask, agents_weight, config)

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from bivo.plan.candidates import Candidates, brake_trajectory, generate_candidates
 from bivo.plan.config import PlannerConfig
-from bivo.plan.cost import CostTerms, trajectory_cost
+from bivo.plan.cost import CostTerms, frame_terms, trajectory_cost, with_collision
 
 
 @dataclass(frozen=True)
@@ -115,11 +115,60 @@ def _check_agents(xy: Tensor, mask: Tensor, weight: Tensor, b: int, k: int) -> N
         )
 
 
+@dataclass(frozen=True)
+class _FramePart:
+    """What `Planner.plan` computes from the frames alone, kept for the next call on the same frames."""
+
+    inputs: tuple[Tensor, ...]  # (ego_state, goal, lanes, lanes_mask), held so their ids stay theirs
+    versions: tuple[int, ...]  # their version counters: an in-place change is a miss
+    cand: Candidates
+    traj: Tensor  # [B, J + 1, K, 7]: the candidates and the brake plan
+    terms: CostTerms  # `frame_terms` of traj (collision 0)
+
+    def matches(self, inputs: tuple[Tensor, ...], versions: tuple[int, ...] | None) -> bool:
+        return versions == self.versions and all(a is b for a, b in zip(inputs, self.inputs))
+
+
+def _versions(tensors: tuple[Tensor, ...]) -> tuple[int, ...] | None:
+    """Version counters of ``tensors``; None where one has none (an inference-mode tensor)."""
+    try:
+        return tuple(t._version for t in tensors)
+    except RuntimeError:
+        return None
+
+
 class Planner:
-    """Sampling planner over lane-based spline candidates (module docstring)."""
+    """Sampling planner over lane-based spline candidates (module docstring).
+
+    ``plan`` keeps, for the last ``config.frame_cache`` batches of frames it saw, the candidates
+    and their agent-independent cost terms: a call with the same ego_state, goal, lanes and
+    lanes_mask tensors (the same objects, unchanged in place) costs only the collision term, as
+    when several methods plan the same frames with different agent sets. The result's
+    ``candidates`` are then shared between those calls: treat them as read-only.
+    """
 
     def __init__(self, config: PlannerConfig | None = None) -> None:
         self.config = config or PlannerConfig()
+        self._frames: list[_FramePart] = []
+
+    def _frame_part(self, ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor) -> _FramePart:
+        """The cached or new frame-only part of a plan (class docstring)."""
+        cfg = self.config
+        inputs = (ego_state, goal, lanes, lanes_mask)
+        versions = _versions(inputs)
+        for part in self._frames:
+            if versions is not None and part.matches(inputs, versions):
+                return part
+        cand = generate_candidates(ego_state, goal, lanes, lanes_mask, cfg, only_in_use=cfg.compact)
+        if cfg.compact:
+            cand = cand.compact()
+        brake = brake_trajectory(ego_state, cfg)
+        # The brake plan is costed with the candidates, as one extra column.
+        traj = torch.cat([cand.traj, brake[:, None]], 1)
+        part = _FramePart(inputs, versions or (), cand, traj, frame_terms(traj, goal, lanes, lanes_mask, cfg))
+        if versions is not None and cfg.frame_cache > 0:
+            self._frames = [part, *self._frames[: cfg.frame_cache - 1]]
+        return part
 
     def candidates(
         self, ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor, only_in_use: bool = False
@@ -162,15 +211,14 @@ class Planner:
         ``agents_xy`` [B, N, K, 2], ``agents_mask`` [B, N, K], ``agents_weight`` [B, N] (see
         :func:`agent_set`; None: no agents). All in the ego frame at t; K = ``config.steps``.
         """
-        cfg = self.config
-        if cfg.compact:
-            cand = self.candidates(ego_state, goal, lanes, lanes_mask, only_in_use=True).compact()
-        else:
-            cand = self.candidates(ego_state, goal, lanes, lanes_mask)
-        brake = brake_trajectory(ego_state, cfg)
-        # The brake plan is costed with the candidates, as one extra column.
-        traj = torch.cat([cand.traj, brake[:, None]], 1)
-        terms = self.cost(traj, goal, lanes, lanes_mask, agents_xy, agents_mask, agents_weight)
+        _check(ego_state, goal, lanes, lanes_mask)
+        part = self._frame_part(ego_state, goal, lanes, lanes_mask)
+        cand, traj = part.cand, part.traj
+        b, _, k, _ = traj.shape
+        if agents_xy is None:
+            agents_xy, agents_mask, agents_weight = _no_agents(b, k, traj)
+        _check_agents(agents_xy, agents_mask, agents_weight, b, k)
+        terms = with_collision(part.terms, traj, agents_xy, agents_mask, agents_weight, self.config)
         total = terms.total
         j = cand.num
         costs = torch.where(cand.valid, total[:, :j], torch.full_like(total[:, :j], float("inf")))
