@@ -95,9 +95,10 @@ def test_metrics_by_hand():
     mask = np.ones((2, 2), bool)
     assert M.accuracy(p, truth, mask) == pytest.approx(0.75)  # 0.5 is undecided: wrong
     assert M.mse(p, truth, mask) == pytest.approx((0.09 + 0.25 + 0.01 + 0.09) / 4)
-    assert M.image_similarity(p, truth, mask) == pytest.approx(0.0)  # same occupied cell
+    # psi: same occupied cell (0); free: the truly free (0, 1) is 1 m from the predicted free cells (1/3)
+    assert M.image_similarity(p, truth, mask) == pytest.approx(1 / 3)
     p2 = np.array([[0.1, 0.9], [0.1, 0.1]], np.float32)
-    assert M.image_similarity(p2, truth, mask) == pytest.approx(2.0)  # 1 m each way
+    assert M.image_similarity(p2, truth, mask) == pytest.approx(2.0 + 2 / 3)  # occupied 1 m each way
     # reliability: 0.1 and 0.3 free, 0.5 free, 0.7 occupied; bins [0, 0.2), [0.2, 0.6), [0.6, 1]
     bins = M.reliability(p, truth, mask, edges=(0.0, 0.2, 0.6, 1.0))
     assert [b["cells"] for b in bins] == [1, 2, 1]
@@ -224,6 +225,7 @@ def _check_rates(c, checkpoint, attrs) -> None:
 
 
 def test_evaluate_driver_sensor_writes_table_and_figure(cache_path, checkpoint, tmp_path):
+    from bivo.models.eval_driver_sensor import REGIONS
     from bivo.models.fused_cache import fuse_cache
 
     work = tmp_path / "c.zarr"
@@ -233,8 +235,7 @@ def test_evaluate_driver_sensor_writes_table_and_figure(cache_path, checkpoint, 
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "ev" / "driver_sensor.json").read_text())
     m = res["metrics"]
-    assert set(m) == {f"{r}/{n}" for r in ("occluded", "near drivers") for n in ("fused", "base rate",
-                                                                                    "raw observation")}
+    assert set(m) == {f"{r}/{n}" for r in REGIONS for n in ("fused", "base rate", "raw observation")}
     assert m["occluded/raw observation"]["mse"] == pytest.approx(0.25)
     assert m["occluded/raw observation"]["accuracy"] == 0.0
     # The base rate's MSE is the variance of a Bernoulli at that rate, pooled over the test cells.

@@ -1,0 +1,136 @@
+"""The PNG figures of `bivo evaluate driver-sensor` (matplotlib, Agg backend).
+
+- `examples_figure`: example frames, observed OGM / fused M_ego / truth (ego frame, metres);
+- `reliability_figure`: fraction truly occupied against mean fused P per bin, near drivers and
+  per driver state, with the cells per bin;
+- `states_figure`: Brier score, log-loss, AUC and Brier skill over the base rate per region
+  (near drivers, and split by the covering driver's state), with the bootstrap intervals.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+COLORS = {"fused": "tab:blue", "base rate": "tab:green", "raw observation": "0.55"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    tmp.replace(path)
+
+
+def reliability_figure(path: Path, reliability: dict[str, list[dict]], base_rates: dict[str, float]) -> None:
+    """Reliability diagram per region (``reliability`` region -> bins of `ogm_metrics.reliability`)."""
+    plt = _plt()
+    fig, (ax, hx) = plt.subplots(1, 2, figsize=(10, 4))
+    ax.plot([0, 1], [0, 1], color="0.6", ls="--", lw=1, label="calibrated")
+    ax.axhline(0.5, color="tab:red", lw=0.8, ls=":", label="more often occupied than free")
+    ax.axhline(base_rates["near drivers"], color="tab:green", lw=0.8,
+               label=f"base rate near drivers {base_rates['near drivers']:.3f}")
+    styles = {"near drivers": ("tab:blue", "o", 2.0)}
+    others = ("tab:red", "tab:gray", "tab:orange")
+    for i, region in enumerate(r for r in reliability if r != "near drivers"):
+        styles[region] = (others[i % len(others)], ".", 1.0)
+    n_bins = len(reliability["near drivers"])
+    width = 0.8 / max(len(reliability), 1)
+    for i, (region, bins) in enumerate(reliability.items()):
+        color, marker, lw = styles[region]
+        full = [b for b in bins if b["cells"]]
+        ax.plot([b["mean_p"] for b in full], [b["rate"] for b in full], marker=marker, color=color, lw=lw,
+                label=f"fused M_ego, {region}")
+        hx.bar(np.arange(n_bins) + (i - (len(reliability) - 1) / 2) * width, [b["cells"] for b in bins],
+               width=width, color=color)
+    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="mean fused P(occupied) in bin", ylabel="fraction truly occupied",
+           title="reliability, ego-occluded cells near drivers")
+    ax.legend(fontsize=6.5, loc="upper left")
+    hx.set_xticks(range(n_bins), [f"{b['lo']:.2f}" for b in reliability["near drivers"]], rotation=60, fontsize=7)
+    hx.set(yscale="log", xlabel="bin (lower edge of P)", ylabel="cells", title="cells per bin")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def states_figure(path: Path, results: dict) -> None:
+    """Brier, log-loss, AUC and Brier skill per near-driver region (see the module docstring)."""
+    plt = _plt()
+    regions = list(results["fused_vs_base_rate"])
+    met = results["metrics"]
+    boot = results["fused_vs_base_rate"]
+    labels = [f"{r.replace('near ', '').replace(' drivers', '')}\n{met[f'{r}/fused']['cells']} cells"
+              for r in regions]
+    x = np.arange(len(regions))
+    fig, axes = plt.subplots(1, 4, figsize=(15, 4))
+    for ax, key, title, methods in ((axes[0], "mse", "Brier score (MSE)", ("fused", "base rate")),
+                                    (axes[1], "log_loss", "log-loss (nats per cell)", ("fused", "base rate"))):
+        for i, name in enumerate(methods):
+            ax.bar(x + (i - 0.5) * 0.38, [met[f"{r}/{name}"][key] for r in regions], width=0.38,
+                   color=COLORS[name], label=name)
+        ax.set_title(title + "; raw 0.5: " + ("0.25" if key == "mse" else f"{math.log(2):.3f}"), fontsize=9)
+        ax.set_xticks(x, labels, fontsize=7)
+        ax.legend(fontsize=7)
+    auc = [boot[r]["auc"] for r in regions]
+    lo = [boot[r]["auc_ci95"][0] for r in regions]
+    hi = [boot[r]["auc_ci95"][1] for r in regions]
+    axes[2].bar(x, auc, color=COLORS["fused"], yerr=_err(auc, lo, hi), capsize=3, label="fused (95 % CI)")
+    axes[2].axhline(0.5, color="0.4", lw=1, ls="--", label="constant maps (0.5)")
+    axes[2].axhline(0.75, color="tab:red", lw=0.8, ls=":", label="target near braking (0.75)")
+    axes[2].set(ylim=(0.4, 1.0), title="ROC-AUC of the fused map")
+    skill = [100 * boot[r]["brier_skill"] for r in regions]
+    slo = [100 * boot[r]["brier_skill_ci95"][0] for r in regions]
+    shi = [100 * boot[r]["brier_skill_ci95"][1] for r in regions]
+    axes[3].bar(x, skill, color=COLORS["fused"], yerr=_err(skill, slo, shi), capsize=3, label="fused (95 % CI)")
+    axes[3].axhline(0, color="0.4", lw=1)
+    axes[3].axhline(25, color="tab:red", lw=0.8, ls=":", label="target near braking (25 %)")
+    axes[3].set(title="Brier skill over the base rate (%)")
+    for ax in axes[2:]:
+        ax.set_xticks(x, labels, fontsize=7)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"DriverSensor, ego-occluded cells near drivers by the driver's state "
+                 f"({results['frames']} {results['split']} frames)", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _err(v: list[float], lo: list[float], hi: list[float]) -> np.ndarray:
+    """Asymmetric error bars [2, n] from intervals (NaN -> 0)."""
+    e = np.array([np.subtract(v, lo), np.subtract(hi, v)], dtype=float)
+    return np.nan_to_num(np.clip(e, 0, None))
+
+
+def examples_figure(path: Path, obs, fused, gt, near, grid, n: int) -> None:
+    """Observed OGM, fused M_ego and truth of the ``n`` frames where drivers add the most evidence."""
+    plt = _plt()
+    from matplotlib.colors import ListedColormap
+
+    score = np.abs(fused - 0.5).sum(axis=(1, 2)) * (near.sum(axis=(1, 2)) > 0)
+    picks = np.argsort(-score, kind="stable")[:n]
+    ext = [grid.x_min, grid.x_max, grid.y_min, grid.y_max]
+    fig, axes = plt.subplots(len(picks), 3, figsize=(10.5, 3.5 * len(picks)), squeeze=False)
+    obs_cmap = ListedColormap(["white", "black", "#9e9e9e"])
+    for row, i in zip(axes, picks):
+        row[0].imshow(obs[i], cmap=obs_cmap, vmin=0, vmax=2, extent=ext, interpolation="nearest")
+        im = row[1].imshow(fused[i], cmap="magma_r", vmin=0, vmax=1, extent=ext, interpolation="nearest")
+        row[2].imshow(gt[i], cmap="gray_r", vmin=0, vmax=1, extent=ext, interpolation="nearest")
+        for ax, title in zip(row, ("observed (grey: occluded)", "fused M_ego, P(occupied)", "truth")):
+            ax.set_title(title, fontsize=9)
+            ax.plot(0, 0, marker=">", color="tab:green", ms=8)
+            ax.set_xlabel("x (m, ego frame)")
+            ax.set_ylabel("y (m)")
+        fig.colorbar(im, ax=row[1], fraction=0.046)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
