@@ -174,6 +174,7 @@ def generate_candidates(
     lanes_mask: Tensor,
     config: PlannerConfig,
     only_in_use: bool = False,
+    rows: LaneRows | None = None,
 ) -> Candidates:
     """The candidate slots of each frame (module docstring).
 
@@ -182,11 +183,13 @@ def generate_candidates(
     J = L * |offsets| * |accels| + |grid| slots, or with ``only_in_use`` just the slots of the
     family in use per frame (goal-lane slots, or the grid), in slot order, padded to the
     largest count in the batch (padding invalid). Splines and feasibility are computed only for
-    the slots returned, so ``only_in_use`` saves most of the work.
+    the slots returned, so ``only_in_use`` saves most of the work. ``rows``: the lanes as
+    ``LaneRows.build`` prepares them in ego_state's dtype, if already built.
     """
     dtype, dev = ego_state.dtype, ego_state.device
     b = ego_state.shape[0]
-    rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
+    if rows is None:
+        rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
     v0 = start_speed(ego_state)
     goal = goal.to(dtype)
     # The goal and the ego projected onto the rows at once (point 0: goal, 1: ego).

@@ -144,32 +144,38 @@ def collision_term(
     order = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :keep]  # [BT, n']
     a = ag.permute(0, 2, 1, 3).reshape(b * t, n, 2).gather(1, order[..., None].expand(-1, -1, 2))
     w = agents_weight.to(ego.dtype)[:, None, :].expand(b, t, n).reshape(b * t, n).gather(1, order)
-    wt = torch.where(near.gather(1, order), w, zero)[..., None]  # [BT, n', 1]
+    wt = torch.where(near.gather(1, order), w, zero)[:, None, :]  # [BT, 1, n']
     scale = -0.5 / config.rbf_sigma2_m2
     e = ego.permute(0, 2, 1, 3).reshape(b * t, j, 2)
-    # scale * d^2 = [e, |e|^2, 1] . scale * [-2 a, 1, |a|^2]: one matmul gives the exponent.
-    e_aug = torch.cat([e, (e * e).sum(-1, keepdim=True), torch.ones_like(e[..., :1])], -1)  # [BT, J, 4]
-    a_aug = scale * torch.cat([-2.0 * a, torch.ones_like(a[..., :1]), (a * a).sum(-1, keepdim=True)], -1)
-    a_aug = a_aug.transpose(1, 2).contiguous()  # [BT, 4, n']
-    out = torch.empty(b * t, j, 1, dtype=ego.dtype, device=ego.device)
+    # scale * d^2 = scale * [-2 a, 1, |a|^2] . [e, |e|^2, 1]: one matmul gives the exponents, laid
+    # out [n', J] so that the weighted sum over agents is a (1 x n') (n' x J) product (a matrix
+    # times one column, the other way round, is 9x slower on CPU).
+    a_aug = scale * torch.cat([-2.0 * a, torch.ones_like(a[..., :1]), (a * a).sum(-1, keepdim=True)], -1)  # [BT, n', 4]
+    e_aug = torch.cat([e, (e * e).sum(-1, keepdim=True), torch.ones_like(e[..., :1])], -1).transpose(1, 2)
+    e_aug = e_aug.contiguous()  # [BT, 4, J]
+    out = torch.empty(b * t, 1, j, dtype=ego.dtype, device=ego.device)
     step = max(1, config.max_chunk_elems // max(1, j * keep))
     for s in range(0, b * t, step):
         sl = slice(s, s + step)
         # The exponent is floored at -80 (phi >= 2e-35, nothing next to any real term): exp of
         # lower values runs a slow underflow path, 20-50x slower on CPU. Rounding can make d^2
         # slightly negative (phi a hair above 1); harmless, so no upper clamp.
-        out[sl] = torch.bmm(torch.bmm(e_aug[sl], a_aug[sl]).clamp_min_(_EXP_FLOOR).exp_(), wt[sl])
+        out[sl] = torch.bmm(wt[sl], torch.bmm(a_aug[sl], e_aug[sl]).clamp_min_(_EXP_FLOOR).exp_())
     return out.reshape(b, t, j).sum(1)
 
 
-def frame_terms(traj: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor, config: PlannerConfig) -> CostTerms:
+def frame_terms(
+    traj: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor, config: PlannerConfig, rows: LaneRows | None = None
+) -> CostTerms:
     """The weighted terms of ``traj`` [B, J, K, 7] that do not depend on the agents (collision 0).
 
     ``goal`` [B, >=2] (x, y first), ``lanes`` [B, L, P, 3] with ``lanes_mask`` [B, L, P]; ego frame
-    at t. A planner that costs one frame's candidates against several agent sets computes these once.
+    at t (``rows``: them as ``LaneRows.build`` prepares them in traj's dtype, if already built). A
+    planner that costs one frame's candidates against several agent sets computes these once.
     """
     dtype = traj.dtype
-    rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
+    if rows is None:
+        rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
     lane2, head2 = lane_terms(traj, rows, config)
     ctrl = control_terms(traj, config)
     red = 1.0 / traj.shape[2] if config.step_reduction == "mean" else 1.0

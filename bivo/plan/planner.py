@@ -21,6 +21,7 @@ from torch import Tensor
 from bivo.plan.candidates import Candidates, brake_trajectory, generate_candidates
 from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import CostTerms, frame_terms, trajectory_cost, with_collision
+from bivo.plan.lanes import LaneRows
 
 
 @dataclass(frozen=True)
@@ -151,21 +152,24 @@ class Planner:
         self.config = config or PlannerConfig()
         self._frames: list[_FramePart] = []
 
-    def _frame_part(self, ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor) -> _FramePart:
+    def _frame_part(
+        self, ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor, use_cache: bool = True
+    ) -> _FramePart:
         """The cached or new frame-only part of a plan (class docstring)."""
         cfg = self.config
         inputs = (ego_state, goal, lanes, lanes_mask)
-        versions = _versions(inputs)
+        versions = _versions(inputs) if use_cache else None
         for part in self._frames:
             if versions is not None and part.matches(inputs, versions):
                 return part
-        cand = generate_candidates(ego_state, goal, lanes, lanes_mask, cfg, only_in_use=cfg.compact)
+        rows = LaneRows.build(lanes.to(ego_state.dtype), lanes_mask.bool())
+        cand = generate_candidates(ego_state, goal, lanes, lanes_mask, cfg, only_in_use=cfg.compact, rows=rows)
         if cfg.compact:
             cand = cand.compact()
         brake = brake_trajectory(ego_state, cfg)
         # The brake plan is costed with the candidates, as one extra column.
         traj = torch.cat([cand.traj, brake[:, None]], 1)
-        part = _FramePart(inputs, versions or (), cand, traj, frame_terms(traj, goal, lanes, lanes_mask, cfg))
+        part = _FramePart(inputs, versions or (), cand, traj, frame_terms(traj, goal, lanes, lanes_mask, cfg, rows))
         if versions is not None and cfg.frame_cache > 0:
             self._frames = [part, *self._frames[: cfg.frame_cache - 1]]
         return part
@@ -211,8 +215,28 @@ class Planner:
         ``agents_xy`` [B, N, K, 2], ``agents_mask`` [B, N, K], ``agents_weight`` [B, N] (see
         :func:`agent_set`; None: no agents). All in the ego frame at t; K = ``config.steps``.
         """
+        tensors = (ego_state, goal, lanes, lanes_mask, agents_xy, agents_mask, agents_weight)
+        if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors):
+            return self._plan(ego_state, goal, lanes, lanes_mask, agents_xy, agents_mask, agents_weight, False)
+        # Nothing to differentiate: inference mode skips autograd's bookkeeping (about 15 % of a
+        # new frame's step); the results are inference tensors (read them, don't change them in place).
+        with torch.inference_mode():
+            return self._plan(ego_state, goal, lanes, lanes_mask, agents_xy, agents_mask, agents_weight, True)
+
+    def _plan(
+        self,
+        ego_state: Tensor,
+        goal: Tensor,
+        lanes: Tensor,
+        lanes_mask: Tensor,
+        agents_xy: Tensor | None,
+        agents_mask: Tensor | None,
+        agents_weight: Tensor | None,
+        use_cache: bool,
+    ) -> PlanResult:
+        """`plan`'s body; ``use_cache``: look up and keep the frame part (class docstring)."""
         _check(ego_state, goal, lanes, lanes_mask)
-        part = self._frame_part(ego_state, goal, lanes, lanes_mask)
+        part = self._frame_part(ego_state, goal, lanes, lanes_mask, use_cache)
         cand, traj = part.cand, part.traj
         b, _, k, _ = traj.shape
         if agents_xy is None:
