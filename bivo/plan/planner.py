@@ -145,7 +145,9 @@ class Planner:
     and their agent-independent cost terms: a call with the same ego_state, goal, lanes and
     lanes_mask tensors (the same objects, unchanged in place) costs only the collision term, as
     when several methods plan the same frames with different agent sets. The result's
-    ``candidates`` are then shared between those calls: treat them as read-only.
+    ``candidates`` are then shared between those calls: treat them as read-only. A change
+    written into a tensor's memory behind torch's back (through the numpy array of
+    ``torch.from_numpy``) is not seen: pass new tensors then, or set ``frame_cache=0``.
     """
 
     def __init__(self, config: PlannerConfig | None = None) -> None:
