@@ -342,3 +342,17 @@ def test_frame_cache_reuses_candidates_only_for_the_same_unchanged_frames():
     copy = planner.plan(ego_.clone(), goal, lanes, mask, xy, am, w)
     assert copy.candidates is not moved.candidates
     torch.testing.assert_close(copy.costs, moved.costs)
+
+
+def test_gradients_still_flow_when_an_input_needs_them():
+    """Inference mode only when nothing needs a gradient; with one, the same plan and a backward."""
+    e, g, ln, lm, (xy, am, w) = _frames()[0]
+    planner = Planner()
+    ref = planner.plan(e, g, ln, lm, xy, am, w)
+    assert ref.cost.is_inference()
+    xy_g = xy.clone().requires_grad_(True)
+    res = planner.plan(e, g, ln, lm, xy_g, am, w)
+    assert not res.cost.is_inference() and res.slot.tolist() == ref.slot.tolist()
+    torch.testing.assert_close(res.cost.detach(), ref.cost)
+    res.cost.sum().backward()
+    assert xy_g.grad is not None and torch.isfinite(xy_g.grad).all()
