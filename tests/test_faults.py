@@ -289,9 +289,9 @@ def test_6_a_crafted_checkpoint_never_runs_code(cache_path, ds_checkpoint, tmp_p
     def no_training(*args, **kwargs):
         raise Stop
 
-    monkeypatch.setattr(eval_elbo.L.Trainer, "fit", no_training)
+    monkeypatch.setattr(eval_elbo, "train_ensemble", no_training)
     with pytest.raises(Stop):  # the saved checkpoint is unreadable as data: trained again, not unpickled
-        eval_elbo.train_or_load("generator", str(cache_path), 0, out, 1, 64, False)
+        eval_elbo.train_or_load("generator", str(cache_path), (0,), out, 1, 64, False)
     assert not marker.exists()
     evil = tmp_path / "evil.ckpt"
     evil.write_bytes(_evil_bytes(marker))
