@@ -1,0 +1,187 @@
+"""The ordinary content of a scene: parked vehicles, through traffic, cyclists, pedestrians.
+
+Each function adds one kind of agent to a :class:`~bivo.data.synth.world.World` around the
+ego's route (`near_ego(xy, d)` says whether a point is within d metres of it), drawing from
+the scene's random stream in a fixed order. World metres and radians.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from .agents import KINDS, MOVING_MIX, PARKED_MIX, PED_MIX, pick
+from .layout import Site
+from .world import World
+
+NearEgo = Callable[..., bool]
+
+
+def sample_route(site: Site, rng: np.random.Generator, cond) -> int | None:
+    """A random route satisfying `cond`, through movements three times likelier than turns."""
+    cands = [i for i, r in enumerate(site.routes) if cond(r)]
+    if not cands:
+        return None
+    w = np.array([0.6 if site.routes[i].maneuver in ("through", "straight") else 0.2 for i in cands])
+    return int(cands[int(rng.choice(len(cands), p=w / w.sum()))])
+
+
+def at_curb(slot, width: float, strip: float, rng) -> tuple[float, float, float]:
+    """Pose of a vehicle parked against the curb (not on the strip's centre line)."""
+    out = max(strip / 2 - width / 2 - 0.2, 0.0) + float(rng.uniform(-0.1, 0.1))
+    x = slot.pose[0] - slot.inward[0] * out
+    y = slot.pose[1] - slot.inward[1] * out
+    return (x, y, slot.pose[2] + float(rng.normal(0, 0.02)))
+
+
+def curb_to_curb(site: Site, slot, ahead: float, gap_m: float = 3.2):
+    """Crossing line from the curb just beyond a parked vehicle's bumper to the far curb.
+
+    `ahead` = +1 starts beyond the front bumper, -1 beyond the rear (slot heading frame).
+    """
+    x, y, yaw = slot.pose
+    u = np.array([math.cos(yaw), math.sin(yaw)])
+    inward = np.asarray(slot.inward)
+    P = site.params
+    n = P.lanes_main if slot.arm in "WE" else P.lanes_side
+    p_start = np.array([x, y]) + ahead * gap_m * u - inward * (P.parking_width / 2 + 1.0)
+    p_end = p_start + inward * (2 * n * P.lane_width + 2 * P.parking_width + 2.0)
+    return p_start, p_end
+
+
+def plan_crossing(W: World, a: np.ndarray, b: np.ndarray, t_go: float, rng, kind: str | None = None,
+                  speed: float | None = None) -> int:
+    """A pedestrian standing at `a` until t_go (s), walking to `b`, then along the far walkway."""
+    kind = kind or pick(PED_MIX, rng)
+    v = speed or float(rng.uniform(*KINDS[kind].speed))
+    L = float(np.linalg.norm(b - a))
+    along = np.array([-(b - a)[1], (b - a)[0]]) / max(L, 1e-6) * (1 if rng.random() < 0.5 else -1)
+    heading = math.atan2((b - a)[1], (b - a)[0])
+    t1 = t_go + L / v
+    return W.add_ped(kind, [t_go, t1, t1 + 15.0 / v], [a, b, b + 15.0 * along], heading)
+
+
+def add_parked(W: World, near_ego: NearEgo, rng) -> None:
+    """Runs of bumper-to-bumper vehicles with gaps along the curbs, and cars in car parks."""
+    site, cfg = W.site, W.cfg
+    P = site.params
+    occ = float(rng.uniform(*cfg.parked_occupancy))
+    by_curb: dict[tuple, list] = {}
+    for slot in site.parking:
+        side = 1 if slot.q > 0 else -1
+        by_curb.setdefault((slot.arm, side), []).append(slot)
+    for key in sorted(by_curb):
+        slots = sorted(by_curb[key], key=lambda sl: sl.r)
+        r_next = slots[0].r + float(rng.uniform(0, 10))
+        for sl in slots:
+            if sl.r < r_next:
+                continue
+            if not near_ego(sl.pose):
+                continue
+            if rng.random() < occ:
+                kind = pick(PARKED_MIX, rng)
+                i = W.add_static(kind, at_curb(sl, KINDS[kind].size_mean[0], P.parking_width, rng), "parked")
+                W.parked_xy.append((i, np.array(sl.pose[:2]), sl))
+                r_next = sl.r + W.agents[i].size[1] + float(rng.uniform(0.6, 2.0))
+            else:
+                r_next = sl.r + float(rng.uniform(3.0, 12.0))
+    for pose in site.carpark_slots:
+        if near_ego(pose, 80.0) and rng.random() < 0.6:
+            W.add_static("car", pose, "parked")
+
+
+def add_stopped_truck(W: World, ego_route: int, near_ego: NearEgo, rng) -> None:
+    """A delivery truck stopped in a lane (hazard lights on), cones behind it."""
+    site, cfg, R = W.site, W.cfg, W.R
+    if rng.random() >= cfg.stopped_truck_prob:
+        return
+    ego_lanes = set(site.routes[ego_route].lanes)
+    cands = [i for i, rt in enumerate(site.routes) if rt.entry_arm in "WE" and rt.lanes[0] not in ego_lanes]
+    if not cands:
+        return
+    ri = cands[int(rng.integers(len(cands)))]
+    sr = float(rng.uniform(25.0, max(26.0, site.routes[ri].junction_s[0] - 25.0)))
+    x, y, yaw = R.point(ri, sr)
+    # Double-parked: straddling the lane edge and the parking strip, so traffic
+    # squeezes past it (a swerve) instead of queueing forever.
+    out = site.params.lane_width / 2 + 0.1
+    curb = -site.params.drive_side
+    x, y = x - curb * out * math.sin(yaw), y + curb * out * math.cos(yaw)
+    if near_ego((x, y), 70.0):
+        W.add_static("truck", (x, y, yaw), "stopped")
+        for d in (6.5, 9.0):
+            W.add_static("cone", (x - d * math.cos(yaw), y - d * math.sin(yaw), 0.0), "object")
+
+
+def add_traffic(W: World, rng) -> None:
+    """Through traffic on every inbound lane: vehicles already on the road plus Poisson inflow."""
+    site, cfg, R = W.site, W.cfg, W.R
+    density = float(rng.uniform(*cfg.traffic_density))
+    horizon = cfg.duration_s + 0.5
+    for ri, rt in enumerate(site.routes):
+        side_road = rt.entry_arm in "NS"
+        w = 0.6 if rt.maneuver in ("through", "straight") else 0.2
+        rate = density * w / (4.5 if not side_road else 10.0)  # vehicles per second on this route
+        n_init = rng.poisson(rate * R.length[ri] / 10.0)
+        hold = rt.junction_s[0] - 7.0 if side_road else None
+        for s in np.sort(rng.uniform(0, R.length[ri] * 0.8, n_init)):
+            kind = pick(MOVING_MIX, rng)
+            W.add_mover(kind, ri, float(s), float(rng.uniform(4, 11)), -1e9, lat=float(rng.normal(0, 0.15)),
+                        hold_s=hold if (hold is not None and s < hold) else None)
+        t_arr = -cfg.warmup_s + float(rng.exponential(1 / max(rate, 1e-6)))
+        while t_arr < horizon:
+            kind = pick(MOVING_MIX, rng)
+            W.add_mover(kind, ri, 0.0, float(rng.uniform(7, 11)), t_arr, lat=float(rng.normal(0, 0.15)), hold_s=hold)
+            t_arr += float(rng.exponential(1 / max(rate, 1e-6)))
+
+
+def add_cyclists(W: World, rng) -> None:
+    """Cyclists on the outermost main-road lanes, near the curb."""
+    site, cfg, R = W.site, W.cfg, W.R
+    P = site.params
+    for _ in range(rng.poisson(cfg.cyclist_mean)):
+        ri = sample_route(site, rng, lambda r: r.lane_index == P.lanes_main - 1 and r.entry_arm in "WE"
+                          and r.maneuver in ("through", "straight", "left" if P.drive_side < 0 else "right"))
+        if ri is None:
+            break
+        W.add_mover("bicycle", ri, float(rng.uniform(0, R.length[ri] * 0.6)), 4.0, -1e9,
+                    lat=-P.drive_side * float(rng.uniform(0.5, 0.8)))
+
+
+def add_walkers(W: World, near_ego: NearEgo, rng) -> None:
+    """Pedestrians walking along the walkways, or standing."""
+    site, cfg = W.site, W.cfg
+    for _ in range(rng.poisson(cfg.pedestrians_mean)):
+        line = site.walk_lines[int(rng.integers(len(site.walk_lines)))]
+        a, b = (line[0], line[1]) if rng.random() < 0.5 else (line[1], line[0])
+        u = rng.uniform(0, 1)
+        p0 = a + u * (b - a) + rng.normal(0, 0.5, 2)
+        if not near_ego(p0, 70.0):
+            continue
+        kind = pick(PED_MIX, rng)
+        heading = math.atan2(*(b - a)[::-1])
+        if rng.random() < 0.2:
+            W.add_ped(kind, [0.0], [p0], heading + rng.normal(0, 1.0))
+        else:
+            v = float(rng.uniform(*KINDS[kind].speed))
+            L = float(np.linalg.norm(b - p0))
+            W.add_ped(kind, [-cfg.warmup_s, -cfg.warmup_s + L / v], [p0, b], heading)
+
+
+def add_crossers(W: World, near_ego: NearEgo, rng) -> None:
+    """Pedestrians using the marked crossings, and unplanned crossings from between parked vehicles."""
+    site, cfg = W.site, W.cfg
+    for cr in site.crossings:
+        for _ in range(rng.poisson(cfg.crossers_mean / max(1, len(site.crossings)) * 2)):
+            if not near_ego(cr.a, 80.0):
+                continue
+            a, b = (cr.a, cr.b) if rng.random() < 0.5 else (cr.b, cr.a)
+            plan_crossing(W, a, b, float(rng.uniform(-2.0, cfg.duration_s)), rng)
+    for _ in range(rng.poisson(cfg.jaywalkers_mean)):
+        if not W.parked_xy:
+            break
+        _, xy, sl = W.parked_xy[int(rng.integers(len(W.parked_xy)))]
+        a, b = curb_to_curb(site, sl, ahead=float(rng.choice([-1.0, 1.0])))
+        plan_crossing(W, a, b, float(rng.uniform(0.0, cfg.duration_s)), rng)
