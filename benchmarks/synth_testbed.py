@@ -1,0 +1,97 @@
+"""What the synthetic test bed contains: issue 13's statistics and Table II's gap by agent class.
+
+    .venv/bin/python benchmarks/synth_testbed.py --data /tmp/synth/s100 [--scenes 100 --seed 0]
+        [--cache /tmp/synth/s100.zarr] [--out /tmp/synth/s100-testbed.json]
+
+Writes the dataset (`bivo synth`) and its cache (`bivo preprocess`) where they do not exist yet,
+then measures (1) `bivo.data.synth.statistics.dataset_statistics` on the tables and (2) on the
+cache, the open-loop replay of Oracle and Occlusion agnostic over ALL scenes (the critical
+share, overall and per split) and the Agnostic-to-Oracle gap in critical scenes by agent
+class (`bivo.plan.gap_by_class`), over all critical scenes and over the test split's. No
+trained model is needed. Prints one JSON object (also written to --out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True, help="synthetic dataset root (made if missing)")
+    ap.add_argument("--scenes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache", default=None, help="its cache (default: DATA.zarr; made if missing)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default=None, help="JSON file for the results (default: DATA-testbed.json)")
+    args = ap.parse_args()
+    data = Path(args.data)
+    cache_path = Path(args.cache or f"{data}.zarr")
+    res: dict = {"data": str(data), "cache": str(cache_path)}
+    t0 = time.perf_counter()
+    if not data.exists():
+        from bivo.data.synth.dataset import SynthConfig, synthesize
+
+        synthesize(data, SynthConfig(scenes=args.scenes, seed=args.seed), workers=args.workers, progress=False)
+        res["synth_s"] = time.perf_counter() - t0
+    from bivo.data.synth.statistics import dataset_statistics
+
+    t0 = time.perf_counter()
+    res["statistics"] = dataset_statistics(data)
+    res["statistics_s"] = time.perf_counter() - t0
+    if not cache_path.exists():
+        from bivo.data.preprocess import preprocess
+
+        t0 = time.perf_counter()
+        preprocess(data, "v1.0-trainval", cache_path, workers=args.workers, progress=False)
+        res["preprocess_s"] = time.perf_counter() - t0
+    res.update(replay_statistics(cache_path))
+    text = json.dumps(res, indent=2)
+    Path(args.out or f"{data}-testbed.json").write_text(text + "\n")
+    print(text)
+
+
+def replay_statistics(cache_path: Path) -> dict:
+    """Critical share (all scenes, per split) and the gap by class in critical scenes."""
+    import torch
+
+    from bivo.data.cache import open_cache
+    from bivo.plan.gap_by_class import class_methods, decompose
+    from bivo.plan.methods import split_scene_rows
+    from bivo.plan.planner import Planner
+    from bivo.plan.replay import LoggedScenes, ReplayConfig, critical_scenes, ordered_methods, run_open_loop
+
+    cache = open_cache(cache_path)
+    cfg = ReplayConfig()
+    planner = Planner()
+    splits = split_scene_rows(cache.scene_splits)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        base = run_open_loop(LoggedScenes(cache, splits["all"], read_fused=False), ordered_methods([]), planner, cfg)
+    crit = critical_scenes(base, cfg.critical_tol)
+    out: dict = {"critical": {}}
+    for name, rows in splits.items():
+        rows = np.asarray(rows)
+        n_crit = int(np.isin(rows, crit).sum())
+        out["critical"][name] = {"scenes": int(len(rows)), "critical_scenes": n_crit,
+                                 "critical_share": n_crit / len(rows) if len(rows) else float("nan")}
+    methods = ordered_methods(class_methods(list(cache.attrs["category_names"])))
+    with torch.no_grad():
+        ol = run_open_loop(LoggedScenes(cache, crit, read_fused=False), methods, planner, cfg)
+    out["gap_by_class"] = {}
+    for name in ("all", "test"):
+        keep = np.isin(ol.scenes, splits[name])
+        hs = {m: v[keep] for m, v in ol.hindsight.items()}
+        out["gap_by_class"][name] = {"scenes": int(np.isin(crit, splits[name]).sum()),
+                                     **decompose(hs, methods[0].name, methods[1].name)} if keep.any() else {}
+    out["replay_s"] = time.perf_counter() - t0
+    return out
+
+
+if __name__ == "__main__":
+    main()
