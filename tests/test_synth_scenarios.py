@@ -71,8 +71,8 @@ def test_planted_hazards_make_the_ego_brake(scenes):
     hard_crit, hard_other = [], []
     for sc in scenes:
         acc = np.diff(sc.ego_speed) / np.diff(sc.times)
-        (hard_crit if sc.critical else hard_other).append(acc.min() < -2.0)
-    assert sum(1 for sc in scenes if sc.critical) >= 5
+        (hard_crit if sc.hazard else hard_other).append(acc.min() < -2.0)
+    assert sum(1 for sc in scenes if sc.hazard) >= 5
     assert np.mean(hard_crit) > np.mean(hard_other)
     assert np.mean(hard_crit) > 0.4
 
@@ -119,8 +119,8 @@ def test_motion_is_physically_plausible(scenes):
                 assert v.max() < 20.0 and np.abs(acc).max() < 8.5
                 if a.kind != "bicycle":
                     assert np.abs(yaw_rate[v[1:] > 1.0]).max(initial=0) < 1.3
-            elif a.role == "ped":
-                assert v.max() < 2.5
+            elif a.role == "ped":  # scripted: pedestrians, and cyclists crossing the road
+                assert v.max() < (2.5 if a.category.startswith("human.") else 6.5)
             else:
                 assert v.max() == 0.0
         ego_acc = np.diff(sc.ego_speed) / np.diff(sc.times)

@@ -62,6 +62,7 @@ KINDS = {
     "wheelchair": Kind("human.pedestrian.wheelchair", (0.7, 1.1, 1.3), (0.05, 0.08, 0.08), (0.8, 1.2)),
     "barrier": Kind("movable_object.barrier", (2.4, 0.5, 1.0), (0.3, 0.06, 0.1)),
     "cone": Kind("movable_object.trafficcone", (0.42, 0.42, 0.95), (0.04, 0.04, 0.08)),
+    "bin": Kind("movable_object.pushable_pullable", (0.6, 0.7, 1.1), (0.1, 0.1, 0.1)),
 }
 
 # Mixes by role: (kind, weight).

@@ -32,6 +32,7 @@ from bivo.data.paths import check_parent_writable
 from bivo.errors import BivoError
 
 from .agents import ATTRIBUTES, CATEGORIES, VISIBILITY
+from .annotate import annotated_keyframes, sensor_view
 from .mapjson import MAP_NAMES, build_map, map_json, render_prior
 from .scenarios import ScenarioConfig, Scene, simulate_scene
 from .tokens import make_token
@@ -146,11 +147,9 @@ def _scene_records(job: _SceneJob) -> dict:
     cat_tok = {name: make_token(seed, "category", name) for name, _ in CATEGORIES}
     attr_tok = {name: make_token(seed, "attribute", name) for name, _ in ATTRIBUTES}
     anns, insts, predict = [], [], []
+    view, keep_all = _annotation(scene, cfg, rng)
     for ai, a in enumerate(scene.agents):
-        d = np.hypot(a.xy[:, 0] - scene.ego[:, 0], a.xy[:, 1] - scene.ego[:, 1])
-        keep = a.present & (d < cfg.annotation_range_m)
-        far = d > cfg.dropout_range_m
-        keep &= ~(far & (rng.random(K) < cfg.dropout_prob))
+        keep = keep_all[ai]
         ks = np.nonzero(keep)[0]
         if len(ks) == 0:
             continue
@@ -158,16 +157,17 @@ def _scene_records(job: _SceneJob) -> dict:
         atoks = [tok("ann", ai, int(k)) for k in ks]
         for j, k in enumerate(ks):
             w, l, h = a.size
-            vis = "4" if d[k] < 20 else "3" if d[k] < 35 else "2" if d[k] < 50 else "1"
             attr = _attribute(a.role, a.kind, float(a.speed[k]))
             anns.append({
                 "token": atoks[j], "sample_token": tok("sample", int(k)), "instance_token": it,
-                "visibility_token": vis, "attribute_tokens": [attr_tok[attr]] if attr else [],
+                "visibility_token": str(int(view.visibility[ai, k])),
+                "attribute_tokens": [attr_tok[attr]] if attr else [],
                 "translation": [round(float(a.xy[k, 0]), 4), round(float(a.xy[k, 1]), 4), round(h / 2, 3)],
                 "size": [round(w, 3), round(l, 3), round(h, 3)], "rotation": _quat(float(a.yaw[k])),
                 "prev": atoks[j - 1] if j else "", "next": atoks[j + 1] if j < len(ks) - 1 else "",
-                "num_lidar_pts": int(max(0, round(3000.0 / (1.0 + (d[k] / 6.0) ** 2)))),
-                "num_radar_pts": int(d[k] < 60 and a.role != "ped"),
+                "num_lidar_pts": int(view.num_lidar_pts[ai, k]),
+                "num_radar_pts": int(view.distance[ai, k] < 60 and a.role != "ped"
+                                     and view.visible_fraction[ai, k] > 0),
             })
         insts.append({"token": it, "category_token": cat_tok[a.category], "nbr_annotations": len(ks),
                       "first_annotation_token": atoks[0], "last_annotation_token": atoks[-1]})
@@ -183,8 +183,20 @@ def _scene_records(job: _SceneJob) -> dict:
                  "name": job.name, "description": description}
     return {"scene": [scene_rec], "sample": samples, "sample_data": sdata, "ego_pose": poses,
             "sample_annotation": anns, "instance": insts, "predict": predict,
-            "stats": {"critical": scene.critical, "cue_events": scene.cue_events, "agents": len(insts),
+            "stats": {"hazard": scene.hazard, "cue_events": scene.cue_events, "agents": len(insts),
                       "annotations": len(anns), "site": site.name}}
+
+
+def _annotation(scene: Scene, cfg: ScenarioConfig, rng: np.random.Generator):
+    """The sensor cast of the scene's agents and the keyframes each is annotated at ([A, K])."""
+    A, K = len(scene.agents), len(scene.times)
+    xy = np.array([a.xy for a in scene.agents]).reshape(A, K, 2)
+    yaw = np.array([a.yaw for a in scene.agents]).reshape(A, K)
+    size = np.array([a.size for a in scene.agents]).reshape(A, 3)
+    present = np.array([a.present for a in scene.agents]).reshape(A, K)
+    view = sensor_view(scene.ego, xy, yaw, size, present, cfg.annotation_range_m)
+    keep = annotated_keyframes(view, present, cfg.annotation_range_m, cfg.dropout_range_m, cfg.dropout_prob, rng)
+    return view, keep
 
 
 def _describe(scene: Scene) -> str:
@@ -196,8 +208,8 @@ def _describe(scene: Scene) -> str:
         parts.append("stopped truck")
     if "ped" in kinds:
         parts.append("peds")
-    if scene.critical:
-        parts.append(scene.critical.replace("_", " "))
+    if scene.hazard:
+        parts.append(scene.hazard.replace("+", " with ") + " hazard")
     return ", ".join(parts)
 
 
@@ -338,8 +350,8 @@ def _write_scenes(root: Path, tables: Path, cfg: SynthConfig, names: list[tuple[
     streamed = ["scene", "sample", "sample_data", "ego_pose", "sample_annotation", "instance"]
     writers = {t: _JsonArray(tables / f"{t}.json") for t in streamed}
     predict: dict[str, list[str]] = {}
-    stats = {"critical_scenes": 0, "cue_events": 0, "annotations": 0, "instances": 0,
-             "critical_kinds": {}}
+    stats = {"hazard_scenes": 0, "cue_events": 0, "annotations": 0, "instances": 0,
+             "hazard_kinds": {}}
     try:
         results = pool.imap(_scene_records, jobs, chunksize=1) if pool else map(_scene_records, jobs)
         bar = tqdm(results, total=len(jobs), desc="bivo synth", unit="scene", disable=not progress)
@@ -348,9 +360,9 @@ def _write_scenes(root: Path, tables: Path, cfg: SynthConfig, names: list[tuple[
                 writers[t].extend(rec[t])
             predict[job.name] = rec["predict"]
             s = rec["stats"]
-            stats["critical_scenes"] += bool(s["critical"])
-            if s["critical"]:
-                stats["critical_kinds"][s["critical"]] = stats["critical_kinds"].get(s["critical"], 0) + 1
+            stats["hazard_scenes"] += bool(s["hazard"])
+            if s["hazard"]:
+                stats["hazard_kinds"][s["hazard"]] = stats["hazard_kinds"].get(s["hazard"], 0) + 1
             stats["cue_events"] += s["cue_events"]
             stats["annotations"] += s["annotations"]
             stats["instances"] += s["agents"]

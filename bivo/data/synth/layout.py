@@ -41,6 +41,9 @@ class SiteParams:
     half_length: float = 150.0  # arm length from the site centre
     drive_side: int = 1  # +1 right-hand traffic, -1 left-hand traffic
     carpark: bool = True
+    # Curbs (arm, side of the arm's centre line: +1 left, -1 right) where parking is allowed;
+    # None: every curb.
+    parking_curbs: tuple[tuple[str, int], ...] | None = None
 
 
 @dataclass
@@ -467,6 +470,8 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
     parking: list[ParkingSlot] = []
     for a in arms:
         for side in (-1, 1):
+            if P.parking_curbs is not None and (a, side) not in P.parking_curbs:
+                continue
             q = side * (n_of[a] * w + P.parking_width / 2)
             # Vehicles park facing the traffic of the adjacent lanes.
             outbound_side = (side == -ds)

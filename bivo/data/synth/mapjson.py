@@ -35,9 +35,15 @@ class SynthMap:
 # Lanes per direction on each map's arterial, and its heading on the canvas (rad).
 ARTERIAL = {"singapore-onenorth": (1, 0.35), "singapore-hollandvillage": (1, -0.6),
             "singapore-queenstown": (2, 1.1), "boston-seaport": (2, 0.25)}
+# Probability that a curb allows parking, on the arterial and on side roads. Singapore's
+# arterials mostly have none (parking is in car parks; Holland Village has some street
+# parking), Boston Seaport's streets often have metered curb parking.
+CURB_PARKING = {"singapore-onenorth": (0.15, 0.45), "singapore-hollandvillage": (0.3, 0.6),
+                "singapore-queenstown": (0.1, 0.45), "boston-seaport": (0.55, 0.75)}
 
 
-def site_params_for(map_name: str, rng: np.random.Generator) -> list[SiteParams]:
+def site_params_for(map_name: str, rng: np.random.Generator,
+                    park_rng: np.random.Generator | None = None) -> list[SiteParams]:
     """Six sites per map along one arterial: two of each kind, in a seeded order.
 
     Every site shares the arterial's lane count and widths, so that its lanes join the next
@@ -52,11 +58,16 @@ def site_params_for(map_name: str, rng: np.random.Generator) -> list[SiteParams]
     kinds = ["cross", "cross", "t_junction", "t_junction", "straight", "straight"]
     order = rng.permutation(len(kinds))
     out = []
+    # Curb parking from its own stream, so that the road geometry does not depend on it.
+    park_rng = park_rng or np.random.default_rng([MAP_NAMES.index(map_name), 17])
+    p_main, p_side = CURB_PARKING[map_name]
     for i in order:
         kind = kinds[int(i)]
+        curbs = tuple((a, side) for a in "WENS" for side in (-1, 1)
+                      if park_rng.random() < (p_main if a in "WE" else p_side))
         out.append(SiteParams(kind=kind, lanes_main=n_main, lanes_side=int(rng.integers(1, 3)),
                               lane_width=lane_w, parking_width=park_w, walkway_width=walk_w,
-                              drive_side=ds, carpark=bool(rng.random() < 0.6)))
+                              drive_side=ds, carpark=bool(rng.random() < 0.6), parking_curbs=curbs))
     return out
 
 
@@ -68,7 +79,7 @@ def build_map(map_name: str, seed: int) -> SynthMap:
     positive, as on the real nuScenes canvases.
     """
     rng = np.random.default_rng([seed, MAP_NAMES.index(map_name), 7919])
-    params = site_params_for(map_name, rng)
+    params = site_params_for(map_name, rng, np.random.default_rng([seed, MAP_NAMES.index(map_name), 7919, 17]))
     heading = ARTERIAL[map_name][1]
     u = np.array([math.cos(heading), math.sin(heading)])
     spacing = 2 * params[0].half_length

@@ -14,7 +14,7 @@ import numpy as np
 
 from .agents import KINDS, MOVING_MIX, PARKED_MIX, PED_MIX, pick
 from .layout import Site
-from .world import World
+from .world import Mover, World
 
 NearEgo = Callable[..., bool]
 
@@ -129,11 +129,13 @@ def add_traffic(W: World, rng) -> None:
         for s in np.sort(rng.uniform(0, R.length[ri] * 0.8, n_init)):
             kind = pick(MOVING_MIX, rng)
             W.add_mover(kind, ri, float(s), float(rng.uniform(4, 11)), -1e9, lat=float(rng.normal(0, 0.15)),
-                        hold_s=hold if (hold is not None and s < hold) else None)
+                        hold_s=hold if (hold is not None and s < hold) else None,
+                        courteous=bool(rng.random() < cfg.courtesy_prob))
         t_arr = -cfg.warmup_s + float(rng.exponential(1 / max(rate, 1e-6)))
         while t_arr < horizon:
             kind = pick(MOVING_MIX, rng)
-            W.add_mover(kind, ri, 0.0, float(rng.uniform(7, 11)), t_arr, lat=float(rng.normal(0, 0.15)), hold_s=hold)
+            W.add_mover(kind, ri, 0.0, float(rng.uniform(7, 11)), t_arr, lat=float(rng.normal(0, 0.15)), hold_s=hold,
+                        courteous=bool(rng.random() < cfg.courtesy_prob))
             t_arr += float(rng.exponential(1 / max(rate, 1e-6)))
 
 
@@ -185,3 +187,109 @@ def add_crossers(W: World, near_ego: NearEgo, rng) -> None:
         _, xy, sl = W.parked_xy[int(rng.integers(len(W.parked_xy)))]
         a, b = curb_to_curb(site, sl, ahead=float(rng.choice([-1.0, 1.0])))
         plan_crossing(W, a, b, float(rng.uniform(0.0, cfg.duration_s)), rng)
+
+
+def road_inward(site: Site, xy) -> np.ndarray:
+    """World unit vector from a point beside a road (a walkway, a curb) toward that road's centre line."""
+    c, s = math.cos(site.pose[2]), math.sin(site.pose[2])
+    dx, dy = xy[0] - site.pose[0], xy[1] - site.pose[1]
+    lx, ly = c * dx + s * dy, -s * dx + c * dy
+    P = site.params
+    beyond_main = abs(ly) > P.lanes_main * P.lane_width + P.parking_width + P.walkway_width + 0.5
+    local = (-math.copysign(1.0, lx), 0.0) if P.kind != "straight" and beyond_main else (0.0, -math.copysign(1.0, ly))
+    return np.array([c * local[0] - s * local[1], s * local[0] + c * local[1]])
+
+
+def add_leavers(W: World, near_ego: NearEgo, rng) -> None:
+    """Parked cars that pull out of their place during the scene (drivers behind may let them out)."""
+    cfg = W.cfg
+    cands = [e for e in W.parked_xy if W.agents[e[0]].kind in ("car", "van") and near_ego(e[1], 60.0)]
+    for _ in range(rng.poisson(cfg.leavers_mean)):
+        if not cands:
+            return
+        entry = cands.pop(int(rng.integers(len(cands))))
+        leave_t = float(rng.uniform(-1.0, cfg.duration_s - 4.0))
+        if convert_to_leaver(W, entry, leave_t) is not None:
+            W.parked_xy.remove(entry)
+
+
+def convert_to_leaver(W: World, entry, leave_t: float, **behaviour) -> int | None:
+    """Turns a parked vehicle (an entry of ``W.parked_xy``) into a mover that leaves at leave_t (s).
+
+    Its route is the lane next to its curb in its own heading; returns the mover's agent index
+    (None where no route runs beside it).
+    """
+    i, xy, sl = entry
+    a = W.agents[i]
+    pose = (a.xy[0, 0], a.xy[0, 1], a.yaw[0])
+    best, best_d = None, 5.0
+    for ri in range(len(W.site.routes)):
+        s = W.R.s_of(ri, pose[:2])
+        x, y, yaw = W.R.point(ri, s)
+        if abs(math.remainder(yaw - pose[2], 2 * math.pi)) > 0.3 or s < 2.0 or s > W.R.length[ri] - 30.0:
+            continue
+        d = math.hypot(pose[0] - x, pose[1] - y)
+        through = W.site.routes[ri].maneuver in ("through", "straight")
+        if d < best_d - 0.2 or (abs(d - best_d) <= 0.2 and through):
+            best, best_d = (ri, s, x, y, yaw), d
+    if best is None:
+        return None
+    ri, s, x, y, yaw = best
+    lat0 = -math.sin(yaw) * (pose[0] - x) + math.cos(yaw) * (pose[1] - y)
+    k = KINDS[a.kind]
+    T = len(W.t)
+    a.role = "mover"
+    a.xy, a.yaw, a.speed, a.present = np.zeros((T, 2)), np.zeros(T), np.zeros(T), np.zeros(T, bool)
+    W.movers.append(Mover(ri, s, 0.0, float(W.rng.uniform(*k.speed)), k.accel, k.decel, 0.0, 0.0, -1e9, agent=i,
+                           lat0=lat0, leave_t=leave_t, **behaviour))
+    return i
+
+
+def add_bus_stop(W: World, ego_route: int, near_ego: NearEgo, rng) -> None:
+    """A bus that stops in the curb lane for 8-15 s; traffic behind it queues."""
+    site, cfg, R = W.site, W.cfg, W.R
+    if rng.random() >= cfg.bus_stop_prob:
+        return
+    P = site.params
+    ri = sample_route(site, rng, lambda r: r.entry_arm in "WE" and r.lane_index == P.lanes_main - 1
+                      and r.maneuver in ("through", "straight"))
+    if ri is None:
+        return
+    rt = site.routes[ri]
+    lo, hi = 30.0, max(31.0, rt.junction_s[0] - 20.0)
+    if rng.random() < 0.5 and rt.junction_s[1] + 25.0 < R.length[ri] - 40.0:
+        lo, hi = rt.junction_s[1] + 25.0, R.length[ri] - 40.0
+    s_stop = float(rng.uniform(lo, hi))
+    if not near_ego(R.point(ri, s_stop)[:2], 70.0):
+        return
+    v = 8.0
+    t_arrive = float(rng.uniform(-3.0, cfg.duration_s - 6.0))
+    s0 = s_stop - v * (t_arrive + cfg.warmup_s)
+    spawn = -1e9 if s0 >= 0 else t_arrive - s_stop / v
+    W.add_mover("bus", ri, max(s0, 0.0), v, spawn, hold_s=s_stop, dwell_s=float(rng.uniform(8.0, 15.0)))
+
+
+def add_roadworks(W: World, near_ego: NearEgo, rng) -> None:
+    """Barriers and cones along a stretch of walkway (road works), and bins on the walkways."""
+    site, cfg = W.site, W.cfg
+    if rng.random() < cfg.roadworks_prob:
+        line = site.walk_lines[int(rng.integers(len(site.walk_lines)))]
+        a, b = line[0], line[1]
+        L = float(np.linalg.norm(b - a))
+        u = (b - a) / max(L, 1e-6)
+        inward = road_inward(site, a)
+        n = int(rng.integers(5, 15))
+        start = float(rng.uniform(0.0, max(L - n * 2.6, 1.0)))
+        heading = math.atan2(u[1], u[0])
+        p0 = a + start * u + inward * (site.params.walkway_width / 2 - 0.5)
+        if near_ego(p0, 60.0):
+            for j in range(n):
+                W.add_static("barrier", (*(p0 + j * 2.6 * u), heading + math.pi / 2), "object")
+            for j in range(0, n + 1, 3):
+                W.add_static("cone", (*(p0 + (j * 2.6 - 1.3) * u + 0.6 * inward), 0.0), "object")
+    for _ in range(rng.poisson(cfg.street_objects_mean)):
+        line = site.walk_lines[int(rng.integers(len(site.walk_lines)))]
+        p = line[0] + float(rng.uniform(0, 1)) * (line[1] - line[0])
+        p = p - road_inward(site, p) * (site.params.walkway_width / 2 - 0.4)
+        if near_ego(p, 70.0):
+            W.add_static("bin", (p[0], p[1], float(rng.uniform(-math.pi, math.pi))), "object")

@@ -12,12 +12,12 @@ from the scene's first keyframe.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import population as pop
-from .hazards import plant_critical, plant_cue
+from .hazards import hazard_holds, plant_cue, plant_hazard
 from .layout import Site
 from .world import AgentTrack, Mover, World
 
@@ -34,7 +34,8 @@ class ScenarioConfig:
     annotation_range_m: float = 65.0  # agents farther from the ego are not annotated
     dropout_range_m: float = 40.0  # beyond this, annotations drop out at random (track gaps)
     dropout_prob: float = 0.08
-    critical_fraction: float = 0.35  # scenes with a planted occlusion-critical event for the ego
+    hazard_fraction: float = 0.3  # scenes with a planted hazard for the ego (hazards.py)
+    witness_share: float = 0.75  # planted hazards with a planted witness; the rest have none
     cue_events_mean: float = 1.2  # planted pedestrians crossing ahead of another driver
     traffic_density: tuple[float, float] = (0.5, 1.3)  # multiplies vehicle inflow, per scene
     parked_occupancy: tuple[float, float] = (0.2, 0.7)  # fraction of curb taken by parked vehicles
@@ -43,6 +44,11 @@ class ScenarioConfig:
     jaywalkers_mean: float = 0.8  # unplanned crossings away from crossings
     stopped_truck_prob: float = 0.3  # a delivery truck stopped in a lane
     cyclist_mean: float = 1.0
+    leavers_mean: float = 0.8  # parked cars pulling out of their place near the ego's route
+    courtesy_prob: float = 0.5  # drivers who stop to let a car out of its parking place
+    bus_stop_prob: float = 0.3  # a bus stopping in the curb lane for 8-15 s
+    roadworks_prob: float = 0.35  # a stretch of walkway behind barriers and cones
+    street_objects_mean: float = 3.0  # bins and other pushable objects on the walkways
     ego_speed: tuple[float, float] = (8.0, 12.5)  # desired ego speed, m/s (29-45 km/h)
 
     @property
@@ -59,8 +65,9 @@ class Scene:
     ego: np.ndarray  # [K, 3] x, y, yaw
     ego_speed: np.ndarray  # [K]
     agents: list[AgentTrack]  # arrays sampled at keyframes
-    critical: str  # "" or the kind of planted event
+    hazard: str  # "" or the kind of planted hazard ("ped", "pullout", "+witness" when witnessed)
     cue_events: int
+    hazard_info: dict = field(default_factory=dict)  # its times (s): enters the ego's lane, the witness reacts
 
 
 def simulate_scene(site: Site, cfg: ScenarioConfig, rng: np.random.Generator) -> Scene:
@@ -82,28 +89,53 @@ def simulate_scene(site: Site, cfg: ScenarioConfig, rng: np.random.Generator) ->
         return float(np.min(np.hypot(ego_xy[:, 0] - xy[0], ego_xy[:, 1] - xy[1]))) < d
 
     pop.add_parked(W, near_ego, rng)
+    pop.add_leavers(W, near_ego, rng)
     pop.add_stopped_truck(W, ego_route, near_ego, rng)
+    pop.add_bus_stop(W, ego_route, near_ego, rng)
     pop.add_traffic(W, rng)
     pop.add_cyclists(W, rng)
     pop.add_walkers(W, near_ego, rng)
     pop.add_crossers(W, near_ego, rng)
+    pop.add_roadworks(W, near_ego, rng)
 
-    # First pass: free motion, to time the planted events.
-    critical = ""
+    # First pass: free motion, to time the planted events. A scene with a hazard gets no cue
+    # crossings (the ego would react to them and miss the hazard's timing).
+    hazard = ""
     cue_events = 0
-    want_critical = rng.random() < cfg.critical_fraction
-    n_cues = int(rng.poisson(cfg.cue_events_mean))
-    if want_critical or n_cues:
-        ego_first = W.simulate(ego)
-        if want_critical:
-            critical = plant_critical(W, ego, ego_first, rng)
-        for _ in range(n_cues):
-            cue_events += int(plant_cue(W, ego_first, rng))
+    want_hazard = rng.random() < cfg.hazard_fraction
+    n_cues = 0 if want_hazard else int(rng.poisson(cfg.cue_events_mean))
     ego_sim = W.simulate(ego)
-    return _sample_keyframes(W, ego_sim, critical, cue_events)
+    if want_hazard:
+        hazard, ego_sim = _plant_checked(W, ego, ego_sim, rng)
+    for _ in range(n_cues):
+        cue_events += int(plant_cue(W, ego_sim, rng))
+    if cue_events or (want_hazard and not hazard):
+        ego_sim = W.simulate(ego)
+    return _sample_keyframes(W, ego_sim, hazard, cue_events)
 
 
-def _sample_keyframes(W: World, ego_sim: np.ndarray, critical: str, cue_events: int) -> Scene:
+def _plant_checked(W: World, ego: Mover, ego_first: np.ndarray, rng, tries: int = 3) -> tuple[str, np.ndarray]:
+    """Plants a hazard and simulates the scene with it; one that does not come out as planned
+    (:func:`~.hazards.hazard_holds`) is taken back and another place is tried, up to `tries` times.
+
+    Returns the hazard's kind ("" if none held) and the ego's track of the last pass.
+    """
+    ego_sim = ego_first
+    witness = bool(rng.random() < W.cfg.witness_share)  # drawn once: the share holds among planted hazards
+    for _ in range(tries):
+        snap = W.checkpoint()
+        kind = plant_hazard(W, ego, ego_first, rng, witness)
+        if not kind:
+            W.rollback(snap)
+            return "", ego_sim
+        ego_sim = W.simulate(ego)
+        if hazard_holds(W, ego_sim):
+            return kind, ego_sim
+        W.rollback(snap)
+    return "", ego_sim
+
+
+def _sample_keyframes(W: World, ego_sim: np.ndarray, hazard: str, cue_events: int) -> Scene:
     cfg, rng, t = W.cfg, W.rng, W.t
     K = cfg.n_keyframes
     times = np.arange(K) * cfg.keyframe_dt_s + rng.uniform(-cfg.keyframe_jitter_s, cfg.keyframe_jitter_s, K)
@@ -122,5 +154,6 @@ def _sample_keyframes(W: World, ego_sim: np.ndarray, critical: str, cue_events: 
         xy = interp(a.xy)
         yaw = np.interp(times, t, np.unwrap(a.yaw))
         speed = np.interp(times, t, a.speed)
-        out.append(AgentTrack(a.kind, a.category, a.size, a.role, xy=xy, yaw=yaw, speed=speed, present=present))
-    return Scene(W.site, times, ego[:, :3], ego[:, 3], out, critical, cue_events)
+        out.append(AgentTrack(a.kind, a.category, a.size, a.role, xy=xy, yaw=yaw, speed=speed, present=present,
+                              tag=a.tag))
+    return Scene(W.site, times, ego[:, :3], ego[:, 3], out, hazard, cue_events, dict(W.hazard_info))
