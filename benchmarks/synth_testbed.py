@@ -29,6 +29,7 @@ def main() -> None:
     ap.add_argument("--cache", default=None, help="its cache (default: DATA.zarr; made if missing)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="JSON file for the results (default: DATA-testbed.json)")
+    ap.add_argument("--no-gap", action="store_true", help="only the critical share (no per-class replay)")
     args = ap.parse_args()
     data = Path(args.data)
     cache_path = Path(args.cache or f"{data}.zarr")
@@ -50,13 +51,13 @@ def main() -> None:
         t0 = time.perf_counter()
         preprocess(data, "v1.0-trainval", cache_path, workers=args.workers, progress=False)
         res["preprocess_s"] = time.perf_counter() - t0
-    res.update(replay_statistics(cache_path))
+    res.update(replay_statistics(cache_path, gap=not args.no_gap))
     text = json.dumps(res, indent=2)
     Path(args.out or f"{data}-testbed.json").write_text(text + "\n")
     print(text)
 
 
-def replay_statistics(cache_path: Path) -> dict:
+def replay_statistics(cache_path: Path, gap: bool = True) -> dict:
     """Critical share (all scenes, per split) and the gap by class in critical scenes."""
     import torch
 
@@ -80,6 +81,9 @@ def replay_statistics(cache_path: Path) -> dict:
         n_crit = int(np.isin(rows, crit).sum())
         out["critical"][name] = {"scenes": int(len(rows)), "critical_scenes": n_crit,
                                  "critical_share": n_crit / len(rows) if len(rows) else float("nan")}
+    out["replay_s"] = time.perf_counter() - t0
+    if not gap:
+        return out
     methods = ordered_methods(class_methods(list(cache.attrs["category_names"])))
     with torch.no_grad():
         ol = run_open_loop(LoggedScenes(cache, crit, read_fused=False), methods, planner, cfg)

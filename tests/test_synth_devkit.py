@@ -94,6 +94,17 @@ def test_predict_helper_past_and_future_match_annotations(nusc, synth_root):
         assert v == pytest.approx(expect, rel=1e-6)
 
 
+def test_category_indices_are_the_official_lidarseg_ones(nusc):
+    """`index` is nuScenes-lidarseg's class index, which the devkit's colour map lists in order."""
+    from nuscenes.utils.color_map import get_colormap
+
+    official = {name: i for i, name in enumerate(get_colormap())}  # "noise" is 0
+    assert len(nusc.category) == 23
+    for cat in nusc.category:
+        assert cat["index"] == official[cat["name"]], cat["name"]
+    assert {c["name"]: c["index"] for c in nusc.category}["vehicle.car"] == 17  # as in v1.0-trainval
+
+
 def test_official_scene_splits_apply(nusc):
     splits = create_splits_scenes()
     names = [s["name"] for s in nusc.scene]

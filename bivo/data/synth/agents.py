@@ -10,6 +10,20 @@ from bivo.data.categories import NUSCENES_CATEGORIES
 
 CATEGORIES = NUSCENES_CATEGORIES
 
+# The `index` of each category record in the official v1.0 tables: its class index in
+# nuScenes-lidarseg (0 is "noise"; flat.*, static.* and vehicle.ego, 24-31, have no box category).
+# Devkit code that colours or maps classes reads it (`NuScenes.lidarseg_name2idx_mapping`).
+LIDARSEG_INDEX: dict[str, int] = {
+    "animal": 1, "human.pedestrian.adult": 2, "human.pedestrian.child": 3,
+    "human.pedestrian.construction_worker": 4, "human.pedestrian.personal_mobility": 5,
+    "human.pedestrian.police_officer": 6, "human.pedestrian.stroller": 7, "human.pedestrian.wheelchair": 8,
+    "movable_object.barrier": 9, "movable_object.debris": 10, "movable_object.pushable_pullable": 11,
+    "movable_object.trafficcone": 12, "static_object.bicycle_rack": 13, "vehicle.bicycle": 14,
+    "vehicle.bus.bendy": 15, "vehicle.bus.rigid": 16, "vehicle.car": 17, "vehicle.construction": 18,
+    "vehicle.emergency.ambulance": 19, "vehicle.emergency.police": 20, "vehicle.motorcycle": 21,
+    "vehicle.trailer": 22, "vehicle.truck": 23,
+}
+
 ATTRIBUTES: list[tuple[str, str]] = [
     ("vehicle.moving", "Vehicle is moving."),
     ("vehicle.stopped", "Vehicle, with a driver/rider in/on it, is currently stationary but has an intent to move."),
@@ -51,6 +65,8 @@ KINDS = {
     "van": Kind("vehicle.car", (2.05, 5.3, 2.2), (0.06, 0.3, 0.15), (7.5, 12.5), 1.4, 2.3),
     "truck": Kind("vehicle.truck", (2.5, 7.8, 3.1), (0.12, 1.3, 0.3), (6.5, 11.0), 1.0, 2.0),
     "bus": Kind("vehicle.bus.rigid", (2.9, 11.5, 3.4), (0.06, 0.6, 0.15), (6.0, 10.0), 0.9, 1.8),
+    "pickup": Kind("vehicle.truck", (2.05, 5.5, 1.95), (0.08, 0.3, 0.12), (8.0, 13.5), 1.5, 2.5),
+    "trailer": Kind("vehicle.trailer", (2.5, 9.5, 3.6), (0.1, 1.5, 0.3)),
     "construction": Kind("vehicle.construction", (2.8, 6.5, 3.0), (0.2, 0.8, 0.3)),
     "police": Kind("vehicle.emergency.police", (2.0, 4.9, 1.6), (0.05, 0.2, 0.1), (9.0, 14.0), 1.8, 2.5),
     "motorcycle": Kind("vehicle.motorcycle", (0.8, 2.1, 1.5), (0.08, 0.15, 0.1), (9.0, 15.0), 2.2, 3.0),
@@ -65,10 +81,13 @@ KINDS = {
     "bin": Kind("movable_object.pushable_pullable", (0.6, 0.7, 1.1), (0.1, 0.1, 0.1)),
 }
 
-# Mixes by role: (kind, weight).
-PARKED_MIX = [("car", 0.72), ("van", 0.14), ("truck", 0.10), ("bus", 0.02), ("construction", 0.02)]
-MOVING_MIX = [("car", 0.78), ("van", 0.07), ("truck", 0.06), ("bus", 0.04), ("motorcycle", 0.03), ("police", 0.02)]
-PED_MIX = [("adult", 0.86), ("child", 0.06), ("worker", 0.03), ("stroller", 0.03), ("wheelchair", 0.02)]
+# Mixes by role: (kind, weight), near nuScenes trainval's category counts (trucks, pickups
+# included, ~18% of cars; adults 94% of pedestrians, construction workers 4%).
+PARKED_MIX = [("car", 0.64), ("van", 0.12), ("pickup", 0.09), ("truck", 0.08), ("trailer", 0.03), ("bus", 0.01),
+              ("construction", 0.03)]
+MOVING_MIX = [("car", 0.72), ("van", 0.07), ("pickup", 0.07), ("truck", 0.07), ("bus", 0.035), ("motorcycle", 0.03),
+              ("police", 0.005)]
+PED_MIX = [("adult", 0.93), ("worker", 0.04), ("child", 0.015), ("stroller", 0.01), ("wheelchair", 0.005)]
 
 
 def pick(mix: list[tuple[str, float]], rng: np.random.Generator) -> str:

@@ -31,7 +31,7 @@ from bivo import __version__
 from bivo.data.paths import check_parent_writable
 from bivo.errors import BivoError
 
-from .agents import ATTRIBUTES, CATEGORIES, VISIBILITY
+from .agents import ATTRIBUTES, CATEGORIES, LIDARSEG_INDEX, VISIBILITY
 from .annotate import annotated_keyframes, sensor_view
 from .mapjson import MAP_NAMES, build_map, map_json, render_prior
 from .scenarios import ScenarioConfig, Scene, simulate_scene
@@ -292,8 +292,8 @@ def _write(root: Path, cfg: SynthConfig, names: list[tuple[str, str]], workers: 
 
     # Static tables.
     simple = {
-        "category": [{"token": make_token(seed, "category", n), "name": n, "description": d, "index": i}
-                     for i, (n, d) in enumerate(CATEGORIES)],
+        "category": [{"token": make_token(seed, "category", n), "name": n, "description": d,
+                      "index": LIDARSEG_INDEX[n]} for n, d in CATEGORIES],
         "attribute": [{"token": make_token(seed, "attribute", n), "name": n, "description": d}
                       for n, d in ATTRIBUTES],
         "visibility": [{"token": t, "level": lv, "description": d} for t, lv, d in VISIBILITY],

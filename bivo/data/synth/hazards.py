@@ -35,6 +35,7 @@ from .population import at_curb, plan_crossing
 from .world import Mover, World
 
 WITNESS_MIX = [("car", 0.8), ("van", 0.12), ("truck", 0.08)]
+WITNESS_KINDS = ("car", "van", "pickup", "truck", "police")
 
 
 def _frame(yaw: float) -> tuple[np.ndarray, np.ndarray]:
@@ -276,7 +277,7 @@ def _natural_witness(W: World, ego_sim: np.ndarray, sec: _Section, lat: float, t
     best = None
     for m in W.movers:
         a = W.agents[m.agent]
-        if a.tag or a.kind not in ("car", "van", "truck", "police") or m.hold_s is not None or m.leave_t is not None:
+        if a.tag or a.kind not in WITNESS_KINDS or m.hold_s is not None or m.leave_t is not None:
             continue
         if not a.present[kr] or a.speed[kr] < 3.0:
             continue

@@ -72,6 +72,7 @@ def add_parked(W: World, near_ego: NearEgo, rng) -> None:
     for slot in site.parking:
         side = 1 if slot.q > 0 else -1
         by_curb.setdefault((slot.arm, side), []).append(slot)
+    works = np.array([a.xy[0] for a in W.agents if a.kind in ("barrier", "cone")]).reshape(-1, 2)
     for key in sorted(by_curb):
         slots = sorted(by_curb[key], key=lambda sl: sl.r)
         r_next = slots[0].r + float(rng.uniform(0, 10))
@@ -80,6 +81,8 @@ def add_parked(W: World, near_ego: NearEgo, rng) -> None:
                 continue
             if not near_ego(sl.pose):
                 continue
+            if len(works) and np.hypot(works[:, 0] - sl.pose[0], works[:, 1] - sl.pose[1]).min() < 4.0:
+                continue  # closed for road works
             if rng.random() < occ:
                 kind = pick(PARKED_MIX, rng)
                 i = W.add_static(kind, at_curb(sl, KINDS[kind].size_mean[0], P.parking_width, rng), "parked")
@@ -270,26 +273,32 @@ def add_bus_stop(W: World, ego_route: int, near_ego: NearEgo, rng) -> None:
 
 
 def add_roadworks(W: World, near_ego: NearEgo, rng) -> None:
-    """Barriers and cones along a stretch of walkway (road works), and bins on the walkways."""
+    """Road works: a curb strip closed by a line of barriers with cones, where no one parks; and
+    bins and other pushable objects on the walkways."""
     site, cfg = W.site, W.cfg
+    P = site.params
     if rng.random() < cfg.roadworks_prob:
-        line = site.walk_lines[int(rng.integers(len(site.walk_lines)))]
+        lines = [ln for ln in site.walk_lines if near_ego(ln[0] + 0.5 * (ln[1] - ln[0]), 90.0)]
+        line = lines[int(rng.integers(len(lines)))] if lines else site.walk_lines[0]
         a, b = line[0], line[1]
         L = float(np.linalg.norm(b - a))
         u = (b - a) / max(L, 1e-6)
-        inward = road_inward(site, a)
-        n = int(rng.integers(5, 15))
-        start = float(rng.uniform(0.0, max(L - n * 2.6, 1.0)))
+        n = int(rng.integers(8, 30))
         heading = math.atan2(u[1], u[0])
-        p0 = a + start * u + inward * (site.params.walkway_width / 2 - 0.5)
+        for _ in range(8):  # a stretch near the ego's route
+            start = float(rng.uniform(0.0, max(L - n * 2.6, 1.0)))
+            inward = road_inward(site, a + start * u)
+            p0 = a + start * u + inward * (P.walkway_width / 2 + P.parking_width - 0.6)
+            if near_ego(p0, 40.0):
+                break
         if near_ego(p0, 60.0):
             for j in range(n):
                 W.add_static("barrier", (*(p0 + j * 2.6 * u), heading + math.pi / 2), "object")
-            for j in range(0, n + 1, 3):
-                W.add_static("cone", (*(p0 + (j * 2.6 - 1.3) * u + 0.6 * inward), 0.0), "object")
+            for j in range(0, n + 1, 2):
+                W.add_static("cone", (*(p0 + (j * 2.6 - 1.3) * u + 0.8 * inward), 0.0), "object")
     for _ in range(rng.poisson(cfg.street_objects_mean)):
         line = site.walk_lines[int(rng.integers(len(site.walk_lines)))]
         p = line[0] + float(rng.uniform(0, 1)) * (line[1] - line[0])
-        p = p - road_inward(site, p) * (site.params.walkway_width / 2 - 0.4)
+        p = p - road_inward(site, p) * (P.walkway_width / 2 - 0.4)
         if near_ego(p, 70.0):
             W.add_static("bin", (p[0], p[1], float(rng.uniform(-math.pi, math.pi))), "object")

@@ -39,7 +39,7 @@ class ScenarioConfig:
     cue_events_mean: float = 1.2  # planted pedestrians crossing ahead of another driver
     traffic_density: tuple[float, float] = (0.5, 1.3)  # multiplies vehicle inflow, per scene
     parked_occupancy: tuple[float, float] = (0.2, 0.7)  # fraction of curb taken by parked vehicles
-    pedestrians_mean: float = 9.0  # walkway pedestrians near the ego's path
+    pedestrians_mean: float = 13.0  # walkway pedestrians near the ego's path
     crossers_mean: float = 2.0  # pedestrians using marked crossings
     jaywalkers_mean: float = 0.8  # unplanned crossings away from crossings
     stopped_truck_prob: float = 0.3  # a delivery truck stopped in a lane
@@ -47,7 +47,7 @@ class ScenarioConfig:
     leavers_mean: float = 0.8  # parked cars pulling out of their place near the ego's route
     courtesy_prob: float = 0.5  # drivers who stop to let a car out of its parking place
     bus_stop_prob: float = 0.3  # a bus stopping in the curb lane for 8-15 s
-    roadworks_prob: float = 0.35  # a stretch of walkway behind barriers and cones
+    roadworks_prob: float = 0.6  # a curb strip closed by barriers and cones (road works)
     street_objects_mean: float = 3.0  # bins and other pushable objects on the walkways
     ego_speed: tuple[float, float] = (8.0, 12.5)  # desired ego speed, m/s (29-45 km/h)
 
@@ -88,6 +88,7 @@ def simulate_scene(site: Site, cfg: ScenarioConfig, rng: np.random.Generator) ->
     def near_ego(xy, d=95.0) -> bool:
         return float(np.min(np.hypot(ego_xy[:, 0] - xy[0], ego_xy[:, 1] - xy[1]))) < d
 
+    pop.add_roadworks(W, near_ego, rng)
     pop.add_parked(W, near_ego, rng)
     pop.add_leavers(W, near_ego, rng)
     pop.add_stopped_truck(W, ego_route, near_ego, rng)
@@ -96,7 +97,6 @@ def simulate_scene(site: Site, cfg: ScenarioConfig, rng: np.random.Generator) ->
     pop.add_cyclists(W, rng)
     pop.add_walkers(W, near_ego, rng)
     pop.add_crossers(W, near_ego, rng)
-    pop.add_roadworks(W, near_ego, rng)
 
     # First pass: free motion, to time the planted events. A scene with a hazard gets no cue
     # crossings (the ego would react to them and miss the hazard's timing).
