@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import population as pop
-from .hazards import hazard_holds, plant_cue, plant_hazard
+from .cues import plant_cue
+from .hazards import hazard_holds, plant_hazard
 from .layout import Site
 from .world import AgentTrack, Mover, World
 

@@ -19,21 +19,21 @@ from typing import Any
 import numpy as np
 
 from .agents import KINDS
-from .layout import ROUTE_STEP_M, Route, Site
+from .crossings import CrossingTable
+from .layout import Site
+from .routes import Routes, ped_track
+from .sight import box_points, segment_blocked
 
 # IDM parameters shared by all drivers (desired speed, accel and decel vary per agent).
 IDM_HEADWAY_S = 1.4
 IDM_MIN_GAP_M = 2.0
 MAX_BRAKE = 8.0  # emergency braking limit, m/s^2
-LAT_ACCEL = 2.0  # comfortable lateral acceleration on turns, m/s^2
 CORRIDOR_MARGIN_M = 0.2
 EGO_SIZE = (1.73, 4.08)  # width, length of the ego (m)
 CAUTION_S = 3.0  # drivers slow for a pedestrian walking into their corridor this soon...
 CAUTION_REACH_S = 4.0  # ...where they would be this soon
 CAUTION_SPEED = 5.0  # ...to this speed (m/s)
 YIELD_BEFORE_M = 3.0  # vehicles stop this far before a zebra crossing's centre line
-YIELD_LANE_M = 3.0  # a pedestrian within this of a lane's crossing point is still to pass it...
-YIELD_AHEAD_S = 4.0  # ...or one walking toward it who gets there this soon
 YIELD_DECEL = 4.0  # a driver stops for a zebra only if it can at this deceleration (m/s^2)
 
 
@@ -88,75 +88,6 @@ class Mover:
         self.lat = self.lat_base if self.lat0 is None else self.lat0
         self.ended, self.waited = False, 0.0
         self.parked = self.leave_t is not None
-
-
-class Routes:
-    """Route centrelines resampled every ROUTE_STEP_M, concatenated for vectorised lookup."""
-
-    def __init__(self, routes: list[Route]):
-        xs, ys, yaws, vlim, self.offset, self.n = [], [], [], [], [], []
-        off = 0
-        for r in routes:
-            p = r.poses
-            s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))])
-            grid = np.arange(0.0, s[-1], ROUTE_STEP_M)
-            yaw = np.unwrap(p[:, 2])
-            x, y, h = np.interp(grid, s, p[:, 0]), np.interp(grid, s, p[:, 1]), np.interp(grid, s, yaw)
-            kappa = np.abs(np.gradient(h, ROUTE_STEP_M))
-            lim = np.sqrt(LAT_ACCEL / np.maximum(kappa, 1e-4))
-            # Slow down before curves: v(s)^2 <= min_{s' >= s} (vlim(s')^2 + 2 b (s' - s)), b = 1.5.
-            q = lim**2 + 3.0 * grid
-            ant = np.sqrt(np.maximum(np.minimum.accumulate(q[::-1])[::-1] - 3.0 * grid, 0.0))
-            xs.append(x)
-            ys.append(y)
-            yaws.append(h)
-            vlim.append(ant)
-            self.offset.append(off)
-            self.n.append(len(grid))
-            off += len(grid)
-        self.x, self.y, self.yaw, self.vlim = (np.concatenate(a) for a in (xs, ys, yaws, vlim))
-        self.offset = np.array(self.offset)
-        self.n = np.array(self.n)
-        self.length = (self.n - 1) * ROUTE_STEP_M
-
-    def lookup(self, route: np.ndarray, s: np.ndarray):
-        """World x, y, yaw and curve speed limit at arc length s (m) on each route."""
-        f = np.clip(s / ROUTE_STEP_M, 0.0, self.n[route] - 1.001)
-        i = np.floor(f).astype(int)
-        t = f - i
-        j = self.offset[route] + i
-        x = self.x[j] * (1 - t) + self.x[j + 1] * t
-        y = self.y[j] * (1 - t) + self.y[j + 1] * t
-        yaw = self.yaw[j] * (1 - t) + self.yaw[j + 1] * t
-        return x, y, yaw, self.vlim[j]
-
-    def point(self, route: int, s: float) -> tuple[float, float, float]:
-        x, y, yaw, _ = self.lookup(np.array([route]), np.array([s]))
-        return float(x[0]), float(y[0]), float(yaw[0])
-
-    def s_of(self, route: int, xy) -> float:
-        """Arc length (m) of the route point nearest to xy."""
-        o, n = self.offset[route], self.n[route]
-        d = np.hypot(self.x[o:o + n] - xy[0], self.y[o:o + n] - xy[1])
-        return float(np.argmin(d) * ROUTE_STEP_M)
-
-
-def ped_track(times: np.ndarray, way_t: list[float], way_xy: list[np.ndarray], yaw0: float):
-    """Piecewise-linear pedestrian motion through timed waypoints; stands before/after."""
-    wt = np.asarray(way_t, float)
-    wxy = np.asarray(way_xy, float)
-    x = np.interp(times, wt, wxy[:, 0])
-    y = np.interp(times, wt, wxy[:, 1])
-    vx = np.gradient(x, times)
-    vy = np.gradient(y, times)
-    speed = np.hypot(vx, vy)
-    yaw = np.where(speed > 0.2, np.arctan2(vy, vx), np.nan)
-    # Standing pedestrians keep the heading they last walked with (or face yaw0).
-    if np.isnan(yaw[0]):
-        yaw[0] = yaw0
-    idx = np.where(~np.isnan(yaw), np.arange(len(yaw)), 0)
-    np.maximum.accumulate(idx, out=idx)
-    return np.stack([x, y], 1), yaw[idx], speed
 
 
 @dataclass
@@ -378,7 +309,7 @@ class World:
             if not run.unseen[j] or not run.present[h]:
                 continue
             others = present[(present != h) & (present != run.agent_of[0])]
-            pts = _box_points(run.X[h], run.H[h], run.a_size[h])
+            pts = box_points(run.X[h], run.H[h], run.a_size[h])
             if not all(segment_blocked((ex, ey), p, run.X[others], run.H[others], run.a_size[others]) for p in pts):
                 run.unseen[j] = False
         blind = run.hazard_slots[run.unseen]
@@ -584,80 +515,3 @@ class _Relative:
         self.blind: np.ndarray | None = None  # [P]: columns the ego (row 0) has not seen (planted hazards)
 
 
-def _box_points(xy, yaw: float, size) -> np.ndarray:
-    """The centre and four corners of a box (width, length) [5, 2]."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    hl, hw = size[1] / 2, size[0] / 2
-    off = np.array([[0, 0], [hl, hw], [hl, -hw], [-hl, hw], [-hl, -hw]], float)
-    return np.asarray(xy) + off @ np.array([[c, s], [-s, c]])
-
-
-def segment_blocked(a, b, centres: np.ndarray, yaws: np.ndarray, sizes: np.ndarray) -> bool:
-    """Whether the segment a -> b (world xy) crosses a box (centres [B, 2], yaws [B], width/length [B, 2])."""
-    if not len(centres):
-        return False
-    c, s = np.cos(yaws), np.sin(yaws)
-    t0, t1 = np.zeros(len(centres)), np.ones(len(centres))
-    ax, ay = a[0] - centres[:, 0], a[1] - centres[:, 1]
-    bx, by = b[0] - centres[:, 0], b[1] - centres[:, 1]
-    for p0, p1, half in ((c * ax + s * ay, c * bx + s * by, sizes[:, 1] / 2),
-                         (-s * ax + c * ay, -s * bx + c * by, sizes[:, 0] / 2)):
-        d = p1 - p0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lo, hi = (-half - p0) / d, (half - p0) / d
-        lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
-        par = np.abs(d) < 1e-12
-        inside = np.abs(p0) <= half
-        lo = np.where(par, np.where(inside, -np.inf, np.inf), lo)
-        hi = np.where(par, np.where(inside, np.inf, -np.inf), hi)
-        t0, t1 = np.maximum(t0, lo), np.minimum(t1, hi)
-    return bool(np.any(t0 < t1))
-
-
-class CrossingTable:
-    """The site's zebra crossings against its routes: where each route crosses each one.
-
-    ``s`` [routes, C]: arc length (m) of the route at the crossing line (nan: it does not cross);
-    ``q`` [routes, C]: where, along the crossing from curb ``a`` to curb ``b`` (m).
-    """
-
-    def __init__(self, site: Site, R: Routes):
-        cr = [c for c in site.crossings if c.marked]
-        self.n = len(cr)
-        self.a = np.array([c.a for c in cr]).reshape(-1, 2)
-        d = np.array([c.b - c.a for c in cr]).reshape(-1, 2)
-        self.length = np.linalg.norm(d, axis=1)
-        self.u = d / np.maximum(self.length[:, None], 1e-9)
-        self.nrm = np.stack([-self.u[:, 1], self.u[:, 0]], 1) if self.n else np.zeros((0, 2))
-        n_routes = len(R.n)
-        self.s = np.full((n_routes, self.n), np.nan)
-        self.q = np.full((n_routes, self.n), np.nan)
-        for r in range(n_routes):
-            o, n = R.offset[r], R.n[r]
-            p = np.stack([R.x[o:o + n], R.y[o:o + n]], 1)
-            for c in range(self.n):
-                f = (p - self.a[c]) @ self.nrm[c]
-                q = (p - self.a[c]) @ self.u[c]
-                hit = np.flatnonzero((np.sign(f[1:]) != np.sign(f[:-1])) & (q[1:] > 0) & (q[1:] < self.length[c]))
-                if len(hit):
-                    self.s[r, c] = hit[0] * ROUTE_STEP_M
-                    self.q[r, c] = q[hit[0]]
-
-    def conflicts(self, xy: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        """bool [routes, C]: a pedestrian (positions xy [P, 2], velocities [P, 2]) on the crossing
-        has yet to pass the route's lane (within YIELD_LANE_M of it, or walking toward it and
-        there within YIELD_AHEAD_S)."""
-        if not len(xy) or not self.n:
-            return np.zeros(self.s.shape, bool)
-        rel = xy[None, :, :] - self.a[:, None, :]  # [C, P, 2]
-        q = np.einsum("cpk,ck->cp", rel, self.u)
-        f = np.einsum("cpk,ck->cp", rel, self.nrm)
-        uq = np.einsum("pk,ck->cp", vel, self.u)
-        on = (np.abs(f) < 2.5) & (q > -0.5) & (q < self.length[:, None] + 0.5)
-        road = (q > 1.0) & (q < self.length[:, None] - 1.0)
-        entering = ((q <= 1.0) & (uq > 0.3)) | ((q >= self.length[:, None] - 1.0) & (uq < -0.3))
-        ped = on & (road | entering)  # [C, P]
-        dq = self.q[:, :, None] - q[None]  # [routes, C, P]
-        soon = (dq * uq[None] > 0) & (np.abs(dq) < np.abs(uq[None]) * YIELD_AHEAD_S)
-        near = np.abs(dq) < YIELD_LANE_M
-        return (ped[None] & (soon | near)).any(-1) & np.isfinite(self.q)

@@ -1,0 +1,37 @@
+"""Exact 2-D sight tests between points past box footprints (world metres, radians)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def box_points(xy, yaw: float, size) -> np.ndarray:
+    """The centre and four corners of a box (width, length) [5, 2]."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    hl, hw = size[1] / 2, size[0] / 2
+    off = np.array([[0, 0], [hl, hw], [hl, -hw], [-hl, hw], [-hl, -hw]], float)
+    return np.asarray(xy) + off @ np.array([[c, s], [-s, c]])
+
+
+def segment_blocked(a, b, centres: np.ndarray, yaws: np.ndarray, sizes: np.ndarray) -> bool:
+    """Whether the segment a -> b (world xy) crosses a box (centres [B, 2], yaws [B], width/length [B, 2])."""
+    if not len(centres):
+        return False
+    c, s = np.cos(yaws), np.sin(yaws)
+    t0, t1 = np.zeros(len(centres)), np.ones(len(centres))
+    ax, ay = a[0] - centres[:, 0], a[1] - centres[:, 1]
+    bx, by = b[0] - centres[:, 0], b[1] - centres[:, 1]
+    for p0, p1, half in ((c * ax + s * ay, c * bx + s * by, sizes[:, 1] / 2),
+                         (-s * ax + c * ay, -s * bx + c * by, sizes[:, 0] / 2)):
+        d = p1 - p0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo, hi = (-half - p0) / d, (half - p0) / d
+        lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
+        par = np.abs(d) < 1e-12
+        inside = np.abs(p0) <= half
+        lo = np.where(par, np.where(inside, -np.inf, np.inf), lo)
+        hi = np.where(par, np.where(inside, np.inf, -np.inf), hi)
+        t0, t1 = np.maximum(t0, lo), np.minimum(t1, hi)
+    return bool(np.any(t0 < t1))
