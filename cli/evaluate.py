@@ -40,6 +40,8 @@ def add_parser(sub) -> None:
                     "(default count: expected occluded vehicles per frame; see bivo.plan.methods.estimate_pi_e)")
     pl.add_argument("--no-upper-bound", action="store_true",
                     help="leave out the extra row planning with the true occluded vehicles as samples")
+    pl.add_argument("--no-gap-by-class", action="store_true",
+                    help="skip the decomposition of the Agnostic-to-Oracle gap in critical scenes by agent class")
     pl.add_argument("--quiet", action="store_true", help="no progress lines (on stderr)")
     pl.set_defaults(run=run_plan)
 
@@ -116,7 +118,12 @@ def run_plan(args) -> int:
     from bivo.plan.report import format_table
 
     methods = plan_methods(args.cache, args.artifacts, args.samples, args.pi_e, not args.no_upper_bound)
-    res = evaluate(args.cache, methods, args.out, split=args.split, progress=not args.quiet)
+    res = evaluate(args.cache, methods, args.out, split=args.split, progress=not args.quiet,
+                   gap_by_class=not args.no_gap_by_class)
     print(format_table(res))
+    gap = res.get("gap_by_class") or {}
+    if gap.get("classes"):
+        print("gap to the Oracle in critical scenes closed by perfect samples of: " + ", ".join(
+            f"{name} {100 * (row['share'] or 0):.0f}%" for name, row in gap["classes"].items()))
     print(f"wrote {args.out}/plan_results.json, plan_results.csv and figures/")
     return 0

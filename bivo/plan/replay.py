@@ -909,9 +909,13 @@ def evaluate(
     planner_config: PlannerConfig | None = None,
     config: ReplayConfig | None = None,
     progress: bool = False,
+    gap_by_class: bool = True,
     **overrides: Any,
 ) -> dict[str, Any]:
     """Table II on ``split`` of a cache: open loop (all, critical scenes), closed loop; files in ``out_dir``.
+
+    ``gap_by_class``: also decompose the Agnostic-to-Oracle gap in the critical scenes by agent
+    class (``results["gap_by_class"]``, :func:`bivo.plan.gap_by_class.gap_by_class`).
 
     ``methods``: :class:`Method` objects (Oracle and Occlusion agnostic are added when
     missing). ``split``: train / val / test / all (``bivo.data.datamodules``' official
@@ -965,6 +969,10 @@ def evaluate(
         }
     t_closed = time.perf_counter() - t0
     summary = summarize(ol, closed, names, config.critical_tol, cache.scene_names)
+    if gap_by_class:
+        from bivo.plan.gap_by_class import gap_by_class as decompose_gap
+
+        summary["gap_by_class"] = decompose_gap(cache, summary["critical_scenes"], planner, config, progress)
     if logged_ego is not None:
         summary["closed_loop_logged_ego"] = logged_ego
     out = Path(out_dir)
