@@ -1,4 +1,9 @@
-"""Statistics of the synthetic scenarios: occlusion is common, hazards are rare, the cue is real."""
+"""Statistics of the synthetic scenarios: occlusion is common, hazards are witnessed, the cue is real.
+
+The issue-13 statistics (`bivo.data.synth.statistics`) are asserted on 40 scenes of seed 0
+written by `synthesize`, with tolerances for the smaller sample; docs/synthetic-data.md reports
+them on 100 scenes (benchmarks/synth_testbed.py).
+"""
 
 from __future__ import annotations
 
@@ -6,24 +11,45 @@ import numpy as np
 import pytest
 
 from bivo.data.geometry import rasterize_boxes, to_local
-from bivo.data.grid import ego_grid
+from bivo.data.grid import driver_grid, ego_grid
 from bivo.data.occlusion import line_of_sight
+from bivo.data.synth.annotate import annotated_keyframes, sensor_view
+from bivo.data.synth.dataset import SynthConfig, _annotation, synthesize
 from bivo.data.synth.mapjson import MAP_NAMES, build_map
 from bivo.data.synth.scenarios import ScenarioConfig, simulate_scene
+from bivo.data.synth.statistics import dataset_statistics
 
 N_SCENES = 30
+N_STATS = 40
 DT = 0.5
+
+
+def _simulate(n: int, cfg: ScenarioConfig, stream: int = 1) -> list:
+    maps = [build_map(name, 0) for name in MAP_NAMES]
+    out = []
+    for i in range(n):
+        rng = np.random.default_rng([0, i, stream])
+        m = maps[i % len(maps)]
+        out.append(simulate_scene(m.sites[int(rng.integers(len(m.sites)))], cfg, rng))
+    return out
 
 
 @pytest.fixture(scope="module")
 def scenes():
-    maps = [build_map(name, 0) for name in MAP_NAMES]
-    out = []
-    for i in range(N_SCENES):
-        rng = np.random.default_rng([0, i, 1])
-        m = maps[i % len(maps)]
-        out.append(simulate_scene(m.sites[int(rng.integers(len(m.sites)))], ScenarioConfig(), rng))
-    return out
+    return _simulate(N_SCENES, ScenarioConfig())
+
+
+@pytest.fixture(scope="module")
+def hazard_scenes():
+    """Scenes that all try to plant a hazard (witness share as by default)."""
+    return _simulate(16, ScenarioConfig(hazard_fraction=1.0), stream=2)
+
+
+@pytest.fixture(scope="module")
+def stats(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth-stats") / "ds"
+    synthesize(root, SynthConfig(scenes=N_STATS, seed=0), workers=2, progress=False)
+    return dataset_statistics(root)
 
 
 def _frame_los(scene, k):
@@ -154,3 +180,121 @@ def test_tracks_have_gaps_and_agents_come_and_go(nusc):
     assert gaps > 0 and appear > len(nusc.instance) * 0.3
     per_sample = [len(s["anns"]) for s in nusc.sample]
     assert 15 < np.mean(per_sample) < 70  # tens of agents per keyframe, as in nuScenes (34 on average)
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 13: witnessed hazards, reacting traffic, annotation, statistics
+
+
+def test_statistics_of_the_test_bed(stats):
+    """Item 5, on 40 scenes (docs: 100 scenes, targets >= 60 % witnessed, lift >= 3, 34 +- 25 %)."""
+    assert stats["hazards"] >= 10
+    assert stats["hazard_witnessed_share"] >= 0.5, stats["hazard_witnessed_share"]
+    assert stats["lift"] >= 1.5, stats["lift"]
+    assert 34 * 0.75 <= stats["annotations_per_keyframe"] <= 34 * 1.25, stats["annotations_per_keyframe"]
+    assert stats["standing_driver_share"] < 0.62  # below the 64 % of the test bed before issue 13
+    assert 1.0 < stats["hidden_per_keyframe"] < 6.0  # 8.6 before: unseen agents are no longer annotated
+    assert stats["braking_samples"] > 200 and stats["cruising_samples"] > 200
+
+
+def _visible(scene, k):
+    idx, _, visible, _ = _frame_los(scene, k)
+    return dict(zip(idx, visible, strict=True))
+
+
+def test_witnesses_react_in_view_before_the_hazard_reaches_the_ego_lane(hazard_scenes):
+    planted = [sc for sc in hazard_scenes if sc.hazard]
+    witnessed = [sc for sc in planted if sc.hazard.endswith("+witness")]
+    assert len(planted) >= 10 and len(witnessed) >= 5, [sc.hazard for sc in hazard_scenes]
+    dg = driver_grid()
+    for sc in witnessed:
+        info = sc.hazard_info
+        lead = info["t_enter_ego_lane"] - info["t_react"]
+        assert 1.0 - 0.05 <= lead <= 3.0 + 0.05, lead  # it reacts 1-3 s before the hazard reaches the ego's lane
+        h = next(i for i, a in enumerate(sc.agents) if a.tag == "hazard")
+        w = next(i for i, a in enumerate(sc.agents) if a.tag == "witness")
+        win = np.flatnonzero((sc.times >= info["t_react"]) & (sc.times <= info["t_enter_ego_lane"] + 0.25))
+        seen = False
+        for k in win:
+            vis = _visible(sc, k)
+            a = sc.agents[w]
+            front = np.array([*(a.xy[k] + a.size[1] / 2 * np.array([np.cos(a.yaw[k]), np.sin(a.yaw[k])])), a.yaw[k]])
+            in_grid = dg.points_to_cells(to_local(sc.agents[h].xy[k][None], front))[2][0]
+            slowed = a.speed[max(k - 4, 0)] - a.speed[k] > 0.5
+            seen |= bool(vis.get(w) and not vis.get(h, False) and in_grid and slowed)
+        assert seen, sc.hazard  # the ego sees it slow down with the hidden hazard ahead of it
+
+
+def test_witness_share_sets_the_share_of_witnessed_hazards():
+    none = _simulate(6, ScenarioConfig(hazard_fraction=1.0, witness_share=0.0), stream=3)
+    every = _simulate(6, ScenarioConfig(hazard_fraction=1.0, witness_share=1.0), stream=3)
+    assert sum(bool(sc.hazard) for sc in none) >= 4 and sum(bool(sc.hazard) for sc in every) >= 3
+    assert not any("+witness" in sc.hazard or any(a.tag == "witness" for a in sc.agents) for sc in none)
+    assert all(sc.hazard.endswith("+witness") for sc in every if sc.hazard)
+
+
+def test_the_lidar_cast_by_hand():
+    """Boxes as prisms, rays from LIDAR_TOP (1.84 m up): a truck hides a car behind it; a car hides
+    most of a car behind it but not its roof, nor a person's head; a truck shows over a car."""
+    ego = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    # Keyframe 0: truck at 10 m, car behind it. Keyframe 1: car at 10 m, then car, truck, pedestrian.
+    xy = np.zeros((5, 2, 2))
+    xy[:, 0, 0] = [10.0, 17.0, 100.0, 100.0, 100.0]
+    xy[:, 1, 0] = [10.0, 16.0, 30.0, 13.5, 100.0]
+    size = np.array([[2.5, 8.0, 3.5], [1.9, 4.6, 1.5], [2.5, 8.0, 3.5], [0.6, 0.6, 1.8], [1.9, 4.6, 1.5]])
+    present = np.array([[True, True], [True, True], [False, True], [False, True], [False, False]])
+    size1 = size.copy()
+    size1[0] = [1.9, 4.6, 1.5]  # at keyframe 1 the first box is a car: one size per agent, so two casts
+    v0 = sensor_view(ego[:1], xy[:, :1], np.zeros((5, 1)), size, present[:, :1], range_m=65.0)
+    v1 = sensor_view(ego[1:], xy[:, 1:], np.zeros((5, 1)), size1, present[:, 1:], range_m=65.0)
+    assert v0.visible_fraction[0, 0] == 1.0 and v0.visible_fraction[1, 0] == 0.0  # hidden behind the truck
+    assert v0.num_lidar_pts[1, 0] == 0 and v0.visibility[1, 0] == 1 and not v0.sighted[1, 0]
+    f = v1.visible_fraction[:, 0]
+    assert 0.0 < f[1] < 0.4 and v1.visibility[1, 0] == 1  # the second car's roof only
+    assert 0.2 < f[2] < 1.0  # the truck's upper part shows over the car
+    assert f[3] > 0.0 and v1.sighted[3, 0]  # and the pedestrian's head
+    assert v1.visibility[0, 0] == 4 and v1.num_lidar_pts[0, 0] > v1.num_lidar_pts[2, 0] > 0  # nearer, more points
+    # Never seen: never annotated; the window runs from the first to the last sighting.
+    keep = annotated_keyframes(v0, present[:, :1], 65.0, 40.0, 0.0, np.random.default_rng(0))
+    assert keep[:, 0].tolist() == [True, False, False, False, False]
+    assert not v0.sighted[4].any() and not v1.sighted[4].any()  # absent boxes are never sighted
+
+
+def test_annotation_spans_first_to_last_sighting(scenes):
+    cfg = ScenarioConfig()
+    for sc in scenes[:8]:
+        view, keep = _annotation(sc, cfg, np.random.default_rng(0))
+        for a in range(len(sc.agents)):
+            seen = np.flatnonzero(view.sighted[a])
+            if not len(seen):
+                assert not keep[a].any()  # nothing the sensors never saw
+                continue
+            ks = np.flatnonzero(keep[a])
+            if not len(ks):  # seen only at far keyframes that the annotators happened to miss
+                assert np.all(view.distance[a, seen] > cfg.dropout_range_m)
+                continue
+            assert ks.min() >= seen[0] and ks.max() <= seen[-1]
+            assert keep[a, seen].sum() >= len(seen) - np.sum(view.distance[a, seen] > cfg.dropout_range_m)
+        # Boxes without lidar points exist (followed through occlusion), as in nuScenes.
+        assert (view.num_lidar_pts[keep] == 0).any() or not keep.any()
+
+
+def test_reacting_traffic_stops_for_pedestrians_on_zebra_crossings():
+    """Drivers hold before a zebra crossing while a pedestrian on it has yet to pass their lane."""
+    from bivo.data.synth.crossings import CrossingTable
+    from bivo.data.synth.routes import Routes
+
+    site = build_map("boston-seaport", 0).sites[0]
+    R = Routes(site.routes)
+    ct = CrossingTable(site, R)
+    assert ct.n >= 2 and np.isfinite(ct.s).any()
+    c = 0
+    r = int(np.flatnonzero(np.isfinite(ct.q[:, c]))[0])
+    q_lane = ct.q[r, c]
+    start = ct.a[c] + 0.5 * ct.u[c]  # on the crossing, just off the curb
+    walking = ct.u[c] * 1.4
+    assert ct.conflicts(start[None], walking[None])[r, c] == (q_lane - 0.5 < 1.4 * 4.0 or q_lane < 3.5)
+    past = ct.a[c] + (q_lane + 3.5) * ct.u[c]  # it has crossed that lane and walks on
+    assert not ct.conflicts(past[None], walking[None])[r, c]
+    on_lane = ct.a[c] + q_lane * ct.u[c]
+    assert ct.conflicts(on_lane[None], np.zeros((1, 2)))[r, c]  # standing in the lane

@@ -4,7 +4,7 @@ nuScenes has boxes only for objects its sensors saw at some point of a scene; an
 an object through short occlusions (so some boxes have no lidar points), and an object that no
 sensor ever saw is not in the data. Here, at every keyframe, rays go from LIDAR_TOP (the
 `calibrated_sensor` record: 0.94 m ahead of the ego pose, 1.84 m up) to sample points on each
-box (five points of its footprint at two heights); a ray is blocked when it passes through
+box (five points of its footprint at three heights); a ray is blocked when it passes through
 another box's footprint below that box's height (boxes are prisms from the ground). The
 visible fraction of the points gives
 
@@ -28,7 +28,7 @@ import numpy as np
 LIDAR_OFFSET_M = (0.943713, 1.84023)  # forward offset from the ego pose, height (the calibrated_sensor record)
 POINT_AREA_SR = np.deg2rad(0.33) * np.deg2rad(1.33)  # solid angle per lidar point (HDL-32E at 20 Hz)
 _FOOT = np.array([[0.0, 0.0], [0.35, 0.35], [0.35, -0.35], [-0.35, 0.35], [-0.35, -0.35]])  # x/length, y/width
-_HEIGHTS = np.array([0.3, 0.8])  # fractions of the box height
+_HEIGHTS = np.array([0.3, 0.7, 0.95])  # fractions of the box height
 
 
 @dataclass

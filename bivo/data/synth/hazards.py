@@ -48,7 +48,7 @@ def hazard_holds(W: World, ego_sim: np.ndarray) -> bool:
     """Whether the planted hazard, as simulated (the last pass, `ego_sim` [T, 4]), is hidden from the
     ego at some moment of its last 2.5 s before entering the ego's lane and, when it has a witness,
     the witness then has it in its driver grid (20 x 30 m ahead of its front bumper), is in the ego's
-    line of sight and has slowed by more than 1 m/s over the last second."""
+    line of sight and has braked (more than 1 m/s^2 over half a second) in the last 2 s."""
     info = W.hazard_info
     hz = [i for i, a in enumerate(W.agents) if a.tag == "hazard"]
     wit = [i for i, a in enumerate(W.agents) if a.tag == "witness"]
@@ -71,7 +71,8 @@ def hazard_holds(W: World, ego_sim: np.ndarray) -> bool:
         hidden_any = True
         for w in wit:
             a = W.agents[w]
-            if w not in idx or not visible[idx.index(w)] or a.speed[max(k - 10, 0)] - a.speed[k] < 1.0:
+            v = a.speed[max(k - 20, 0):k + 1]  # braking as the statistics count it: > 1 m/s^2 over 0.5 s, last 2 s
+            if w not in idx or not visible[idx.index(w)] or len(v) < 6 or (v[:-5] - v[5:]).max() < 0.5:
                 continue
             front = a.xy[k] + a.size[1] / 2 * np.array([math.cos(a.yaw[k]), math.sin(a.yaw[k])])
             d = to_local(W.agents[h].xy[k][None], np.array([*front, a.yaw[k]]))[0]

@@ -294,7 +294,7 @@ def add_roadworks(W: World, near_ego: NearEgo, rng) -> None:
         if near_ego(p0, 60.0):
             for j in range(n):
                 W.add_static("barrier", (*(p0 + j * 2.6 * u), heading + math.pi / 2), "object")
-            for j in range(0, n + 1, 2):
+            for j in range(n + 1):
                 W.add_static("cone", (*(p0 + (j * 2.6 - 1.3) * u + 0.8 * inward), 0.0), "object")
     for _ in range(rng.poisson(cfg.street_objects_mean)):
         line = site.walk_lines[int(rng.integers(len(site.walk_lines)))]

@@ -48,7 +48,7 @@ class ScenarioConfig:
     leavers_mean: float = 0.8  # parked cars pulling out of their place near the ego's route
     courtesy_prob: float = 0.5  # drivers who stop to let a car out of its parking place
     bus_stop_prob: float = 0.3  # a bus stopping in the curb lane for 8-15 s
-    roadworks_prob: float = 0.6  # a curb strip closed by barriers and cones (road works)
+    roadworks_prob: float = 0.8  # a curb strip closed by barriers and cones (road works)
     street_objects_mean: float = 3.0  # bins and other pushable objects on the walkways
     ego_speed: tuple[float, float] = (8.0, 12.5)  # desired ego speed, m/s (29-45 km/h)
 

@@ -17,6 +17,8 @@ in docs/synthetic-data.md, "Statistics"):
   queue, not hazards); it is
   *witnessed* when, at a keyframe where it is a hidden hazard, a braking driver sample holds
   it in its driver grid;
+- *moving*: not parked: faster than `moving_mps`, or at least 1 m away from where it is now at
+  some keyframe of the 2 s before or the 5 s after (a car waiting in a queue moves);
 - *lift*: P(moving hidden agent in the driver grid | braking) / P(... | cruising).
 
 All lengths metres, speeds m/s, accelerations m/s^2, angles radians, times seconds.
@@ -158,6 +160,16 @@ def tr_speed(tr: _Tracks, k: int) -> float:
     return float(np.hypot(*(tr.ego[j, :2] - tr.ego[j - 1, :2])) / max(tr.t[j] - tr.t[j - 1], 1e-6))
 
 
+def _moving(tr: _Tracks, rows: np.ndarray, k: int, cfg: StatsConfig) -> np.ndarray:
+    """bool [len(rows)]: agents that move about keyframe k (not parked): faster than `moving_mps`
+    at k, or at least 1 m from their position at k at a keyframe of the 2 s before or the horizon after."""
+    lo, hi = max(k - cfg.past_steps, 0), min(k + cfg.horizon_steps, len(tr.t) - 1)
+    win = tr.pose[rows, lo:hi + 1, :2]
+    ok = tr.present[rows, lo:hi + 1]
+    far = np.hypot(*(win - tr.pose[rows, k, None, :2]).transpose(2, 0, 1)) >= 1.0
+    return (tr.speed[rows, k] > cfg.moving_mps) | (far & ok).any(1)
+
+
 def scene_statistics(tr: _Tracks, cfg: StatsConfig = StatsConfig()) -> dict[str, list]:
     """Per-keyframe and per-sample counts of one scene (summed by :func:`dataset_statistics`)."""
     eg, dg = ego_grid(), driver_grid()
@@ -178,7 +190,7 @@ def scene_statistics(tr: _Tracks, cfg: StatsConfig = StatsConfig()) -> dict[str,
         _, visible = line_of_sight(labels, eg, len(rows))
         inside = eg.points_to_cells(local)[2]
         hidden = inside & ~visible
-        moving = tr.speed[rows, k] > cfg.moving_mps
+        moving = _moving(tr, rows, k, cfg)
         out["hidden"].append(int(hidden.sum()))
         out["hidden_moving"].append(int((hidden & moving).sum()))
         # Driver samples: visible motor vehicles annotated over the 2 s past.
