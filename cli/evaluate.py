@@ -150,6 +150,7 @@ def run_plan(args) -> int:
     import json
     from pathlib import Path
 
+    from bivo.data.paths import write_text_atomic
     from bivo.plan.protocol import format_seed_summary, json_safe, seed_summary
     from bivo.plan.replay import evaluate
     from bivo.plan.report import format_table
@@ -159,7 +160,7 @@ def run_plan(args) -> int:
                    gap_by_class=not args.no_gap_by_class)
     print(format_table(res))
     summary = seed_summary(res)
-    (Path(args.out) / "plan_seeds.json").write_text(json.dumps(json_safe(summary), indent=2))
+    write_text_atomic(Path(args.out) / "plan_seeds.json", json.dumps(json_safe(summary), indent=2))
     print()
     print(format_seed_summary(summary))
     gap = res.get("gap_by_class") or {}

@@ -504,3 +504,27 @@ def test_11_default_root_dir_holds_the_logs_and_checkpoints(cache_path, tmp_path
     assert len(list((run / "checkpoints").glob("*.ckpt"))) == 1
     assert (run / "config.yaml").is_file() and ((run / "metrics.csv").is_file() or list(run.glob("events.*")))
     assert not (tmp_path / "runs").exists()
+
+
+def test_an_interrupted_result_write_keeps_the_previous_file(tmp_path, monkeypatch):
+    """evaluate's results (plan_results.json, elbo.json/csv) go through atomic_file: a write that
+    fails half-way leaves the previous file byte for byte and no partial sibling."""
+    import bivo.data.paths as paths
+
+    target = tmp_path / "plan_results.json"
+    target.write_text('{"good": 1}')
+    with pytest.raises(RuntimeError), paths.atomic_file(target) as f:
+        f.write('{"half": ')
+        raise RuntimeError("killed")
+    assert target.read_text() == '{"good": 1}'
+    assert [p.name for p in tmp_path.iterdir()] == ["plan_results.json"]
+    paths.write_text_atomic(target, '{"new": 2}')
+    assert target.read_text() == '{"new": 2}'
+    # The result writers use it (a plain write_text there would truncate first).
+    import inspect
+
+    import bivo.models.eval_elbo as eval_elbo
+    import bivo.plan.replay as replay
+    for mod in (eval_elbo, replay):
+        src = inspect.getsource(mod)
+        assert ".write_text(" not in src and 'open(out / "' not in src, mod.__name__

@@ -7,6 +7,8 @@
   loser is refused with one line naming the holder.
 - `publish_dir(tmp, out)`: a finished folder made visible with one rename, the previous one
   kept aside until the new one is in place.
+- `atomic_file(path)` / `write_text_atomic(path, text)`: a file written beside its place and
+  renamed over it when complete, so a killed run leaves the previous file whole.
 """
 
 from __future__ import annotations
@@ -104,6 +106,32 @@ def publish_dir(tmp: Path, out: Path, aside: Path | None = None) -> None:
     if moved:
         shutil.rmtree(aside, ignore_errors=True)
     fsync_dir(out.parent)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | Path, mode: str = "w", **open_kw) -> Iterator:
+    """Open a hidden sibling of `path` for writing; on success it replaces `path` with one rename.
+
+    On an exception the partial file is removed and `path` (if it existed) is left as it was.
+    `mode` is "w" or "wb"; `open_kw` go to `open` (e.g. `newline=""` for csv).
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        with open(tmp, mode, **open_kw) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """`Path(path).write_text(text)`, atomically (`atomic_file`)."""
+    with atomic_file(path) as f:
+        f.write(text)
 
 
 @contextlib.contextmanager

@@ -24,6 +24,7 @@ import torch
 
 from bivo.data.cache import open_cache
 from bivo.data.datamodules import GeneratorDataModule
+from bivo.data.paths import atomic_file, write_text_atomic
 from bivo.errors import BivoError
 from bivo.models.checkpoints import load_module, read_checkpoint
 from bivo.models.ensemble import save_checkpoint, train_ensemble
@@ -202,8 +203,8 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
                         for key, name, mm in rows},
                "training": {k: {"trained_seeds": v["trained_seeds"], "loaded_seeds": v["loaded_seeds"],
                                 "wall_s": v["wall_s"]} for k, v in training.items()}}
-    (out / "elbo.json").write_text(json.dumps(results, indent=2))
-    with open(out / "elbo.csv", "w", newline="") as f:
+    write_text_atomic(out / "elbo.json", json.dumps(results, indent=2))
+    with atomic_file(out / "elbo.csv", newline="") as f:
         w = csv.writer(f)
         w.writerow(["model", "train_mean", "train_se", "test_mean", "test_se", "test_start_mean", "test_start_se",
                     "test_class_mean", "test_class_se"])

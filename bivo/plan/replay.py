@@ -927,7 +927,7 @@ def evaluate(
     table) and ``figures/critical_<scene>.png``. Returns the JSON dict (plus ``text``).
     """
     from bivo.data.cache import open_cache
-    from bivo.data.paths import path_under, safe_name
+    from bivo.data.paths import path_under, safe_name, write_text_atomic
     from bivo.data.splits import require_rows
     from bivo.plan import report
 
@@ -1036,9 +1036,9 @@ def evaluate(
     results["figures"] = figures
     results = _json_safe(results)
     text = report.format_table(results)
-    (out / "plan_results.json").write_text(json.dumps(results, indent=2))
+    write_text_atomic(out / "plan_results.json", json.dumps(results, indent=2))
     report.write_table_csv(out / "plan_results.csv", results)
     report.write_frames_csv(out / "plan_frames.csv", ol, names, cache.scene_names)
-    (out / "plan_text.txt").write_text(text + "\n")
+    write_text_atomic(out / "plan_text.txt", text + "\n")
     results["text"] = text
     return results
