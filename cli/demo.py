@@ -28,6 +28,9 @@ def add_parser(sub) -> None:
     p.add_argument("--ds-epochs", type=positive_int, default=3, help="DriverSensor epochs (default 3)")
     p.add_argument("--gen-epochs", type=positive_int, default=5, help="generator epochs per model and seed (5)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="generator seeds for Table I")
+    p.add_argument("--motion-map", nargs="+", default=["observed", "full"], choices=["observed", "full"],
+                   help="the motion level's map(s) in Table I (the first is every model's; BiVO gets a row per "
+                   "further one; default: both, as issue 14 reports them)")
     p.add_argument("--samples", type=positive_int, default=200, help="generator samples per frame when planning")
     p.add_argument("--fresh", action="store_true", help="redo every stage instead of reusing finished ones")
     p.set_defaults(run=run)
@@ -109,7 +112,8 @@ def run(args) -> int:
     from bivo.models.eval_elbo import evaluate_elbo
     from bivo.models.eval_elbo import format_table as format_elbo
 
-    elbo = evaluate_elbo(cache, ev, seeds=tuple(args.seeds), max_epochs=args.gen_epochs, progress=False)
+    elbo = evaluate_elbo(cache, ev, seeds=tuple(args.seeds), max_epochs=args.gen_epochs, progress=False,
+                         motion_maps=tuple(dict.fromkeys(args.motion_map)))
     st.done(t)
 
     t = st.start(f"export the DriverSensor, and BiVO and the Trajectory CVAE of seeds {args.seeds} (bivo export)")
