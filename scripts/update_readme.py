@@ -22,6 +22,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from bivo.data.paths import write_text_atomic
+
 ROOT = Path(__file__).resolve().parent.parent
 START, END = "<!-- demo-results:start -->", "<!-- demo-results:end -->"
 MAX_FIGURE_BYTES = 300 * 1024
@@ -67,6 +69,7 @@ def tables(demo: Path) -> tuple[str, str, str, dict, dict]:
     """(Table I, DriverSensor table, Table II) as the demo prints them, the demo JSON and Table II's JSON."""
     from bivo.models.eval_driver_sensor import format_table as format_ds
     from bivo.models.eval_elbo import format_table as format_elbo
+    from bivo.plan.protocol import format_seed_summary, seed_summary
     from bivo.plan.report import format_table as format_plan
 
     summary = _load(demo / "demo.json")
@@ -75,7 +78,8 @@ def tables(demo: Path) -> tuple[str, str, str, dict, dict]:
             raise InputError(f"{demo / 'demo.json'}: no {key!r} (an older or unfinished demo run)")
     plan_dir = Path(summary.get("plan_results", demo / "evaluate" / "plan"))
     plan = _load(plan_dir / "plan_results.json")
-    return format_elbo(summary["elbo"]), format_ds(summary["driver_sensor"]), format_plan(plan), summary, plan
+    t2 = format_plan(plan) + "\n\n" + format_seed_summary(seed_summary(plan))
+    return format_elbo(summary["elbo"]), format_ds(summary["driver_sensor"]), t2, summary, plan
 
 
 def block(figure_rel: str, caption: str, t1: str, ds: str, t2: str, more: str) -> str:
@@ -99,12 +103,6 @@ def block(figure_rel: str, caption: str, t1: str, ds: str, t2: str, more: str) -
         "",
         more,
     ])
-
-
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -176,10 +174,10 @@ def main(argv: list[str] | None = None) -> int:
               + ", ".join(f"`{f}`" for f in others) + "." if others else ""),
         "",
     ])
-    _write(args.results, docs)
+    write_text_atomic(args.results, docs)
     head, rest = readme.split(START)
     _, tail = rest.split(END)
-    _write(args.readme, f"{head}{START}\n{readme_block}\n{END}{tail}")
+    write_text_atomic(args.readme, f"{head}{START}\n{readme_block}\n{END}{tail}")
     print(f"wrote {args.figure_out} ({args.figure_out.stat().st_size / 1024:.0f} KiB), {args.results}, and the "
           f"demo results section of {args.readme}")
     return 0
