@@ -15,7 +15,6 @@ import zarr
 
 from bivo.data.blocks import SAMPLE_CHUNK, ArraySource, BlockDataset, EpochLoader, pack, unpack
 from bivo.data.datamodules import (
-    OBS_PROBABILITY,
     DriverSensorDataModule,
     GeneratorDataModule,
     split_scenes,
@@ -154,7 +153,8 @@ def test_generator_batches_equal_raw_rows(cache_path):
         np.testing.assert_array_equal(b["traj"][:, 1:].numpy(), future[a, :, :2])
         np.testing.assert_array_equal(b["traj_state"][:, 1:].numpy(), future[a])
         np.testing.assert_array_equal(b["road"].numpy(), (road[f] != 0).astype(np.float32))
-        np.testing.assert_array_equal(b["obs"].numpy(), OBS_PROBABILITY[obs[f]])
+        # codes free 0, occupied 1, occluded 2 -> probabilities 0, 1, 0.5
+        np.testing.assert_array_equal(b["obs"].numpy(), np.array([0.0, 1.0, 0.5], np.float32)[obs[f]])
         np.testing.assert_array_equal(b["cond"][:, 0].numpy(), b["obs"].numpy())
         assert set(np.unique(b["obs"].numpy())) <= {0.0, 0.5, 1.0}
         seen.append(r)

@@ -73,16 +73,12 @@ from bivo.data.blocks import (
     take,
 )
 from bivo.data.cache import Cache, open_cache
+from bivo.data.encoding import Conditioning, conditioning_grid, obs_probability, road_input
 from bivo.data.splits import require_rows, split_scenes
 from bivo.data.trajectories import ROAD_USER_CLASSES, class_codes, road_user_categories, road_user_class
 from bivo.errors import BivoError
 
 SplitPolicy = Literal["official", "holdout"]
-Conditioning = Literal["fused", "obs", "none"]
-
-
-#: `frames/obs_ogm` code -> occupancy probability: 0 free, 1 occupied, 2 occluded (0.5).
-OBS_PROBABILITY = np.array([0.0, 1.0, 0.5], np.float32)
 
 
 def scene_rows(cache: Cache, scenes: np.ndarray, interval: str) -> np.ndarray:
@@ -427,19 +423,15 @@ class OccludedSource(BlockSource):
             out = empty_like_on(grids, (len(index), *grids.shape[1:]))
             return torch.index_select(as_float32(grids), 0, index, out=out)
 
-        codes = batch.pop("obs_grids")
-        obs = per_row(torch.as_tensor(OBS_PROBABILITY, device=codes.device)[codes.long()])  # 0, 1; 0.5 occluded
-        if self.conditioning == "fused":
-            batch["cond"] = per_row(batch.pop("cond_grids"))[:, None]
-        elif self.conditioning == "obs":
-            batch["cond"] = obs[:, None].clone()
-        elif self.conditioning == "none":
-            batch["cond"] = torch.zeros((len(obs), 1, *obs.shape[1:]), dtype=torch.float32, device=obs.device)
+        # The one encoding (bivo.data.encoding), per frame, then gathered per row.
+        obs = per_row(obs_probability(batch.pop("obs_grids")))
+        fused = per_row(batch.pop("cond_grids")) if self.conditioning == "fused" else None
+        batch["cond"] = conditioning_grid(self.conditioning, obs, fused)
         batch.update(
             traj=traj_state[..., :2].contiguous(),
             traj_state=traj_state,
             category=batch["category"].long(),
-            road=per_row(batch.pop("road_grids").clamp_(max=1)),  # codes: 0 absent, > 0 present
+            road=per_row(road_input(batch.pop("road_grids"))),
             obs=obs,
         )
         return batch

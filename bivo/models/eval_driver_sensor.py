@@ -31,6 +31,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from bivo.data.cache import open_cache
+from bivo.data.occlusion import OCCLUDED
 from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
 from bivo.models import ogm_metrics as M
@@ -50,7 +51,7 @@ def _frames_of(cache, scenes: np.ndarray) -> np.ndarray:
 
 def _region_masks(obs: np.ndarray, covered: np.ndarray, state: np.ndarray) -> dict[str, np.ndarray]:
     """bool [F, H, W] per region name (`REGIONS`) from the observation, coverage and cell states."""
-    occluded = obs == 2
+    occluded = obs == OCCLUDED
     out = {"occluded": occluded, "near drivers": occluded & covered}
     for code, name in enumerate(STATES):
         out[f"near {name} drivers"] = occluded & (state == code)

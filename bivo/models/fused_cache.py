@@ -48,6 +48,7 @@ from tqdm import tqdm
 from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
 from bivo.data.cache import open_cache
+from bivo.data.occlusion import OCCLUDED
 from bivo.data.paths import exclusive_lock, publish_dir
 from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
@@ -113,7 +114,7 @@ def estimate_rates(c, model, cfg: FusionConfig, split_policy: str = "official", 
                     poses = torch.from_numpy(c.drivers["pose_in_ego"][r0:r1].astype(np.float32))
                     fidx = torch.from_numpy(c.drivers["frame"][r0:r1].astype(np.int64) - b0)
                     cov = driver_coverage(poses, fidx, b1 - b0, c.ego_grid, c.driver_grid).numpy()
-                    sel = cov & (c.frames["obs_ogm"][b0:b1] == 2)
+                    sel = cov & (c.frames["obs_ogm"][b0:b1] == OCCLUDED)
                     occ_sum += int(c.frames["gt_ogm"][b0:b1][sel].sum())
                     occ_n += int(sel.sum())
     rates = {}

@@ -83,11 +83,10 @@ import torch
 import torch.nn.functional as F
 
 from bivo.data.grid import GridSpec
+from bivo.data.occlusion import OCCLUDED, OCCUPIED
 
 Masses = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
-#: obs_ogm codes (cache schema): line of sight from the ego.
-FREE, OCCUPIED, OCCLUDED = 0, 1, 2
 
 
 #: Fused probabilities of occluded cells lie in [FUSED_MIN, 1 - FUSED_MIN]: never exactly 0 or 1,

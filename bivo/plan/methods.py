@@ -39,13 +39,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bivo.data.encoding import conditioning_grid, obs_probability, road_input
 from bivo.data.grid import GridSpec
+from bivo.data.occlusion import OCCLUDED
 from bivo.data.splits import split_scenes
 from bivo.data.trajectories import ROAD_USER_CLASSES, class_codes, road_user_categories
 from bivo.plan.lanes import LaneRows, interpolate_rows, project_onto_rows
 
-#: ``frames/obs_ogm`` code of occluded space.
-OCCLUDED_CODE = 2
 
 def split_scene_rows(scene_splits: Sequence[str] | np.ndarray, policy: str = "official") -> dict[str, np.ndarray]:
     """Scene rows of ``train``, ``val``, ``test`` (``bivo.data.splits.split_scenes``) and ``all``."""
@@ -190,20 +190,9 @@ def generator_grids(frames_batch: dict[str, Tensor], conditioning: str = "fused"
     occluded); ``cond`` float32 [B, 1, H, W]: M_ego (``"fused"``), ``obs`` (``"obs"``, the
     Trajectory CVAE's input) or zeros (``"none"``).
     """
-    road = frames_batch["road"].clamp(max=1).float()
-    codes = frames_batch["obs_ogm"]
-    obs = codes.float().masked_fill(codes == OCCLUDED_CODE, 0.5)
-    if conditioning == "fused":
-        if "fused" not in frames_batch:
-            raise ValueError("conditioning 'fused' needs fused/ego_ogm (run bivo fuse on the cache)")
-        cond = frames_batch["fused"].float()[:, None]
-    elif conditioning == "obs":
-        cond = obs[:, None].clone()
-    elif conditioning == "none":
-        cond = torch.zeros_like(obs)[:, None]
-    else:
-        raise ValueError(f"unknown conditioning {conditioning!r} (choose fused, obs or none)")
-    return {"road": road, "obs": obs, "cond": cond}
+    obs = obs_probability(frames_batch["obs_ogm"])
+    cond = conditioning_grid(conditioning, obs, frames_batch.get("fused"))
+    return {"road": road_input(frames_batch["road"]), "obs": obs, "cond": cond}
 
 
 class Method(ABC):
@@ -256,7 +245,7 @@ def start_in_occluded(xy0: Tensor, obs_ogm: Tensor, grid: GridSpec) -> Tensor:
     c = torch.where(inside, col, torch.zeros_like(col)).long()
     flat = obs_ogm.reshape(b, h * w)
     code = flat.gather(1, (r * w + c).reshape(b, -1)).reshape(r.shape)
-    return inside & (code == OCCLUDED_CODE)
+    return inside & (code == OCCLUDED)
 
 
 #: Names of :func:`sample_quality`'s per-frame statistics.
@@ -581,7 +570,7 @@ class DriverSensorHeuristic(OcclusionModel):
         centres = self._centres.to(device=dev, dtype=dtype)  # [HW, 2]
         p = fused.to(device=dev, dtype=dtype).reshape(b, h * w)
         evidence = (p - 0.5).abs() > cfg.evidence_tol
-        cand = (obs.to(dev).reshape(b, h * w) == OCCLUDED_CODE) & evidence & (p >= cfg.threshold)
+        cand = (obs.to(dev).reshape(b, h * w) == OCCLUDED) & evidence & (p >= cfg.threshold)
         score = torch.where(cand, p, -1.0)
         rows = LaneRows.build(lanes.to(dtype), frames_batch["lanes_mask"].to(dev).bool())
         has_lane = rows.row_valid.any(1)  # [B]
@@ -829,7 +818,7 @@ def estimate_heuristic_threshold(
     for run in np.split(frames, np.flatnonzero(np.diff(frames) != stride) + 1) if len(frames) else []:
         a, b = int(run[0]), int(run[-1]) + 1
         obs, gt, m = obs_a[a:b:stride], gt_a[a:b:stride], m_a[a:b:stride]
-        occ = obs == OCCLUDED_CODE
+        occ = obs == OCCLUDED
         n_occ += int(occ.sum())
         n_occ_hit += int((occ & (gt > 0)).sum())
         ev = occ & (np.abs(m - 0.5) > evidence_tol)

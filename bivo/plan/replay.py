@@ -80,6 +80,7 @@ import torch
 
 from bivo.data.geometry import poses_to_local, transform_points, transform_states, wrap_angle
 from bivo.data.grid import GridSpec
+from bivo.data.occlusion import FREE, OCCLUDED, OCCUPIED
 from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import TERMS
 from bivo.plan.methods import (
@@ -224,9 +225,9 @@ def fused_at_pose(fused: np.ndarray, obs_logged: np.ndarray, obs_new: np.ndarray
     M_ego itself.
     """
     m = resample_grid(np.asarray(fused, np.float32), rel, grid, 0.5)
-    was_occluded = resample_grid(np.asarray(obs_logged), rel, grid, 2) == 2
+    was_occluded = resample_grid(np.asarray(obs_logged), rel, grid, OCCLUDED) == OCCLUDED
     out = np.where(was_occluded, m, np.float32(0.5))
-    out = np.where(obs_new == 0, np.float32(0.0), np.where(obs_new == 1, np.float32(1.0), out))
+    out = np.where(obs_new == FREE, np.float32(0.0), np.where(obs_new == OCCUPIED, np.float32(1.0), out))
     return out.astype(np.float32)
 
 
