@@ -137,7 +137,8 @@ def run(args) -> int:
     st.done(t)
 
     t = st.start(f"plan with every method in open and closed loop, {args.samples} samples per frame (Table II)")
-    from bivo.plan.protocol import format_seed_summary, json_safe, seed_summary
+    from bivo.data.jsonable import jsonable
+    from bivo.plan.protocol import format_seed_summary, seed_summary
     from bivo.plan.replay import evaluate as evaluate_plan
     from bivo.plan.report import format_table as format_plan
 
@@ -146,7 +147,7 @@ def run(args) -> int:
     methods = plan_methods(cache, arts, args.samples)
     plan = evaluate_plan(cache, methods, ev / "plan", split="test")
     seeds_summary = seed_summary(plan)
-    (ev / "plan" / "plan_seeds.json").write_text(json.dumps(json_safe(seeds_summary), indent=2))
+    (ev / "plan" / "plan_seeds.json").write_text(json.dumps(jsonable(seeds_summary), indent=2))
     st.done(t)
 
     t = st.start("render a critical frame with every method's plan (bivo render)")

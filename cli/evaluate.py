@@ -150,8 +150,9 @@ def run_plan(args) -> int:
     import json
     from pathlib import Path
 
+    from bivo.data.jsonable import jsonable
     from bivo.data.paths import write_text_atomic
-    from bivo.plan.protocol import format_seed_summary, json_safe, seed_summary
+    from bivo.plan.protocol import format_seed_summary, seed_summary
     from bivo.plan.replay import evaluate
     from bivo.plan.report import format_table
 
@@ -160,7 +161,7 @@ def run_plan(args) -> int:
                    gap_by_class=not args.no_gap_by_class)
     print(format_table(res))
     summary = seed_summary(res)
-    write_text_atomic(Path(args.out) / "plan_seeds.json", json.dumps(json_safe(summary), indent=2))
+    write_text_atomic(Path(args.out) / "plan_seeds.json", json.dumps(jsonable(summary), indent=2))
     print()
     print(format_seed_summary(summary))
     gap = res.get("gap_by_class") or {}

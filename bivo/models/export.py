@@ -85,6 +85,7 @@ from torch import Tensor, nn
 
 import bivo
 from bivo.data.cache import open_cache
+from bivo.data.jsonable import jsonable
 from bivo.data.paths import publish_dir
 from bivo.errors import BivoError
 from bivo.models.checkpoints import read_checkpoint
@@ -278,10 +279,6 @@ def _resolve_cache(cache: str | Path | None, ckpt: Mapping[str, Any]) -> tuple[d
 
 
 # -- describing the program -----------------------------------------------------------------
-def _jsonable(obj: Any) -> Any:
-    return json.loads(json.dumps(obj, default=str))
-
-
 def _dim(d: int | torch.SymInt, names: Mapping[Any, Any]) -> int | str:
     if isinstance(d, torch.SymInt):
         expr = d.node.expr
@@ -407,8 +404,9 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
         _check(ep, spec)
     inputs, outputs = _describe(ep, spec)
 
-    geometry = {k: (_jsonable(cache_attrs[k]) if cache_attrs is not None else None) for k in GEOMETRY_KEYS}
-    extra = _jsonable(spec.meta)
+    geometry = {k: (jsonable(cache_attrs[k], unknown_as_str=True) if cache_attrs is not None else None)
+                for k in GEOMETRY_KEYS}
+    extra = jsonable(spec.meta, unknown_as_str=True)
     for k, v in extra.items():
         if k in _RESERVED:
             raise ValueError(f"kind {kind.name!r} metadata must not set the reserved key {k!r}")
@@ -430,8 +428,8 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
         "cache": cache_entry,
         "checkpoint": {"name": path.name, "sha256": file_sha256(path), "epoch": ckpt.get("epoch"),
                        "global_step": ckpt.get("global_step"), "class_found_by": found},
-        "hyperparameters": _jsonable(hp),
-        "datamodule_hyperparameters": _jsonable(ckpt.get("datamodule_hyper_parameters")),
+        "hyperparameters": jsonable(hp, unknown_as_str=True),
+        "datamodule_hyperparameters": jsonable(ckpt.get("datamodule_hyper_parameters"), unknown_as_str=True),
     }
 
     where.parent.mkdir(parents=True, exist_ok=True)

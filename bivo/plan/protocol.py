@@ -143,17 +143,6 @@ def _paired(per_scene: dict[str, Any], key: str, which: str, a: dict[int | None,
     return np.stack(rows), weight
 
 
-def json_safe(obj: Any) -> Any:
-    """The summary with non-finite floats as None (strict JSON)."""
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
 def format_seed_summary(summary: dict[str, Any]) -> str:
     """The seed summary as text: mean ± s.e. over seeds per column, then the paired intervals."""
     head = ("method", "open loop (all)", "open loop (critical)", "closed loop (all)")

@@ -80,6 +80,7 @@ import torch
 
 from bivo.data.geometry import poses_to_local, transform_points, transform_states, wrap_angle
 from bivo.data.grid import GridSpec
+from bivo.data.jsonable import jsonable
 from bivo.data.occlusion import FREE, OCCLUDED, OCCUPIED
 from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import TERMS
@@ -802,21 +803,6 @@ def _mean(x: np.ndarray) -> float:
     return float(np.mean(x)) if len(x) else math.nan
 
 
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    return obj
-
-
 def summarize(
     open_loop: OpenLoopResult,
     closed: dict[str, ClosedLoopResult] | None,
@@ -1035,7 +1021,7 @@ def evaluate(
             report.plot_critical_frame(path, data, cache.ego_grid, title=title, ego_size_m=ego_size)
             figures.append(str(path))
     results["figures"] = figures
-    results = _json_safe(results)
+    results = jsonable(results)
     text = report.format_table(results)
     write_text_atomic(out / "plan_results.json", json.dumps(results, indent=2))
     report.write_table_csv(out / "plan_results.csv", results)

@@ -48,6 +48,7 @@ from zarr.codecs import BloscCodec, Crc32cCodec
 
 import bivo
 from bivo.data.grid import GridSpec
+from bivo.data.jsonable import jsonable
 from bivo.errors import BivoError
 
 from .assemble import GLOBAL_ARRAYS, create_store, plan_tasks, run_tasks
@@ -82,27 +83,10 @@ _GLOBAL = GLOBAL_ARRAYS
 # ----------------------------------------------------------------------------- hashing
 
 
-def _jsonable(obj: Any) -> Any:
-    """Plain JSON types from config/attrs values (numpy scalars and arrays, tuples, paths)."""
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if obj is None or isinstance(obj, (bool, int, float, str)):
-        return obj
-    raise TypeError(f"value {obj!r} of type {type(obj).__name__} is not JSON-serializable")
-
-
 def canonical_json(obj: Any) -> str:
     """Canonical JSON: sorted keys, no spaces, ASCII, no NaN (the input of `config_hash`)."""
     return json.dumps(
-        _jsonable(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+        jsonable(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
     )
 
 
@@ -600,10 +584,10 @@ def build_cache(
     except (TypeError, ValueError) as err:
         raise BivoError(f"config or attrs are not plain JSON: {err}") from None
     root_attrs = {
-        **_jsonable(attrs),
+        **jsonable(attrs),
         "schema_version": SCHEMA_VERSION,
         "bivo_version": attrs.get("bivo_version", bivo.__version__),
-        "config": _jsonable(config),
+        "config": jsonable(config),
         "config_hash": chash,
     }
 
