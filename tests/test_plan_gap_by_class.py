@@ -50,7 +50,7 @@ def test_classes_partition_the_hidden_agents(cache, batch):
     disp = np.where(known, np.hypot(*(xy - xy[:, :, :1]).transpose(3, 0, 1, 2)), 0.0).max(-1)
     moving = (speed >= 0.5) | (disp >= 1.0)
     ped = np.char.startswith(cat, "human.pedestrian.")
-    bike = cat == "vehicle.bicycle"
+    bike = (cat == "vehicle.bicycle") | (cat == "vehicle.motorcycle")  # the generator's cyclist class
     veh = np.char.startswith(cat, "vehicle.") & ~bike
     assert np.array_equal(masks["pedestrians"], hidden & ped)
     assert np.array_equal(masks["cyclists"], hidden & bike)

@@ -5,9 +5,9 @@ In the critical scenes of an open-loop replay, the Occlusion agnostic planner co
 that adds the true futures of the hidden agents of one class only, weight 1 each
 (:class:`ClassReplayModel`, the perfect samples of docs/planner.md's "Diagnosis"), costs
 ``H_c``; the class's share of the gap is ``(H_agn - H_c) / (H_agn - H_oracle)``. The classes
-partition the agents (``vehicle.*`` and ``human.pedestrian.*``):
+partition the road users by ``bivo.data.trajectories.road_user_class`` (the generator's classes):
 
-- ``pedestrians`` (``human.pedestrian.*``), ``cyclists`` (``vehicle.bicycle``);
+- ``pedestrians`` (``human.pedestrian.*``), ``cyclists`` (``vehicle.bicycle``, ``vehicle.motorcycle``);
 - ``moving vehicles`` (other ``vehicle.*``, moving at t or during the known future) and
   ``stationary vehicles`` (the rest: parked, or standing for the whole horizon).
 
@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bivo.data.trajectories import ROAD_USER_CLASSES, road_user_class
 from bivo.plan.methods import ReplayOcclusionModel, SampledMethod
 
 #: The classes of the decomposition and what they hold (see the module docstring).
@@ -41,15 +42,11 @@ MOVING_CLASSES = ("pedestrians", "cyclists", "moving vehicles")
 
 
 def class_codes(category_names: Sequence[str], kind: str) -> list[int]:
-    """Category codes of ``kind`` (pedestrian, cyclist, vehicle) in a cache's ``category_names``."""
-    names = list(category_names)
-    if kind == "pedestrian":
-        return [i for i, n in enumerate(names) if n.startswith("human.pedestrian.")]
-    if kind == "cyclist":
-        return [i for i, n in enumerate(names) if n == "vehicle.bicycle"]
-    if kind == "vehicle":
-        return [i for i, n in enumerate(names) if n.startswith("vehicle.") and n != "vehicle.bicycle"]
-    raise ValueError(f"unknown class kind {kind!r}")
+    """Category codes of the road-user class ``kind`` (``bivo.data.trajectories.road_user_class``:
+    pedestrian, cyclist, vehicle) in a cache's ``category_names``."""
+    if kind not in ROAD_USER_CLASSES:
+        raise ValueError(f"unknown class kind {kind!r}")
+    return [i for i, n in enumerate(category_names) if road_user_class(n) == kind]
 
 
 class ClassReplayModel(ReplayOcclusionModel):
