@@ -62,8 +62,8 @@ def replay_statistics(cache_path: Path, gap: bool = True) -> dict:
     import torch
 
     from bivo.data.cache import open_cache
+    from bivo.data.splits import split_scene_rows
     from bivo.plan.gap_by_class import class_methods, decompose
-    from bivo.plan.methods import split_scene_rows
     from bivo.plan.planner import Planner
     from bivo.plan.replay import LoggedScenes, ReplayConfig, critical_scenes, ordered_methods, run_open_loop
 

@@ -8,8 +8,8 @@ import torch
 import zarr
 from torch.utils.data import DataLoader
 
-from bivo.data.datasets import ChunkBlockSampler, FrameDataset, OccludedAgentDataset, collate, split_frame_rows
-from bivo.data.splits import split_scenes
+from bivo.data.datasets import ChunkBlockSampler, FrameDataset, OccludedAgentDataset, collate
+from bivo.data.splits import split_frame_rows, split_scenes
 from bivo.errors import BivoError
 
 

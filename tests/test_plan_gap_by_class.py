@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from bivo.data.splits import split_scene_rows
 from bivo.plan import Planner, PlannerConfig
 from bivo.plan.gap_by_class import CLASSES, MOVING_UNION, ClassReplayModel, class_codes, class_methods, decompose
-from bivo.plan.methods import OcclusionAgnostic, Oracle, SampledMethod, split_scene_rows
+from bivo.plan.methods import OcclusionAgnostic, Oracle, SampledMethod
 from bivo.plan.replay import LoggedScenes, ReplayConfig, collate, evaluate, ordered_methods, run_open_loop
 
 CFG = PlannerConfig(accelerations=(-3.0, -1.0, 0.0, 1.0))  # a smaller candidate grid keeps it fast

@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from bivo.data.grid import GridSpec
+from bivo.data.splits import split_scene_rows
 from bivo.plan import Planner, PlannerConfig
 from bivo.plan.methods import (
     DriverSensorHeuristic,
@@ -31,7 +32,6 @@ from bivo.plan.methods import (
     generator_grids,
     lift_threshold,
     pi_e_statistics,
-    split_scene_rows,
 )
 from bivo.plan.replay import (
     LoggedScenes,

@@ -24,7 +24,7 @@ from torch.utils.data import Dataset, Sampler
 
 from bivo.data.cache import open_cache
 from bivo.data.cache.reader import Cache
-from bivo.data.splits import split_scenes
+from bivo.data.splits import split_frame_rows
 from bivo.errors import BivoError
 
 #: Field groups of `FrameDataset` and the item keys each one fills.
@@ -94,27 +94,6 @@ class ChunkedArray:
     def row(self, i: int) -> np.ndarray:
         n = self.rows_per_chunk
         return self._chunk(i // n)[i - (i // n) * n]
-
-
-def split_frame_rows(cache: Cache, split: str | None, policy: str = "official") -> np.ndarray:
-    """Frame rows (int64, ascending) of bivo's split `split` (train, val, test; None = all frames).
-
-    The split rule is `bivo.data.splits.split_scenes` (val and test are the two halves of
-    nuScenes' val scenes); an official nuScenes split name (e.g. mini_train) selects its scenes.
-    """
-    if split is None or split == "all":
-        return np.arange(cache.n_frames, dtype=np.int64)
-    rows = split_scenes(cache.scene_splits, policy)
-    if split in rows:
-        scenes = rows[split]
-    elif split in set(cache.scene_splits.tolist()):
-        scenes = np.flatnonzero(cache.scene_splits == split)
-    else:
-        raise BivoError(f"{cache.location}: unknown split {split!r}; use train, val, test, all or one of "
-                        f"{', '.join(cache.splits)}")
-    start, stop = cache.scenes["frame_start"][:], cache.scenes["frame_stop"][:]
-    spans = [np.arange(start[s], stop[s], dtype=np.int64) for s in scenes]
-    return np.concatenate(spans) if spans else np.zeros(0, np.int64)
 
 
 def _to_tensor(x: Any) -> Any:

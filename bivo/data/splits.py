@@ -42,3 +42,31 @@ def require_rows(rows: Sequence | np.ndarray, split: str, where: str, unit: str 
     if len(rows) == 0:
         raise BivoError(f"{where}: the {split} split has no {unit}, so there is nothing to evaluate (use a cache "
                         "with more scenes, or another split)")
+
+
+def split_scene_rows(scene_splits: Sequence[str] | np.ndarray, policy: str = "official") -> dict[str, np.ndarray]:
+    """Scene rows of ``train``, ``val``, ``test`` (`split_scenes`) and ``all``."""
+    out = split_scenes(scene_splits, policy)
+    out["all"] = np.arange(len(scene_splits), dtype=np.int64)
+    return out
+
+
+def split_frame_rows(cache, split: str | None, policy: str = "official") -> np.ndarray:
+    """Frame rows (int64, ascending) of bivo's split `split` of a `bivo.data.cache.Cache`.
+
+    train, val, test (`split_scenes`: val and test are the two halves of nuScenes' val scenes),
+    all or None (every frame), or an official nuScenes split name (e.g. mini_train).
+    """
+    if split is None or split == "all":
+        return np.arange(cache.n_frames, dtype=np.int64)
+    rows = split_scenes(cache.scene_splits, policy)
+    if split in rows:
+        scenes = rows[split]
+    elif split in set(cache.scene_splits.tolist()):
+        scenes = np.flatnonzero(cache.scene_splits == split)
+    else:
+        raise BivoError(f"{cache.location}: unknown split {split!r}; use train, val, test, all or one of "
+                        f"{', '.join(cache.splits)}")
+    start, stop = cache.scenes["frame_start"][:], cache.scenes["frame_stop"][:]
+    spans = [np.arange(start[s], stop[s], dtype=np.int64) for s in scenes]
+    return np.concatenate(spans) if spans else np.zeros(0, np.int64)

@@ -42,16 +42,9 @@ from torch import Tensor
 from bivo.data.encoding import conditioning_grid, obs_probability, road_input
 from bivo.data.grid import GridSpec
 from bivo.data.occlusion import OCCLUDED
-from bivo.data.splits import split_scenes
+from bivo.data.splits import split_frame_rows
 from bivo.data.trajectories import ROAD_USER_CLASSES, class_codes, road_user_categories
 from bivo.plan.lanes import LaneRows, interpolate_rows, project_onto_rows
-
-
-def split_scene_rows(scene_splits: Sequence[str] | np.ndarray, policy: str = "official") -> dict[str, np.ndarray]:
-    """Scene rows of ``train``, ``val``, ``test`` (``bivo.data.splits.split_scenes``) and ``all``."""
-    out = split_scenes(scene_splits, policy)
-    out["all"] = np.arange(len(scene_splits), dtype=np.int64)
-    return out
 
 
 def generator_categories(names: Sequence[str]) -> list[str]:
@@ -634,16 +627,6 @@ def _cache(cache_or_path: Any):
 
         return open_cache(cache_or_path)
     return cache_or_path
-
-
-def split_frame_rows(cache: Any, split: str, policy: str = "official") -> np.ndarray:
-    """Frame rows (ascending) of the scenes of ``split`` (train/val/test/all) under ``policy``."""
-    scenes = split_scene_rows(cache.scene_splits, policy)
-    if split not in scenes:
-        raise ValueError(f"unknown split {split!r} (choose {', '.join(scenes)})")
-    fs, fe = cache.scenes["frame_start"][:], cache.scenes["frame_stop"][:]
-    rows = [np.arange(fs[s], fe[s], dtype=np.int64) for s in scenes[split]]
-    return np.concatenate(rows) if rows else np.zeros(0, np.int64)
 
 
 PI_E_DEFINITIONS = ("count", "generator", "any")

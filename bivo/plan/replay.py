@@ -82,6 +82,7 @@ from bivo.data.geometry import poses_to_local, transform_points, transform_state
 from bivo.data.grid import GridSpec
 from bivo.data.jsonable import jsonable
 from bivo.data.occlusion import FREE, OCCLUDED, OCCUPIED
+from bivo.data.splits import split_scene_rows
 from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import TERMS
 from bivo.plan.methods import (
@@ -95,7 +96,6 @@ from bivo.plan.methods import (
     generator_categories,
     pi_e_statistics,
     sample_quality,
-    split_scene_rows,
 )
 from bivo.plan.planner import Planner
 from bivo.plan.protocol import per_scene_costs
