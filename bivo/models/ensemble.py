@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import time
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -36,6 +34,7 @@ from tqdm.auto import tqdm
 
 from bivo.data.cache import open_cache
 from bivo.data.datamodules import GeneratorDataModule
+from bivo.data.paths import atomic_file
 from bivo.errors import BivoError
 from bivo.models.generator import TrajectoryGenerator, grid_dict, restart_dead_codes
 
@@ -167,11 +166,6 @@ def save_checkpoint(model: TrajectoryGenerator, path: Path, epochs: int, steps: 
             "state_dict": model.state_dict(), "hyper_parameters": dict(model.hparams),
             "datamodule_hyper_parameters": dict(datamodule_hparams or {})}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        torch.save(ckpt, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_file(path, "wb") as f:
+        torch.save(ckpt, f)
     return path

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +31,7 @@ from tqdm.auto import tqdm
 
 from bivo.data.cache import open_cache
 from bivo.data.occlusion import OCCLUDED
+from bivo.data.paths import write_text_atomic
 from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
 from bivo.models import ogm_metrics as M
@@ -124,12 +124,6 @@ def _bootstrap(fused: np.ndarray, gt: np.ndarray, mask: np.ndarray, base: float,
     return out
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def evaluate_driver_sensor(cache_path: str | Path, out_dir: str | Path, split: str = "test",
                            split_policy: str = "official", n_examples: int = 4,
                            rule: DriverStateRule = DEFAULT_RULE, bootstrap: int = BOOTSTRAP,
@@ -176,8 +170,8 @@ def evaluate_driver_sensor(cache_path: str | Path, out_dir: str | Path, split: s
     examples_figure(out / names[2], obs, fused, gt, masks["near drivers"], c.ego_grid, n_examples)
     reliability_figure(out / names[3], results["reliability"], base_rates)
     states_figure(out / names[4], results)
-    _write_atomic(out / names[1], _csv(results))
-    _write_atomic(out / names[0], json.dumps(results, indent=2))
+    write_text_atomic(out / names[1], _csv(results))
+    write_text_atomic(out / names[0], json.dumps(results, indent=2))
     return results
 
 
