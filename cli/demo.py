@@ -36,17 +36,32 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process and its finished children so far."""
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 class _Stages:
+    """Numbered stage lines with wall and CPU seconds; `times` keeps them for demo.json."""
+
     def __init__(self, total: int):
         self.n, self.total, self.t0 = 0, total, time.perf_counter()
+        self.times: list[dict] = []
+        self._what, self._cpu = "", 0.0
 
     def start(self, what: str) -> float:
         self.n += 1
+        self._what, self._cpu = what, _cpu_s()
         print(f"\n[{self.n}/{self.total}] {what}", flush=True)
         return time.perf_counter()
 
     def done(self, t: float, note: str = "") -> None:
-        print(f"      done in {time.perf_counter() - t:.0f} s{'; ' + note if note else ''} "
+        wall, cpu = time.perf_counter() - t, _cpu_s() - self._cpu
+        self.times.append({"stage": self._what, "wall_s": round(wall, 1), "cpu_s": round(cpu, 1)})
+        print(f"      done in {wall:.0f} s (CPU {cpu:.0f} s){'; ' + note if note else ''} "
               f"(total {time.perf_counter() - self.t0:.0f} s)", flush=True)
 
 
@@ -71,6 +86,7 @@ def _fit_driver_sensor(cache: Path, out: Path, epochs: int, seed: int) -> Path:
 
 def run(args) -> int:
     from bivo.data.cache import open_cache
+    from bivo.data.paths import write_text_atomic
     from bivo.data.preprocess import preprocess
     from bivo.data.synth.dataset import SynthConfig, synthesize
 
@@ -81,7 +97,7 @@ def run(args) -> int:
     dataroot, cache = out / "nuscenes", out / "cache" / "synth.zarr"
     ev = out / "evaluate"
     st = _Stages(9)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _cpu_s()
 
     t = st.start(f"synthesize {args.scenes} scenes in the nuScenes format -> {dataroot}")
     if not (dataroot / "bivo_synth.json").exists():
@@ -147,7 +163,7 @@ def run(args) -> int:
     methods = plan_methods(cache, arts, args.samples)
     plan = evaluate_plan(cache, methods, ev / "plan", split="test")
     seeds_summary = seed_summary(plan)
-    (ev / "plan" / "plan_seeds.json").write_text(json.dumps(jsonable(seeds_summary), indent=2))
+    write_text_atomic(ev / "plan" / "plan_seeds.json", json.dumps(jsonable(seeds_summary), indent=2))
     st.done(t)
 
     t = st.start("render a critical frame with every method's plan (bivo render)")
@@ -173,8 +189,11 @@ def run(args) -> int:
     print(format_seed_summary(seeds_summary))
     files = elbo["files"] + ds["files"] + [str(p) for p in sorted((ev / "plan").rglob("*")) if p.is_file()]
     files.append(fig["path"])
-    (out / "demo.json").write_text(json.dumps({"elbo": elbo, "driver_sensor": ds, "plan_results": str(ev / "plan"),
-                                               "render": render_info}, indent=2, default=str))
+    total = {"wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(_cpu_s() - cpu0, 1)}
+    write_text_atomic(out / "demo.json", json.dumps(
+        {"elbo": elbo, "driver_sensor": ds, "plan_results": str(ev / "plan"), "render": render_info,
+         "timing": {"stages": st.times, "total": total}}, indent=2, default=str))
     print("\nfigures and tables:\n  " + "\n  ".join(files))
-    print(f"artifacts: {arts}\ndemo finished in {time.perf_counter() - t0:.0f} s; everything is under {out}")
+    print(f"artifacts: {arts}\ndemo finished in {total['wall_s']:.0f} s (CPU {total['cpu_s']:.0f} s); "
+          f"everything is under {out}")
     return 0
