@@ -102,7 +102,8 @@ def run(args) -> int:
     t = st.start(f"synthesize {args.scenes} scenes in the nuScenes format -> {dataroot}")
     if not (dataroot / "bivo_synth.json").exists():
         s = synthesize(dataroot, SynthConfig(scenes=args.scenes, seed=args.seed), overwrite=True)
-        st.done(t, f"{s['samples']} samples, {s['annotations']} annotations, {s['critical_scenes']} critical scenes")
+        st.done(t, f"{s['samples']} samples, {s['annotations']} annotations, "
+                   f"{s['hazard_scenes']} scenes with a planted hazard")
     else:
         st.done(t, "reused")
 
