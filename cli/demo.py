@@ -161,7 +161,7 @@ def run(args) -> int:
 
     from .evaluate import plan_methods
 
-    methods = plan_methods(cache, arts, args.samples)
+    methods = plan_methods(cache, arts, args.samples, pi_e_definitions=["count", "generator"])
     plan = evaluate_plan(cache, methods, ev / "plan", split="test")
     seeds_summary = seed_summary(plan)
     write_text_atomic(ev / "plan" / "plan_seeds.json", json.dumps(jsonable(seeds_summary), indent=2))
