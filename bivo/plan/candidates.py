@@ -45,6 +45,7 @@ feasible (:func:`bivo.plan.spline.feasible`). :meth:`Candidates.compact` drops i
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields, replace
 
 import torch
@@ -53,6 +54,7 @@ from torch import Tensor
 from bivo.plan.config import PlannerConfig
 from bivo.plan.lanes import LaneRows, RowProjection, interpolate_rows, project_onto_rows, wrap_angle
 from bivo.plan.spline import feasible, spline_trajectories
+from bivo.plan.tensors import const
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,7 @@ class Candidates:
 
     def compact(self) -> Candidates:
         """The valid candidates first (in slot order), J cut to the largest valid count (>= 1)."""
-        order = _first_in_use(self.valid)
+        order = first_in_use(self.valid)
         out = {}
         for f in fields(self):
             v = getattr(self, f.name)
@@ -95,10 +97,32 @@ class Candidates:
         return replace(self, **out)
 
 
+@dataclass(frozen=True)
+class CandidateSplines:
+    """Candidate splines before the feasibility filter (what `Candidates` holds but ``valid``).
+
+    ``traj`` [B, J, K, 7]; ``in_use`` [B, J]: the slot's family is in use for the frame;
+    ``info`` [B, J, 4] float: (offset_m, accel_mps2, slot, lane) per slot (slot and lane are
+    whole numbers, exact in float); ``uses_lanes`` [B].
+    """
+
+    traj: Tensor
+    in_use: Tensor
+    info: Tensor
+    uses_lanes: Tensor
+
+    def candidates(self, valid: Tensor) -> Candidates:
+        """These splines as `Candidates` with validity ``valid`` [B, J]."""
+        info = self.info
+        return Candidates(self.traj, valid, info[..., 2].long(), info[..., 3].long(), info[..., 0], info[..., 1],
+                          self.uses_lanes)
+
+
 def start_speed(ego_state: Tensor) -> Tensor:
     """``v0`` [B] (m/s): speed along the heading, reversing clamped to 0 (module docstring)."""
     yaw = ego_state[:, 2]
-    return (ego_state[:, 3] * torch.cos(yaw) + ego_state[:, 4] * torch.sin(yaw)).clamp_min(0.0)
+    v = ego_state[:, 3] * torch.cos(yaw) + ego_state[:, 4] * torch.sin(yaw)
+    return v.clamp_min(const(0.0, v))
 
 
 def goal_lanes(rows: LaneRows, goal: Tensor, config: PlannerConfig) -> Tensor:
@@ -108,13 +132,33 @@ def goal_lanes(rows: LaneRows, goal: Tensor, config: PlannerConfig) -> Tensor:
 
 def _goal_lanes_of(rows: LaneRows, proj: RowProjection, goal: Tensor, config: PlannerConfig) -> Tensor:
     """`goal_lanes` from the goal's projection ``proj`` (its first point) onto the rows."""
+    c = lambda v: const(v, goal)  # noqa: E731
     dyaw = wrap_angle(goal[:, None, 2] - proj.yaw[..., 0])
     ok = (
-        (proj.dist[..., 0] <= config.goal_lane_range_m)
-        & (proj.lateral[..., 0] < config.goal_lane_max_lateral_m)
-        & (dyaw.abs() < config.goal_lane_max_heading_rad)
+        (proj.dist[..., 0] <= c(config.goal_lane_range_m))
+        & (proj.lateral[..., 0] < c(config.goal_lane_max_lateral_m))
+        & (dyaw.abs() < c(config.goal_lane_max_heading_rad))
     )
     return ok & rows.row_valid
+
+
+def _slot_info(config: PlannerConfig, n_rows: int, like: Tensor) -> tuple[Tensor, Tensor]:
+    """(offset_m, accel_mps2, slot, lane) [n, 4] of the lane slots and of the grid slots (module docstring)."""
+    return _slot_info_of(config, n_rows, like.dtype, like.device)
+
+
+@functools.lru_cache(maxsize=64)
+def _slot_info_of(
+    config: PlannerConfig, n_rows: int, dtype: torch.dtype, device: torch.device
+) -> tuple[Tensor, Tensor]:
+    lane = [(off, acc, float(r)) for r in range(n_rows) for off in config.lane_offsets_m
+            for acc in config.accelerations]
+    grid = [(dy, acc, -1.0) for _ in config.fallback_dx_m for dy in config.fallback_dy_m
+            for acc in config.accelerations for _ in config.fallback_dyaw_rad]
+    rows = [(o, a, float(i), r) for i, (o, a, r) in enumerate(lane + grid)]
+    with torch.inference_mode(False):
+        info = torch.tensor(rows, dtype=dtype, device=device).reshape(-1, 4)
+    return info[: len(lane)], info[len(lane) :]
 
 
 def lane_terminals(
@@ -124,24 +168,30 @@ def lane_terminals(
 
     ``s0`` [B, L, 1]: the ego's arc length on each row, if already projected.
     """
+    pos, vel = _lane_ends(rows, ego_state, v0, config, s0)
+    info = _slot_info(config, rows.shape[1], ego_state)[0].expand(pos.shape[0], -1, -1)
+    return pos, vel, info[..., 0], info[..., 1]
+
+
+def _lane_ends(
+    rows: LaneRows, ego_state: Tensor, v0: Tensor, config: PlannerConfig, s0: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """Terminal position and velocity [B, L*O*A, 2] of the lane slots (`lane_terminals`)."""
     b, l_, _ = rows.shape
-    dtype, dev = ego_state.dtype, ego_state.device
-    t = config.horizon_s
-    acc = torch.tensor(config.accelerations, dtype=dtype, device=dev)
-    off = torch.tensor(config.lane_offsets_m, dtype=dtype, device=dev)
-    vf = (v0[:, None] + acc * t).clamp_min(0.0)  # [B, A]
+    acc = const(config.accelerations, ego_state)
+    off = const(config.lane_offsets_m, ego_state)
+    t = const(config.horizon_s, ego_state)
+    vf = (v0[:, None] + acc * t).clamp_min(const(0.0, v0))  # [B, A]
     if s0 is None:
         s0 = project_onto_rows(rows, ego_state[:, None, :2]).s  # [B, L, 1]
-    s = s0 + ((v0[:, None] + vf) * 0.5 * t)[:, None, :]  # [B, L, A]
+    s = s0 + ((v0[:, None] + vf) * const(0.5 * config.horizon_s, v0))[:, None, :]  # [B, L, A]
     xy, yaw, _ = interpolate_rows(rows, s, extrapolate=config.extrapolate_lanes)
-    normal = torch.stack([-torch.sin(yaw), torch.cos(yaw)], -1)  # left of the lane
-    pos = xy[:, :, None] + off[None, None, :, None, None] * normal[:, :, None]  # [B, L, O, A, 2]
-    heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
-    vel = (vf[:, None, :, None] * heading)[:, :, None].expand_as(pos)
-    n = l_ * len(off) * len(acc)
-    offset = off[None, None, :, None].expand(b, l_, -1, len(acc)).reshape(b, n)
-    accel = acc.expand(b, l_, len(off), -1).reshape(b, n)
-    return pos.reshape(b, n, 2), vel.reshape(b, n, 2), offset, accel
+    c, sn = torch.cos(yaw), torch.sin(yaw)
+    normal = torch.stack([-sn, c], -1)  # left of the lane
+    pos = xy[:, :, None] + off[:, None, None] * normal[:, :, None]  # [B, L, O, A, 2]
+    vel = (vf[:, None, :, None] * torch.stack([c, sn], -1))[:, :, None].expand_as(pos)
+    n = l_ * len(config.lane_offsets_m) * len(config.accelerations)
+    return pos.reshape(b, n, 2), vel.reshape(b, n, 2)
 
 
 def grid_terminals(ego_state: Tensor, v0: Tensor, config: PlannerConfig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -161,10 +211,53 @@ def grid_terminals(ego_state: Tensor, v0: Tensor, config: PlannerConfig) -> tupl
     return pos, vel, dy.expand_as(vf), acc.expand_as(vf)
 
 
-def _first_in_use(mask: Tensor) -> Tensor:
+def first_in_use(mask: Tensor) -> Tensor:
     """Column order [B, J'] that puts the True entries of ``mask`` [B, J] first, in order; J' = max count (>= 1)."""
     keep = max(int(mask.sum(1).max()), 1) if mask.numel() else 1
     return torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :keep]
+
+
+def candidate_splines(
+    ego_state: Tensor, goal: Tensor, rows: LaneRows, config: PlannerConfig, only_in_use: bool = False
+) -> CandidateSplines:
+    """The candidate slots of each frame before the feasibility filter (see `generate_candidates`).
+
+    ``rows``: the frames' lanes as ``LaneRows.build`` prepares them in ego_state's dtype.
+    """
+    b = ego_state.shape[0]
+    v0 = start_speed(ego_state)
+    goal = goal.to(ego_state.dtype)
+    # The goal and the ego projected onto the rows at once (point 0: goal, 1: ego).
+    proj = project_onto_rows(rows, torch.stack([goal[:, :2], ego_state[:, :2]], 1))
+    sel = _goal_lanes_of(rows, proj, goal, config)  # [B, L]
+    uses_lanes = sel.any(1)
+    lane_info, grid_info = _slot_info(config, rows.shape[1], ego_state)
+    # With only_in_use, a family no frame uses is never among the slots returned (the lane
+    # slots come first and number at least the grid's in use), so it is not computed.
+    any_lanes, all_lanes = torch.stack([uses_lanes.any(), uses_lanes.all()]).tolist()
+    need_lanes = not only_in_use or any_lanes
+    need_grid = not only_in_use or not all_lanes
+    ends, in_use, info = [], [], []
+    if need_lanes:
+        ends.append(torch.cat(_lane_ends(rows, ego_state, v0, config, proj.s[..., 1:2]), -1))
+        in_use.append(sel.repeat_interleave(config.candidates_per_lane, dim=1))
+        info.append(lane_info)
+    if need_grid:
+        gp, gv, _, _ = grid_terminals(ego_state, v0, config)
+        ends.append(torch.cat([gp, gv], -1))
+        in_use.append((~uses_lanes)[:, None].expand(b, grid_info.shape[0]))
+        info.append(grid_info)
+    ends, in_use = torch.cat(ends, 1), torch.cat(in_use, 1)  # [B, n, 4] (pf, vf), [B, n]
+    info = torch.cat(info).expand(b, -1, -1)
+    if only_in_use:
+        order = first_in_use(in_use)
+        packed = torch.cat([ends, info], -1).gather(1, order[..., None].expand(-1, -1, 8))
+        ends, info, in_use = packed[..., :4], packed[..., 4:], in_use.gather(1, order)
+    yaw0 = ego_state[:, 2]
+    start_v = v0[:, None] * torch.stack([torch.cos(yaw0), torch.sin(yaw0)], -1)
+    traj = spline_trajectories(ego_state[:, None, :2], start_v[:, None], yaw0[:, None], ends[..., :2], ends[..., 2:],
+                               config)
+    return CandidateSplines(traj, in_use, info, uses_lanes)
 
 
 def generate_candidates(
@@ -186,52 +279,10 @@ def generate_candidates(
     the slots returned, so ``only_in_use`` saves most of the work. ``rows``: the lanes as
     ``LaneRows.build`` prepares them in ego_state's dtype, if already built.
     """
-    dtype, dev = ego_state.dtype, ego_state.device
-    b = ego_state.shape[0]
     if rows is None:
-        rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
-    v0 = start_speed(ego_state)
-    goal = goal.to(dtype)
-    # The goal and the ego projected onto the rows at once (point 0: goal, 1: ego).
-    proj = project_onto_rows(rows, torch.stack([goal[:, :2], ego_state[:, :2]], 1))
-    sel = _goal_lanes_of(rows, proj, goal, config)  # [B, L]
-    uses_lanes = sel.any(1)
-    n_lane = rows.shape[1] * config.candidates_per_lane
-    n_grid = config.fallback_candidates
-    # With only_in_use, a family no frame uses is never among the slots returned (the lane
-    # slots come first and number at least the grid's in use), so it is not computed.
-    need_lanes = not only_in_use or bool(uses_lanes.any())
-    need_grid = not only_in_use or not bool(uses_lanes.all())
-    parts = []
-    if need_lanes:
-        lp, lv, loff, lacc = lane_terminals(rows, ego_state, v0, config, s0=proj.s[..., 1:2])
-        lane_idx = torch.arange(rows.shape[1], device=dev).repeat_interleave(config.candidates_per_lane)
-        parts.append((lp, lv, loff, lacc, sel[:, lane_idx], lane_idx, 0))
-    if need_grid:
-        gp, gv, goff, gacc = grid_terminals(ego_state, v0, config)
-        parts.append((gp, gv, goff, gacc, (~uses_lanes)[:, None].expand(b, n_grid),
-                      torch.full((n_grid,), -1, device=dev), n_lane))
-    pf, vf, offset, accel, family = (torch.cat([p[i] for p in parts], 1) for i in range(5))
-    j = pf.shape[1]
-    lane = torch.cat([p[5] for p in parts]).expand(b, j)
-    slot = torch.cat([torch.arange(p[6], p[6] + p[0].shape[1], device=dev) for p in parts]).expand(b, j)
-    if only_in_use:
-        order = _first_in_use(family)
-        pf = pf.gather(1, order[..., None].expand(-1, -1, 2))
-        vf = vf.gather(1, order[..., None].expand(-1, -1, 2))
-        family, slot, lane, offset, accel = (t.gather(1, order) for t in (family, slot, lane, offset, accel))
-    yaw0 = ego_state[:, 2]
-    start_v = v0[:, None] * torch.stack([torch.cos(yaw0), torch.sin(yaw0)], -1)
-    traj = spline_trajectories(ego_state[:, None, :2], start_v[:, None], yaw0[:, None], pf, vf, config)
-    return Candidates(
-        traj=traj,
-        valid=family & feasible(traj, config),
-        slot=slot,
-        lane=lane,
-        offset_m=offset,
-        accel_mps2=accel,
-        uses_lanes=uses_lanes,
-    )
+        rows = LaneRows.build(lanes.to(ego_state.dtype), lanes_mask.bool())
+    sp = candidate_splines(ego_state, goal, rows, config, only_in_use)
+    return sp.candidates(sp.in_use & feasible(sp.traj, config))
 
 
 def brake_trajectory(ego_state: Tensor, config: PlannerConfig) -> Tensor:
@@ -239,25 +290,16 @@ def brake_trajectory(ego_state: Tensor, config: PlannerConfig) -> Tensor:
 
     The plan of last resort when a frame has no valid candidate (always defined, needs no lane).
     """
-    dtype, dev = ego_state.dtype, ego_state.device
+    c = lambda v: const(v, ego_state)  # noqa: E731
     v0 = start_speed(ego_state)[:, None]
     dec = config.brake_decel_mps2
-    t = torch.arange(config.steps, dtype=dtype, device=dev) * config.dt_s
-    tt = torch.minimum(t, v0 / dec)  # [B, K]: time spent braking
-    s = v0 * tt - 0.5 * dec * tt * tt
-    v = (v0 - dec * tt).clamp_min(0.0)
-    a = torch.where(v > 1e-6, torch.full_like(v, -dec), torch.zeros_like(v))  # 0 from the stop on
+    t = c(tuple(k * config.dt_s for k in range(config.steps)))
+    tt = torch.minimum(t, v0 / c(dec))  # [B, K]: time spent braking
+    s = v0 * tt - c(0.5 * dec) * tt * tt
+    v = (v0 - c(dec) * tt).clamp_min(c(0.0))
+    a = torch.where(v > c(1e-6), c(-dec), c(0.0))  # 0 from the stop on
     yaw0 = ego_state[:, 2:3]
-    c, sn = torch.cos(yaw0), torch.sin(yaw0)
-    return torch.stack(
-        [
-            ego_state[:, 0:1] + c * s,
-            ego_state[:, 1:2] + sn * s,
-            yaw0.expand_as(s),
-            c * v,
-            sn * v,
-            c * a,
-            sn * a,
-        ],
-        -1,
-    )
+    head = torch.stack([torch.cos(yaw0), torch.sin(yaw0)], -1)  # [B, 1, 2]
+    sva = torch.stack([s, v, a], -1)[..., None] * head[:, :, None]  # [B, K, 3, 2]: along the heading
+    pos = ego_state[:, None, :2] + sva[:, :, 0]
+    return torch.cat([pos, yaw0.expand_as(s)[..., None], sva[:, :, 1], sva[:, :, 2]], -1)

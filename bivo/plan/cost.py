@@ -39,11 +39,15 @@ from torch import Tensor
 from bivo.plan.config import PlannerConfig
 from bivo.plan.lanes import LaneRows, nearest_lane
 from bivo.plan.spline import kinematics
+from bivo.plan.tensors import const
 
 TERMS: tuple[str, ...] = ("lane", "heading", "goal", "control", "collision")
 _EXP_FLOOR = -80.0
 #: Agents whose RBF exponent is below -PRUNE_EXPONENT at every candidate are left out of a step.
 PRUNE_EXPONENT = 40.0
+#: A chunk of the collision kernel costs about as much in op overheads as this many (candidate,
+#: agent) pairs: rows of (frame, step) pairs join a chunk while padding them wastes less.
+_CHUNK_OVERHEAD_PAIRS = 4096
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,12 @@ class CostTerms:
         return out
 
 
+def _weight(config: PlannerConfig, w: float, steps: int, like: Tensor) -> Tensor:
+    """A term's weight ``w`` times the step reduction (1, or 1 / K for "mean"), as a 0-d tensor."""
+    red = 1.0 / steps if config.step_reduction == "mean" else 1.0
+    return const(w * red, like)
+
+
 def lane_terms(traj: Tensor, rows: LaneRows, config: PlannerConfig) -> tuple[Tensor, Tensor]:
     """Per-state squared lane distance (m^2) and squared heading error (rad^2), each [B, J, K]."""
     b, j, k, _ = traj.shape
@@ -81,20 +91,42 @@ def lane_terms(traj: Tensor, rows: LaneRows, config: PlannerConfig) -> tuple[Ten
         config.lane_heading_gate_rad,
         config.max_chunk_elems,
     )
-    return d2.reshape(b, j, k), (dyaw * dyaw).reshape(b, j, k)
+    return d2.view(b, j, k), (dyaw * dyaw).view(b, j, k)
 
 
-def control_terms(traj: Tensor, config: PlannerConfig) -> Tensor:
-    """Per-state ``yaw_rate^2 + a^2`` [B, J, K] of DiffStack's step controls (module docstring)."""
-    _, accel, yaw_rate = kinematics(traj, config.standstill_speed_mps)
+def control_terms(traj: Tensor, config: PlannerConfig, kin: tuple[Tensor, Tensor, Tensor] | None = None) -> Tensor:
+    """Per-state ``yaw_rate^2 + a^2`` [..., K] of DiffStack's step controls (module docstring).
+
+    ``kin``: the `kinematics` of ``traj`` [..., K, 7], if already computed.
+    """
+    _, accel, yaw_rate = kin if kin is not None else kinematics(traj, config.standstill_speed_mps)
     u = torch.stack([yaw_rate, accel], -1)
-    u = torch.cat([0.5 * (u[..., :-1, :] + u[..., 1:, :]), u[..., -1:, :]], dim=-2)
+    u = torch.cat([(u[..., :-1, :] + u[..., 1:, :]) * const(0.5, u), u[..., -1:, :]], dim=-2)
     return (u * u).sum(-1)
 
 
 def goal_term(traj: Tensor, goal: Tensor) -> Tensor:
     """Squared distance (m^2) [B, J] from the last state to the goal position ``goal`` [B, >=2]."""
-    return ((traj[:, :, -1, :2] - goal[:, None, :2]) ** 2).sum(-1)
+    d = traj[:, :, -1, :2] - goal[:, None, :2]
+    return (d * d).sum(-1)
+
+
+def goal_and_control(
+    traj: Tensor, goal: Tensor, config: PlannerConfig, kin: tuple[Tensor, Tensor, Tensor] | None = None
+) -> tuple[Tensor, Tensor]:
+    """The weighted goal and control terms [B, J] of ``traj`` [B, J, K, 7] (``kin``: its kinematics)."""
+    k = traj.shape[2]
+    goal_w = _weight(config, config.w_goal * config.goal_scale, k, traj)
+    ctrl = control_terms(traj, config, kin).sum(-1)
+    return goal_w * goal_term(traj, goal.to(traj.dtype)), _weight(config, config.w_control, k, traj) * ctrl
+
+
+def lane_and_heading(traj: Tensor, rows: LaneRows, config: PlannerConfig) -> tuple[Tensor, Tensor]:
+    """The weighted lane and heading terms [B, J] of ``traj`` [B, J, K, 7] against ``rows`` (its dtype)."""
+    k = traj.shape[2]
+    lane2, head2 = lane_terms(traj, rows, config)
+    return (_weight(config, config.w_lane, k, traj) * lane2.sum(-1),
+            _weight(config, config.w_heading, k, traj) * head2.sum(-1))
 
 
 def _near_agents(ego: Tensor, ag: Tensor, ok: Tensor, reach2: float) -> Tensor:
@@ -105,12 +137,31 @@ def _near_agents(ego: Tensor, ag: Tensor, ok: Tensor, reach2: float) -> Tensor:
     its distance to each of them; False is exact (no candidate is within reach there). Candidates
     with non-finite positions (unused slots) do not widen the box.
     """
+    return _near_agents_t(ego, ag.permute(0, 3, 2, 1), ok.transpose(1, 2), reach2)
+
+
+def _near_agents_t(ego: Tensor, ag_t: Tensor, ok_t: Tensor, reach2: float) -> Tensor:
+    """`_near_agents` with agents laid out ``ag_t`` [B, 2, T, N] and ``ok_t`` [B, T, N]."""
     fin = torch.isfinite(ego).all(-1, keepdim=True)
-    inf = torch.tensor(float("inf"), dtype=ego.dtype, device=ego.device)
-    lo = torch.where(fin, ego, inf).amin(1)[:, None]  # [B, 1, T, 2]
-    hi = torch.where(fin, ego, -inf).amax(1)[:, None]
-    gap = (lo - ag).clamp_min(0.0) + (ag - hi).clamp_min(0.0)
-    return (((gap * gap).sum(-1) < reach2) & ok).transpose(1, 2)
+    inf = const(float("inf"), ego)
+    lo = torch.where(fin, ego, inf).amin(1).transpose(1, 2)[..., None]  # [B, 2, T, 1]
+    hi = torch.where(fin, ego, -inf).amax(1).transpose(1, 2)[..., None]
+    gap = torch.maximum(lo - ag_t, ag_t - hi).clamp_min_(const(0.0, ego))  # [B, 2, T, N]
+    gap = gap * gap
+    return ((gap[:, 0] + gap[:, 1]) < const(reach2, ego)) & ok_t
+
+
+def _chunks(counts: list[int], j: int, max_elems: int) -> list[tuple[int, int, int]]:
+    """(start, stop, width) over rows sorted by ``counts`` (descending): padding a row to its
+    chunk's width wastes less than a chunk's overheads, and a chunk stays within ``max_elems``."""
+    slack = max(1, _CHUNK_OVERHEAD_PAIRS // max(1, j))
+    out, start = [], 0
+    for i in range(1, len(counts) + 1):
+        width = counts[start]
+        if i == len(counts) or width - counts[i] > slack or (i + 1 - start) * width * j > max_elems:
+            out.append((start, i, width))
+            start = i
+    return out
 
 
 def collision_term(
@@ -122,46 +173,58 @@ def collision_term(
     ``agents_weight`` [B, N]. Per (frame, step), only the agents that can come within reach of a
     candidate enter (``_near_agents``; reach: exp(-d^2 / (2 sigma^2)) = exp(-PRUNE_EXPONENT), so
     the pairs left out add at most ``sum_n w_n (K - 1) e^-40`` to any candidate's term, below
-    float32 rounding of any cost). Per chunk of (frame, step) pairs, one batched matmul gives the
-    exponents ``-(|e|^2 + |a|^2 - 2 e.a) / (2 sigma^2)`` and a second one the weighted sum over
-    agents, so no loop runs over candidates or agents and the [J, N] block is touched 3 times.
+    float32 rounding of any cost). The (frame, step) rows are sorted by how many agents they
+    keep and cut into chunks of similar counts; per chunk, one batched matmul gives the
+    exponents ``-(|e|^2 + |a|^2 - 2 e.a) / (2 sigma^2)`` laid out [agents, candidates] and a
+    second one their weighted sum, a (1 x n) (n x J) product (a matrix times one column, the
+    other way round, is 9x slower on CPU). No loop runs over candidates or agents.
     """
     b, j, k, _ = ego_xy.shape
     n = agents_xy.shape[1]
     if n == 0 or k < 2 or j == 0:
         return ego_xy.new_zeros(b, j)
-    ego = ego_xy[:, :, 1:]
-    ag = agents_xy[:, :, 1:].to(ego.dtype)
-    zero = torch.zeros((), dtype=ego.dtype, device=ego.device)
-    ok = agents_mask[:, :, 1:].bool() & torch.isfinite(ag).all(-1) & (agents_weight[:, :, None] != 0)
-    ag = torch.where(ok[..., None], ag, zero)
     t = k - 1
-    near = _near_agents(ego, ag, ok, 2.0 * config.rbf_sigma2_m2 * PRUNE_EXPONENT).reshape(b * t, n)
-    keep = int(near.sum(1).max())
-    if keep == 0:
+    dtype = ego_xy.dtype
+    zero = const(0.0, ego_xy)
+    ego = ego_xy[:, :, 1:]  # [B, J, T, 2]
+    ag = agents_xy[:, :, 1:].to(dtype).permute(0, 3, 2, 1).contiguous()  # [B, 2, T, N]
+    w = agents_weight.to(dtype)
+    ok = agents_mask[:, :, 1:].bool().transpose(1, 2) & torch.isfinite(ag).all(1) & (w != zero)[:, None]
+    ag = torch.where(ok[:, None], ag, zero)
+    near = _near_agents_t(ego, ag, ok, 2.0 * config.rbf_sigma2_m2 * PRUNE_EXPONENT).reshape(b * t, n)
+    counts = near.sum(1)
+    by_count = torch.sort(counts, descending=True, stable=True)
+    counts_l = by_count.values.tolist()
+    if counts_l[0] == 0:
         return ego_xy.new_zeros(b, j)
-    # The agents in reach first, per (frame, step); the rest of the kept width has weight 0.
-    order = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :keep]  # [BT, n']
-    a = ag.permute(0, 2, 1, 3).reshape(b * t, n, 2).gather(1, order[..., None].expand(-1, -1, 2))
-    w = agents_weight.to(ego.dtype)[:, None, :].expand(b, t, n).reshape(b * t, n).gather(1, order)
-    wt = torch.where(near.gather(1, order), w, zero)[:, None, :]  # [BT, 1, n']
+    rows_used = next((i for i, c in enumerate(counts_l) if c == 0), len(counts_l))
+    perm = by_count.indices[:rows_used]  # (frame, step) rows with an agent in reach, most first
+    keep = counts_l[0]
+    # Per row, the agents in reach first (in agent order); the rest of the kept width has weight 0.
+    near = near.index_select(0, perm)
+    order = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :keep]  # [R, n']
     scale = -0.5 / config.rbf_sigma2_m2
-    e = ego.permute(0, 2, 1, 3).reshape(b * t, j, 2)
-    # scale * d^2 = scale * [-2 a, 1, |a|^2] . [e, |e|^2, 1]: one matmul gives the exponents, laid
-    # out [n', J] so that the weighted sum over agents is a (1 x n') (n' x J) product (a matrix
-    # times one column, the other way round, is 9x slower on CPU).
-    a_aug = scale * torch.cat([-2.0 * a, torch.ones_like(a[..., :1]), (a * a).sum(-1, keepdim=True)], -1)  # [BT, n', 4]
-    e_aug = torch.cat([e, (e * e).sum(-1, keepdim=True), torch.ones_like(e[..., :1])], -1).transpose(1, 2)
-    e_aug = e_aug.contiguous()  # [BT, 4, J]
-    out = torch.empty(b * t, 1, j, dtype=ego.dtype, device=ego.device)
-    step = max(1, config.max_chunk_elems // max(1, j * keep))
-    for s in range(0, b * t, step):
-        sl = slice(s, s + step)
+    ax, ay = (ag[:, i].reshape(b * t, n).index_select(0, perm).gather(1, order) for i in (0, 1))  # [R, n']
+    wt = (w[:, None, :].expand(b, t, n).reshape(b * t, n).index_select(0, perm).gather(1, order)
+          * near.gather(1, order))[:, None, :]  # [R, 1, n']
+    # scale * d^2 = scale * [-2 a, 1, |a|^2] . [e, |e|^2, 1]: one matmul gives the exponents.
+    a_aug = torch.stack([ax, ay, torch.ones_like(ax), ax * ax + ay * ay], -1)
+    a_aug = a_aug * const((-2.0 * scale, -2.0 * scale, scale, scale), ax)  # [R, n', 4]
+    e = ego.permute(0, 2, 3, 1)  # [B, T, 2, J]
+    e_aug = torch.cat([e, (e * e).sum(2, keepdim=True), torch.ones_like(e[:, :, :1])], 2)
+    e_aug = e_aug.view(b * t, 4, j).index_select(0, perm)  # [R, 4, J]
+    parts = []
+    for s0, s1, width in _chunks(counts_l[:rows_used], j, config.max_chunk_elems):
         # The exponent is floored at -80 (phi >= 2e-35, nothing next to any real term): exp of
         # lower values runs a slow underflow path, 20-50x slower on CPU. Rounding can make d^2
         # slightly negative (phi a hair above 1); harmless, so no upper clamp.
-        out[sl] = torch.bmm(wt[sl], torch.bmm(a_aug[sl], e_aug[sl]).clamp_min_(_EXP_FLOOR).exp_())
-    return out.reshape(b, t, j).sum(1)
+        phi = torch.bmm(a_aug[s0:s1, :width], e_aug[s0:s1]).clamp_min_(_EXP_FLOOR).exp_()
+        parts.append(torch.bmm(wt[s0:s1, :, :width], phi))
+    col = torch.cat(parts).view(rows_used, j) if len(parts) > 1 else parts[0].view(rows_used, j)
+    if b == 1:
+        return col.sum(0, keepdim=True)
+    frame = torch.div(perm, t, rounding_mode="floor")
+    return ego_xy.new_zeros(b, j).index_add_(0, frame, col)
 
 
 def frame_terms(
@@ -173,19 +236,11 @@ def frame_terms(
     at t (``rows``: them as ``LaneRows.build`` prepares them in traj's dtype, if already built). A
     planner that costs one frame's candidates against several agent sets computes these once.
     """
-    dtype = traj.dtype
     if rows is None:
-        rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
-    lane2, head2 = lane_terms(traj, rows, config)
-    ctrl = control_terms(traj, config)
-    red = 1.0 / traj.shape[2] if config.step_reduction == "mean" else 1.0
-    return CostTerms(
-        lane=config.w_lane * red * lane2.sum(-1),
-        heading=config.w_heading * red * head2.sum(-1),
-        goal=config.w_goal * config.goal_scale * red * goal_term(traj, goal.to(dtype)),
-        control=config.w_control * red * ctrl.sum(-1),
-        collision=traj.new_zeros(traj.shape[:2]),
-    )
+        rows = LaneRows.build(lanes.to(traj.dtype), lanes_mask.bool())
+    lane, heading = lane_and_heading(traj, rows, config)
+    goal_c, ctrl = goal_and_control(traj, goal, config)
+    return CostTerms(lane=lane, heading=heading, goal=goal_c, control=ctrl, collision=traj.new_zeros(traj.shape[:2]))
 
 
 def with_collision(
@@ -197,9 +252,8 @@ def with_collision(
     config: PlannerConfig,
 ) -> CostTerms:
     """``terms`` (from `frame_terms`) with the weighted collision term of ``traj`` against the agents."""
-    red = 1.0 / traj.shape[2] if config.step_reduction == "mean" else 1.0
     col = collision_term(traj[..., :2], agents_xy, agents_mask, agents_weight, config)
-    return replace(terms, collision=config.w_collision * red * col)
+    return replace(terms, collision=_weight(config, config.w_collision, traj.shape[2], col) * col)
 
 
 def trajectory_cost(

@@ -4,20 +4,40 @@ Input is the cache's ``lanes`` [B, L, P, 3] = (x, y, yaw) in the ego frame at t 
 radians) with ``lanes_mask`` [B, L, P]. The cache writes each row's valid points as a prefix
 (a row shorter than P has fewer points); here a row is its longest valid prefix, so any point
 after the first masked one is ignored. A row needs two points (one segment) to be used.
+
+The kernels run many small ops on CPU, where each op's fixed cost outweighs its arithmetic:
+they read per-segment quantities from one table (`LaneRows.table`) with one gather, and the
+nearest-lane search looks at the vertices a grid cell lists (`LaneSearch`) instead of all.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
+
+from bivo.plan.tensors import const
+
+#: Cell size (m) of `nearest_lane`'s grid; a cell lists the vertices within one cell of it.
+GRID_CELL_M = 3.0
+#: Added (m^2) to the key of a lane vertex off the heading gate: above any squared distance in a
+#: scene (lanes and plans lie within a few hundred metres of the ego), small enough that float32
+#: still tells distances under it apart (to 0.06 m^2).
+GATE_PENALTY = 1e6
+#: Factor that puts the vertex index of a candidate that is not a minimum out of the running.
+_PAST = 1e30
+# Columns of `LaneRows.table`.
+_AX, _AY, _DX, _DY, _LEN2, _YAW, _DYAW, _CUM, _LEN, _PEN = range(10)
 
 
 def wrap_angle(a: Tensor) -> Tensor:
     """Angles (rad) wrapped to [-pi, pi)."""
-    return torch.remainder(a + math.pi, 2.0 * math.pi) - math.pi
+    pi = const(math.pi, a)
+    return torch.remainder(a + pi, const(2.0 * math.pi, a)) - pi
 
 
 @dataclass(frozen=True)
@@ -28,7 +48,11 @@ class LaneRows:
     ``seg`` [B, L, P-1, 2] segment vectors; ``seg_len`` [B, L, P-1]; ``seg_valid`` [B, L, P-1];
     ``cum`` [B, L, P] arc length at each point from the row's first point (constant after the
     last valid point, so rows are sorted for ``searchsorted``); ``n_seg`` [B, L] long;
-    ``row_valid`` [B, L] (at least one segment).
+    ``row_valid`` [B, L] (at least one segment). ``table`` [B, L, P, 10]: per point i, the
+    segment from it to point i + 1 as (ax, ay, dx, dy, len2, yaw, dyaw, cum, len, pen): start,
+    vector, squared length (>= 1e-12), heading at the start, wrapped heading change along it,
+    arc length at the start, length, and pen 0 for a valid segment, inf otherwise (the last
+    point of a row starts none).
     """
 
     xy: Tensor
@@ -40,6 +64,7 @@ class LaneRows:
     cum: Tensor
     n_seg: Tensor
     row_valid: Tensor
+    table: Tensor
 
     @staticmethod
     def build(lanes: Tensor, lanes_mask: Tensor) -> LaneRows:
@@ -49,19 +74,123 @@ class LaneRows:
             lanes = torch.cat([lanes, lanes.new_zeros(*lanes.shape[:2], pad, 3)], dim=2)
             lanes_mask = torch.cat([lanes_mask, lanes_mask.new_zeros(*lanes_mask.shape[:2], pad)], dim=2)
         valid = torch.cumprod(lanes_mask.to(torch.int8), dim=-1).bool()
-        xy = torch.where(valid[..., None], lanes[..., :2], torch.zeros((), dtype=lanes.dtype, device=lanes.device))
-        yaw = torch.where(valid, lanes[..., 2], torch.zeros((), dtype=lanes.dtype, device=lanes.device))
-        seg = xy[:, :, 1:] - xy[:, :, :-1]
-        seg_valid = valid[:, :, 1:] & valid[:, :, :-1]
-        seg_len = torch.where(seg_valid, torch.linalg.vector_norm(seg, dim=-1), torch.zeros_like(seg[..., 0]))
-        cum = torch.cat([torch.zeros_like(seg_len[:, :, :1]), torch.cumsum(seg_len, dim=-1)], dim=-1)
+        zero = const(0.0, lanes)
+        pts = torch.where(valid[..., None], lanes, zero)
+        xy, yaw = pts[..., :2], pts[..., 2]
+        # Per point, the segment to the next one (the last point's is not a segment).
+        seg = torch.diff(xy, dim=2, append=xy[:, :, -1:])
+        seg_valid = F.pad(valid[..., 1:], (0, 1))  # valid is a prefix: point i + 1 valid means i is too
+        seg_len = torch.where(seg_valid, torch.linalg.vector_norm(seg, dim=-1), zero)
+        cum = F.pad(torch.cumsum(seg_len[..., :-1], dim=-1), (1, 0))  # arc length at each point
         n_seg = seg_valid.sum(-1)
-        return LaneRows(xy, yaw, valid, seg, seg_len, seg_valid, cum, n_seg, n_seg > 0)
+        len2 = (seg * seg).sum(-1).clamp_min_(const(1e-12, lanes))
+        dyaw = wrap_angle(torch.diff(yaw, dim=-1, append=yaw[..., -1:]))
+        pen = torch.where(seg_valid, zero, const(math.inf, lanes))
+        table = torch.cat([xy, seg, torch.stack([len2, yaw, dyaw, cum, seg_len, pen], -1)], -1)
+        return LaneRows(
+            xy=xy,
+            yaw=yaw,
+            point_valid=valid,
+            seg=seg[:, :, :-1],
+            seg_len=seg_len[..., :-1],
+            seg_valid=seg_valid[..., :-1],
+            cum=cum,
+            n_seg=n_seg,
+            row_valid=n_seg.bool(),
+            table=table,
+        )
 
     @property
     def shape(self) -> tuple[int, int, int]:
         b, l_, p = self.yaw.shape
         return b, l_, p
+
+    @cached_property
+    def last_seg(self) -> Tensor:
+        """[B, L, 1] long: index of each row's last valid segment (0 for a row without one)."""
+        return (self.n_seg - 1).clamp_min_(0)[..., None]
+
+    @cached_property
+    def search(self) -> LaneSearch:
+        """The vertex and grid tables of `nearest_lane` (see `LaneSearch`)."""
+        return LaneSearch.build(self)
+
+
+@dataclass(frozen=True)
+class LaneSearch:
+    """A batch's lane vertices laid out for `nearest_lane` (built once per `LaneRows`).
+
+    Vertices are flattened, v = l * P + i. ``vert`` [4, B, V + 1]: x, y, cos yaw, sin yaw of
+    each; a vertex no valid segment touches sits at x = y = inf with heading (0, 0), and so does
+    the extra vertex V (padding). The grid: cells of ``GRID_CELL_M`` from ``origin`` [2] (x0, y0),
+    ``dims`` (nx, ny) cells, cell c = ix * ny + iy, frame f's cells numbered f * nx * ny + c.
+    ``by_cell`` [4, N + 1]: the usable vertices sorted by (frame, cell, vertex), then one
+    padding vertex (inf); ``vid`` [N + 1] long their vertex index in the frame (V for the
+    padding); ``start`` [B * nx * ny + 1] long where each cell's run begins. The cells
+    (x, y - 1 .. y + 1) are one run, so a point's 3 x 3 cells are three runs of at most
+    ``width`` vertices. ``seg`` [8, B, V + 2]: columns (ax, ay, dx, dy, len2, yaw, dyaw, pen) of
+    ``LaneRows.table``, flattened, with one invalid segment before and after, so v + 1 is the
+    segment from vertex v and v the one into it. ``has_lane`` [B].
+    """
+
+    vert: Tensor
+    origin: Tensor
+    dims: tuple[int, int]
+    by_cell: Tensor
+    vid: Tensor
+    start: Tensor
+    width: int
+    seg: Tensor
+    has_lane: Tensor
+
+    @staticmethod
+    def build(rows: LaneRows) -> LaneSearch:
+        b, l_, p = rows.shape
+        v = l_ * p
+        usable = (rows.point_valid & rows.row_valid[..., None]).view(1, b, v)
+        vert = torch.stack([rows.xy[..., 0], rows.xy[..., 1], torch.cos(rows.yaw), torch.sin(rows.yaw)]).view(4, b, v)
+        # Unusable vertices (and the padding vertex V) at inf, heading (0, 0): off every gate.
+        pad = const((math.inf, math.inf, 0.0, 0.0), vert)[:, None]  # [4, 1]
+        vert = torch.where(usable, vert, pad[..., None])
+        cols = rows.table.view(b, v, 10)[..., [_AX, _AY, _DX, _DY, _LEN2, _YAW, _DYAW, _PEN]].permute(2, 0, 1)
+        edge = const((0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, math.inf), rows.table)[:, None, None].expand(8, b, 1)
+        seg = torch.cat([edge, cols, edge], 2)
+        has_lane = usable[0].any(-1)
+        n_use = int(usable.sum())
+        dev = vert.device
+        padded = torch.cat([vert, pad[:, None].expand(4, b, 1)], 2)
+        if n_use == 0:  # no lane anywhere in the batch: nothing to search
+            return LaneSearch(padded, vert.new_zeros(2), (1, 1), pad, torch.full((1,), v, device=dev),
+                              torch.zeros(2, dtype=torch.long, device=dev), 1, seg, has_lane)
+        lo = vert[:2].amin((1, 2))
+        hi = vert[:2].nan_to_num(posinf=-math.inf).amax((1, 2))
+        cell = GRID_CELL_M
+        # Two empty cells of margin: every vertex's 3 x 3 cells lie inside, whatever the rounding.
+        origin = lo - const(2.0 * cell, lo)
+        nx, ny = (int(n) + 3 for n in torch.div(hi - origin, const(cell, lo), rounding_mode="floor").tolist())
+        n_cells = nx * ny
+        key = _cell_of(vert[:2], origin, (nx, ny), 0)  # [B, V]
+        if b > 1:
+            key += const(tuple(range(0, b * n_cells, n_cells)), key)[:, None]
+        key = key.masked_fill_(~usable[0], b * n_cells).view(-1)
+        order = key.sort(stable=True).indices[:n_use]  # by frame, cell, then vertex
+        by_cell = torch.cat([vert.reshape(4, b * v).index_select(1, order), pad], 1)
+        vid = F.pad(order % v, (0, 1), value=v)
+        start = F.pad(torch.cumsum(torch.bincount(key, minlength=b * n_cells + 1)[: b * n_cells], 0), (1, 0))
+        width = int((start[3:] - start[:-3]).max())
+        return LaneSearch(padded, origin, (nx, ny), by_cell, vid, start, width, seg, has_lane)
+
+
+def _cell_of(xy: Tensor, origin: Tensor, dims: tuple[int, int], margin: int) -> Tensor:
+    """Grid cell ``ix * ny + iy`` [...] long of points ``xy`` [2, ...], clamped to ``margin`` cells inside.
+
+    Clamped after the conversion to integers, so any point (inf, NaN) gets a cell of the grid.
+    """
+    shape = (2,) + (1,) * (xy.dim() - 1)
+    ij = torch.div(xy - origin.view(shape), const(GRID_CELL_M, xy), rounding_mode="floor").long()
+    top = const((dims[0] - 1 - margin, dims[1] - 1 - margin), ij).view(shape)
+    ij = ij.clamp_(const(margin, ij), top)
+    return ij[0].mul_(dims[1]).add_(ij[1])
 
 
 @dataclass(frozen=True)
@@ -81,8 +210,9 @@ class RowProjection:
     yaw: Tensor
 
 
-def _interp_yaw(yaw_a: Tensor, yaw_b: Tensor, u: Tensor) -> Tensor:
-    return wrap_angle(yaw_a + wrap_angle(yaw_b - yaw_a) * u.clamp(0.0, 1.0))
+def _interp_yaw(yaw_a: Tensor, dyaw: Tensor, u: Tensor) -> Tensor:
+    """Heading at fraction ``u`` (clamped to [0, 1]) of a segment from ``yaw_a`` turning by ``dyaw``."""
+    return wrap_angle(yaw_a + dyaw * u.clamp(const(0.0, u), const(1.0, u)))
 
 
 def project_onto_rows(rows: LaneRows, pts: Tensor) -> RowProjection:
@@ -90,41 +220,29 @@ def project_onto_rows(rows: LaneRows, pts: Tensor) -> RowProjection:
 
     Cost is O(B * L * P * M); meant for a few points per frame (the ego, the goal).
     """
-    b, l_, p = rows.shape
-    inf = torch.tensor(math.inf, dtype=pts.dtype, device=pts.device)
-    a = rows.xy[:, :, None, :-1]  # [B, L, 1, S, 2]
-    d = rows.seg[:, :, None]
+    m = pts.shape[1]
+    inf = const(math.inf, pts)
+    tab = rows.table[:, :, None, :-1]  # [B, L, 1, S, 10]: the segments
+    a, d = tab[..., _AX : _AY + 1], tab[..., _DX : _DY + 1]
     q = pts[:, None, :, None, :]  # [B, 1, M, 1, 2]
-    len2 = (d * d).sum(-1).clamp_min(1e-12)
-    u = ((q - a) * d).sum(-1) / len2  # [B, L, M, S]
-    foot = a + u.clamp(0.0, 1.0)[..., None] * d
-    dist2 = ((q - foot) ** 2).sum(-1)
-    dist2 = torch.where(rows.seg_valid[:, :, None], dist2, inf)
-    k = dist2.argmin(-1, keepdim=True)  # [B, L, M, 1]: nearest segment
-    last = (rows.n_seg - 1).clamp_min(0)[:, :, None, None]
+    rel = q - a
+    u = (rel * d).sum(-1) / tab[..., _LEN2]  # [B, L, M, S]
+    diff = q - (a + u.clamp(const(0.0, u), const(1.0, u))[..., None] * d)
+    dist2, k = ((diff * diff).sum(-1) + tab[..., _PEN]).min(-1, keepdim=True)  # nearest segment (first of equals)
     u_k = u.gather(-1, k)
+    g = tab.expand(-1, -1, m, -1, -1).gather(-2, k[..., None].expand(-1, -1, -1, -1, 10))[..., 0, :]  # [B, L, M, 10]
     # Extend the first segment backwards and the last one forwards (u unclamped there).
-    u_ext = torch.where(k == 0, u_k.clamp(max=1.0), u_k.clamp(0.0, 1.0))
-    u_ext = torch.where(k == last, torch.where(k == 0, u_k, u_k.clamp_min(0.0)), u_ext)
-    seg_len = rows.seg_len[:, :, None].expand(-1, -1, pts.shape[1], -1).gather(-1, k)
-    cum = rows.cum[:, :, None, :-1].expand(-1, -1, pts.shape[1], -1).gather(-1, k)
-    s = (cum + u_ext * seg_len).squeeze(-1)
-    dk = d.expand(-1, -1, pts.shape[1], -1, -1).gather(-2, k[..., None].expand(-1, -1, -1, -1, 2)).squeeze(-2)
-    ak = a.expand(-1, -1, pts.shape[1], -1, -1).gather(-2, k[..., None].expand(-1, -1, -1, -1, 2)).squeeze(-2)
-    rel = pts[:, None] - ak
-    lateral = (dk[..., 0] * rel[..., 1] - dk[..., 1] * rel[..., 0]).abs() / torch.linalg.vector_norm(
-        dk, dim=-1
-    ).clamp_min(1e-6)
-    yaw_a = rows.yaw[:, :, None, :-1].expand(-1, -1, pts.shape[1], -1).gather(-1, k).squeeze(-1)
-    yaw_b = rows.yaw[:, :, None, 1:].expand(-1, -1, pts.shape[1], -1).gather(-1, k).squeeze(-1)
-    yaw = _interp_yaw(yaw_a, yaw_b, u_k.squeeze(-1))
-    ok = rows.row_valid[:, :, None]
-    return RowProjection(
-        s=torch.where(ok, s, inf),
-        dist=torch.where(ok, dist2.gather(-1, k).squeeze(-1).sqrt(), inf),
-        lateral=torch.where(ok, lateral, inf),
-        yaw=torch.where(ok, yaw, torch.zeros_like(yaw)),
-    )
+    lo = torch.where(k.bool(), const(0.0, u), -inf)
+    hi = torch.where(k == rows.last_seg[..., None], inf, const(1.0, u))
+    s = g[..., _CUM : _CUM + 1] + u_k.clamp(lo, hi) * g[..., _LEN : _LEN + 1]
+    # |d x (p - a)| / |d|, the cross product as a dot with the normal (-dy, dx).
+    rel_k = pts[:, None] - g[..., _AX : _AY + 1]
+    cross = rel_k[..., 1] * g[..., _DX] - rel_k[..., 0] * g[..., _DY]
+    lateral = cross.abs() / g[..., _LEN].clamp_min(const(1e-6, u))
+    yaw = _interp_yaw(g[..., _YAW], g[..., _DYAW], u_k[..., 0])
+    out = torch.stack([s[..., 0], dist2[..., 0].sqrt(), lateral, yaw], -1)
+    out = torch.where(rows.row_valid[:, :, None, None], out, const((math.inf, math.inf, math.inf, 0.0), out))
+    return RowProjection(*out.unbind(-1))
 
 
 def interpolate_rows(rows: LaneRows, s: Tensor, extrapolate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
@@ -134,20 +252,17 @@ def interpolate_rows(rows: LaneRows, s: Tensor, extrapolate: bool = True) -> tup
     a straight line when ``extrapolate`` (yaw held at the end point); otherwise those points are
     NaN. ``inside`` says whether ``s`` lay on the row. Rows without a segment give NaN.
     """
-    n_seg = rows.n_seg[:, :, None]
-    k = torch.searchsorted(rows.cum.contiguous(), s.contiguous(), right=True) - 1
-    k = torch.minimum(k.clamp_min(0), (n_seg - 1).clamp_min(0))
-    seg_len = rows.seg_len.gather(-1, k)
-    u = (s - rows.cum.gather(-1, k)) / seg_len.clamp_min(1e-9)
-    kk = k[..., None].expand(-1, -1, -1, 2)
-    xy = rows.xy.gather(-2, kk) + u[..., None] * rows.seg.gather(-2, kk)
-    yaw = _interp_yaw(rows.yaw.gather(-1, k), rows.yaw.gather(-1, k + 1), u)
-    length = rows.cum.gather(-1, n_seg.clamp_min(0))
-    inside = (s >= 0) & (s <= length)
-    keep = n_seg > 0
+    k = torch.searchsorted(rows.cum.contiguous(), s.contiguous(), right=True).sub_(1)
+    k = torch.minimum(k.clamp_min_(0), rows.last_seg)
+    g = rows.table.gather(2, k[..., None].expand(-1, -1, -1, 10))  # [B, L, M, 10]
+    u = (s - g[..., _CUM]) / g[..., _LEN].clamp_min(const(1e-9, s))
+    xy = g[..., _AX : _AY + 1] + u[..., None] * g[..., _DX : _DY + 1]
+    yaw = _interp_yaw(g[..., _YAW], g[..., _DYAW], u)
+    inside = (s >= const(0.0, s)) & (s <= rows.cum[:, :, -1:])
+    keep = rows.row_valid[:, :, None]
     if not extrapolate:
         keep = keep & inside
-    nan = torch.tensor(math.nan, dtype=xy.dtype, device=xy.device)
+    nan = const(math.nan, xy)
     return torch.where(keep[..., None], xy, nan), torch.where(keep, yaw, nan), inside
 
 
@@ -162,61 +277,100 @@ def nearest_lane(
     "Nearest" is among lane points whose heading is within ``heading_gate_rad`` of ``yaw``
     (so a lane of the opposite direction, or a crossing connector, does not capture an ego that
     drives along its own lane); if no point of the frame passes the gate, among all points. The
-    nearest vertex is found first, then the distance is refined on its two adjacent segments
-    (exact foot point; the heading is interpolated there). With no lane, both are 0.
+    nearest vertex is found first (the first of equals in row, point order), then the distance
+    is refined on its two adjacent segments (exact foot point; the heading is interpolated
+    there). With no lane, both are 0.
+
+    Search (exact): each point looks at the vertices of the 3 x 3 grid cells around its own
+    (`LaneSearch`); where the nearest gated one there is closer than a cell size, no vertex
+    outside them can be as close, and that is the answer. The other points (none passes the gate nearby, or they
+    lie far from every lane) are searched over all vertices of their frame,
+    ``max_chunk_elems`` elements at a time.
     """
-    b, l_, p = rows.shape
-    m = pts.shape[1]
-    dtype, dev = pts.dtype, pts.device
-    if l_ * p == 0 or m == 0:
-        z = torch.zeros(b, m, dtype=dtype, device=dev)
-        return z, z, torch.zeros(b, dtype=torch.bool, device=dev)
-    q = rows.xy.reshape(b, l_ * p, 2)
-    qc = torch.stack([torch.cos(rows.yaw), torch.sin(rows.yaw)], -1).reshape(b, l_ * p, 2)
-    # A vertex counts if a valid segment touches it (lone points have no direction).
-    seg_v = rows.seg_valid
-    touched = torch.zeros_like(rows.point_valid)
-    touched[:, :, :-1] |= seg_v
-    touched[:, :, 1:] |= seg_v
-    touched = touched.reshape(b, l_ * p)
-    # Penalties in m^2: above any squared distance in a scene (lanes and plans lie within a few
-    # hundred metres of the ego), small enough that float32 still resolves distances under them.
-    gate_pen, unusable_pen = 1e6, 4e6
-    # key = |q|^2 - 2 p.q (+ penalty for unusable vertices) = d2 - |p|^2, as one batched matmul.
-    q_aug = torch.cat([-2.0 * q, ((q * q).sum(-1) + (~touched).to(dtype) * unusable_pen)[..., None]], -1)
+    b, m = pts.shape[:2]
+    S = rows.search
+    if m == 0 or S.dims == (1, 1):  # no usable vertex in the batch
+        z = torch.zeros(b, m, dtype=pts.dtype, device=pts.device)
+        return z, z, S.has_lane
     gate_cos = math.cos(heading_gate_rad)
-    idx = torch.empty(b, m, dtype=torch.long, device=dev)
-    step = max(1, max_chunk_elems // max(1, b * l_ * p))
-    for s0 in range(0, m, step):
-        pc = pts[:, s0 : s0 + step]
-        key = torch.bmm(torch.cat([pc, torch.ones_like(pc[..., :1])], -1), q_aug.transpose(1, 2))  # [B, m', LP]
-        yc = yaw[:, s0 : s0 + step]
-        cos_d = torch.bmm(torch.stack([torch.cos(yc), torch.sin(yc)], -1), qc.transpose(1, 2))
-        # Vertices off the heading gate rank after all that pass it; if none passes, every
-        # vertex gets the same penalty and the nearest of all wins. In place: no allocation.
-        key.add_(cos_d.lt_(gate_cos), alpha=gate_pen)
-        idx[:, s0 : s0 + step] = key.min(-1).indices  # (first minimum; faster than argmin on CPU)
-    lane_i = idx // p
-    pt_i = idx % p
-    xy = rows.xy.reshape(b, l_ * p, 2)
-    yw = rows.yaw.reshape(b, l_ * p)
-    best_d2 = torch.full((b, m), math.inf, dtype=dtype, device=dev)
-    best_dyaw = torch.zeros(b, m, dtype=dtype, device=dev)
-    seg_valid = torch.cat([rows.seg_valid, torch.zeros_like(rows.seg_valid[:, :, :1])], -1).reshape(b, l_ * p)
-    for start in (pt_i - 1, pt_i):  # the segments before and after the nearest vertex
-        ok = (start >= 0) & (start < p - 1)
-        gi = (lane_i * p + start.clamp(0, p - 2)).clamp(0, l_ * p - 2)
-        ok = ok & seg_valid.gather(1, gi)
-        a = xy.gather(1, gi[..., None].expand(-1, -1, 2))
-        e = xy.gather(1, (gi + 1)[..., None].expand(-1, -1, 2))
-        d = e - a
-        u = (((pts - a) * d).sum(-1) / (d * d).sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)
-        foot = a + u[..., None] * d
-        d2 = ((pts - foot) ** 2).sum(-1)
-        ly = _interp_yaw(yw.gather(1, gi), yw.gather(1, gi + 1), u)
-        better = ok & (d2 < best_d2)
-        best_d2 = torch.where(better, d2, best_d2)
-        best_dyaw = torch.where(better, wrap_angle(yaw - ly), best_dyaw)
-    has_lane = rows.row_valid.any(-1)
-    best_d2 = torch.where(has_lane[:, None], best_d2, torch.zeros_like(best_d2))
-    return best_d2, best_dyaw, has_lane
+    p = pts.permute(2, 0, 1)  # [2, B, M]
+    head = torch.stack([torch.cos(yaw), torch.sin(yaw)])  # [2, B, M]
+    # The point's 3 x 3 cells as three runs (columns ix - 1 .. ix + 1, rows iy - 1 .. iy + 1);
+    # clamped one cell inside the grid, which keeps them exact (the margin cells are empty).
+    nx, ny = S.dims
+    base = _cell_of(p, S.origin, S.dims, 1) - 1
+    if b > 1:
+        base += const(tuple(range(0, b * nx * ny, nx * ny)), base)[:, None]
+    base = (base[:, None] + const((-ny, 0, ny), base)[:, None]).view(-1)  # [B * 3 * M]
+    first = S.start.index_select(0, base).view(b, 3, 1, m)
+    stop = S.start.index_select(0, base + 3).view(b, 3, 1, m)
+    # Entries past a run's end repeat the vertex at its end: more candidates, never fewer.
+    width = S.width
+    idx = torch.minimum(first + const(tuple(range(width)), first)[:, None], stop).view(-1)  # [B * 3 * W * M]
+    cand = S.by_cell.index_select(1, idx).view(4, b, 3 * width, m)
+    key = _gated_key(p[:, :, None], head[:, :, None], cand, gate_cos)  # [B, 3W, M]
+    best = key.amin(1, keepdim=True)  # [B, 1, M]
+    # The first of equal keys in vertex order: the smallest vertex index among the minima
+    # (key - best is 0 there and positive, times 1e30, elsewhere).
+    vid = S.vid.index_select(0, idx).view(b, 3 * width, m).to(pts.dtype)
+    vidx = vid.add_((key - best).mul_(const(_PAST, key))).amin(1).long().clamp_(0, S.vert.shape[2] - 1)
+    best = best[:, 0]
+    # Not certain (no gated vertex within a cell size): search all vertices of the frame.
+    redo = (best >= const((0.99 * GRID_CELL_M) ** 2, best)) & S.has_lane[:, None]
+    if bool(redo.any()):
+        vidx = vidx.index_put(redo.nonzero(as_tuple=True), _nearest_everywhere(S, p, head, redo, gate_cos,
+                                                                              max_chunk_elems))
+    d2, dyaw = _refine(S, pts, yaw, vidx)
+    zero = const(0.0, d2)
+    lane = S.has_lane[:, None]
+    return torch.where(lane, d2, zero), torch.where(lane, dyaw, zero), S.has_lane
+
+
+def _gated_key(p: Tensor, head: Tensor, vert: Tensor, gate_cos: float) -> Tensor:
+    """Squared distance (m^2) from points ``p`` [2, ...] with heading ``head`` [2, ...] (cos, sin)
+    to vertices ``vert`` [4, ...] (x, y, cos, sin), broadcast, + ``GATE_PENALTY`` off the gate.
+
+    The penalty ranks every vertex off the gate after all on it (and among themselves by
+    distance). Arithmetic, not ``torch.where``: a boolean select runs 20-50x slower per element
+    on CPU.
+    """
+    d = p - vert[:2]
+    d = d * d
+    key = d[0] + d[1]
+    h = head * vert[2:]
+    return key.add_(h[0].add_(h[1]).lt_(gate_cos), alpha=GATE_PENALTY)
+
+
+def _nearest_everywhere(
+    S: LaneSearch, p: Tensor, head: Tensor, redo: Tensor, gate_cos: float, max_chunk_elems: int
+) -> Tensor:
+    """Flat index of the nearest vertex by `_gated_key` of the points where ``redo`` [B, M]."""
+    bi, mi = redo.nonzero(as_tuple=True)
+    pr, hr = p[:, bi, mi, None], head[:, bi, mi, None]  # [2, n, 1]
+    out = torch.empty(bi.shape[0], dtype=torch.long, device=p.device)
+    step = max(1, max_chunk_elems // S.vert.shape[2])
+    for s0 in range(0, bi.shape[0], step):
+        sl = slice(s0, s0 + step)
+        out[sl] = _gated_key(pr[:, sl], hr[:, sl], S.vert[:, bi[sl]], gate_cos).min(-1).indices  # first minimum
+    return out
+
+
+def _refine(S: LaneSearch, pts: Tensor, yaw: Tensor, vidx: Tensor) -> tuple[Tensor, Tensor]:
+    """Squared distance and wrapped heading difference at the foot point on the segments beside ``vidx``.
+
+    Of the segment into vertex ``vidx`` and the one out of it, the nearer valid one (the first
+    on a tie).
+    """
+    b, m = vidx.shape
+    g = S.seg.gather(2, torch.cat([vidx, vidx + 1], 1).expand(8, b, 2 * m)).view(8, b, 2, m)  # into, out of
+    a, d = g[0:2], g[2:4]
+    q = pts.permute(2, 0, 1)[:, :, None]  # [2, B, 1, M]
+    u = ((q - a) * d).sum(0).div_(g[4]).clamp_(const(0.0, pts), const(1.0, pts))
+    diff = q - (a + u * d)
+    d2 = (diff * diff).sum(0).add_(g[7])  # [B, 2, M], inf where not a segment
+    lane_yaw = wrap_angle(g[5] + g[6] * u)
+    after = d2[:, 1] < d2[:, 0]
+    return (
+        torch.where(after, d2[:, 1], d2[:, 0]),
+        wrap_angle(yaw - torch.where(after, lane_yaw[:, 1], lane_yaw[:, 0])),
+    )

@@ -18,10 +18,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bivo.plan.candidates import Candidates, brake_trajectory, generate_candidates
+from bivo.plan.candidates import Candidates, brake_trajectory, candidate_splines, first_in_use, generate_candidates
 from bivo.plan.config import PlannerConfig
-from bivo.plan.cost import CostTerms, frame_terms, trajectory_cost, with_collision
+from bivo.plan.cost import TERMS, CostTerms, goal_and_control, lane_and_heading, trajectory_cost, with_collision
 from bivo.plan.lanes import LaneRows
+from bivo.plan.spline import feasible, kinematics
+from bivo.plan.tensors import const
 
 
 @dataclass(frozen=True)
@@ -138,6 +140,41 @@ def _versions(tensors: tuple[Tensor, ...]) -> tuple[int, ...] | None:
         return None
 
 
+def _new_frames(
+    ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor, cfg: PlannerConfig
+) -> tuple[Candidates, Tensor, CostTerms]:
+    """The candidates, [candidates | brake plan] [B, J + 1, K, 7] and their agent-independent terms.
+
+    The kinematics of every spline are computed once, for the feasibility filter and the
+    control term; with ``cfg.compact`` the valid candidates are gathered before the lane terms
+    (the costly part) are computed.
+    """
+    dtype = ego_state.dtype
+    goal = goal.to(dtype)
+    rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
+    sp = candidate_splines(ego_state, goal, rows, cfg, only_in_use=cfg.compact)
+    b, j = sp.in_use.shape
+    # The brake plan is costed with the candidates, as one extra column.
+    traj = torch.cat([sp.traj, brake_trajectory(ego_state, cfg)[:, None]], 1)
+    kin = kinematics(traj, cfg.standstill_speed_mps)
+    valid = sp.in_use & feasible(sp.traj, cfg, tuple(x[:, :j] for x in kin))
+    goal_c, ctrl = goal_and_control(traj, goal, cfg, kin)
+    info = torch.cat([sp.info, const((0.0, 0.0, -1.0, -1.0), traj).expand(b, 1, 4)], 1)
+    per_slot = torch.cat([info, goal_c[..., None], ctrl[..., None]], -1)  # [B, J + 1, 6]
+    if cfg.compact:
+        order = torch.cat([first_in_use(valid), torch.full((b, 1), j, dtype=torch.long, device=traj.device)], 1)
+        traj = traj.gather(1, order[..., None, None].expand(-1, -1, *traj.shape[2:]))
+        per_slot = per_slot.gather(1, order[..., None].expand(-1, -1, 6))
+        valid = valid.gather(1, order[:, :-1])
+        j = order.shape[1] - 1
+    lane, heading = lane_and_heading(traj, rows, cfg)
+    slot = per_slot[:, :j, 2:4].long()
+    cand = Candidates(traj[:, :j], valid, slot[..., 0], slot[..., 1], per_slot[:, :j, 0], per_slot[:, :j, 1],
+                      sp.uses_lanes)
+    terms = CostTerms(lane, heading, per_slot[..., 4], per_slot[..., 5], traj.new_zeros(b, j + 1))
+    return cand, traj, terms
+
+
 class Planner:
     """Sampling planner over lane-based spline candidates (module docstring).
 
@@ -164,14 +201,7 @@ class Planner:
         for part in self._frames:
             if versions is not None and part.matches(inputs, versions):
                 return part
-        rows = LaneRows.build(lanes.to(ego_state.dtype), lanes_mask.bool())
-        cand = generate_candidates(ego_state, goal, lanes, lanes_mask, cfg, only_in_use=cfg.compact, rows=rows)
-        if cfg.compact:
-            cand = cand.compact()
-        brake = brake_trajectory(ego_state, cfg)
-        # The brake plan is costed with the candidates, as one extra column.
-        traj = torch.cat([cand.traj, brake[:, None]], 1)
-        part = _FramePart(inputs, versions or (), cand, traj, frame_terms(traj, goal, lanes, lanes_mask, cfg, rows))
+        part = _FramePart(inputs, versions or (), *_new_frames(ego_state, goal, lanes, lanes_mask, cfg))
         if versions is not None and cfg.frame_cache > 0:
             self._frames = [part, *self._frames[: cfg.frame_cache - 1]]
         return part
@@ -247,19 +277,21 @@ class Planner:
         terms = with_collision(part.terms, traj, agents_xy, agents_mask, agents_weight, self.config)
         total = terms.total
         j = cand.num
-        costs = torch.where(cand.valid, total[:, :j], torch.full_like(total[:, :j], float("inf")))
-        best = costs.argmin(1)
-        has_valid = cand.valid.any(1)
-        pick = torch.where(has_valid, best, torch.full_like(best, j))  # column j: the brake plan
-        rows = torch.arange(traj.shape[0], device=traj.device)
-        slot = torch.where(has_valid, cand.slot[rows, best], -1)
+        costs = torch.where(cand.valid, total[:, :j], const(float("inf"), total))
+        best = costs.argmin(1, keepdim=True)
+        has_valid = cand.valid.any(1, keepdim=True)
+        pick = torch.where(has_valid, best, j)  # column j: the brake plan
+        # Every term and the total of the pick, in one gather.
+        picked = torch.stack([*(getattr(terms, name) for name in TERMS), total], 1)  # [B, 6, J + 1]
+        picked = picked.gather(2, pick[:, None].expand(-1, picked.shape[1], -1))[..., 0]
+        slot = torch.where(has_valid, cand.slot.gather(1, best), -1)[:, 0]
         return PlanResult(
-            traj=traj[rows, pick],
-            cost=total[rows, pick],
-            terms=terms.map(lambda t: t[rows, pick]),
-            index=torch.where(has_valid, best, -1),
+            traj=traj.gather(1, pick[..., None, None].expand(-1, -1, *traj.shape[2:]))[:, 0],
+            cost=picked[:, -1],
+            terms=CostTerms(*picked[:, :-1].unbind(1)),
+            index=torch.where(has_valid, best, -1)[:, 0],
             slot=slot,
-            fallback=~has_valid,
+            fallback=~has_valid[:, 0],
             candidates=cand,
             costs=costs,
             all_terms=terms.map(lambda t: t[:, :j]),

@@ -37,79 +37,97 @@ from torch import Tensor
 
 from bivo.plan.config import PlannerConfig
 from bivo.plan.lanes import wrap_angle
+from bivo.plan.tensors import const
+
+_BASES: dict[tuple[float, int, torch.dtype, torch.device], Tensor] = {}
 
 
-def hermite_coefficients(p0: Tensor, v0: Tensor, pf: Tensor, vf: Tensor, duration_s: float) -> Tensor:
-    """Coefficients [..., 4, 2] of ``p(t) = c0 + c1 t + c2 t^2 + c3 t^3`` per axis.
+def hermite_basis(duration_s: float, steps: int, like: Tensor) -> Tensor:
+    """[3, K, 4]: position, velocity and acceleration at ``steps`` times 0 .. ``duration_s`` as
+    weights of (p0, v0, pf, vf): the cubic Hermite basis (the spline is linear in its ends).
 
-    ``p0, v0, pf, vf`` [..., 2] broadcast: positions (m) and velocities (m/s) at t = 0 and
-    t = ``duration_s``.
+    Made in float64, cast to ``like``'s dtype and device, and kept.
     """
-    t = duration_s
-    p0, v0, pf, vf = torch.broadcast_tensors(p0, v0, pf, vf)
-    c2 = (3.0 * (pf - p0) / t - 2.0 * v0 - vf) / t
-    c3 = (2.0 * (p0 - pf) / t + v0 + vf) / (t * t)
-    return torch.stack([p0, v0, c2, c3], dim=-2)
+    key = (duration_s, steps, like.dtype, like.device)
+    basis = _BASES.get(key)
+    if basis is None:
+        t_ = duration_s
+        u = torch.linspace(0.0, 1.0, steps, dtype=torch.float64)[:, None]
+        one, zero = torch.ones_like(u), torch.zeros_like(u)
+        pos = [2 * u**3 - 3 * u**2 + 1, (u**3 - 2 * u**2 + u) * t_, -2 * u**3 + 3 * u**2, (u**3 - u**2) * t_]
+        vel = [(6 * u**2 - 6 * u) / t_, 3 * u**2 - 4 * u + one, (6 * u - 6 * u**2) / t_, 3 * u**2 - 2 * u + zero]
+        acc = [(12 * u - 6) / t_**2, (6 * u - 4) / t_, (6 - 12 * u) / t_**2, (6 * u - 2) / t_]
+        with torch.inference_mode(False):
+            basis = torch.stack([torch.cat(rows, 1) for rows in (pos, vel, acc)]).to(like.device, like.dtype)
+        _BASES[key] = basis
+    return basis
 
 
-def evaluate_spline(coef: Tensor, times: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Position, velocity, acceleration [..., K, 2] of splines ``coef`` [..., 4, 2] at ``times`` [K] (s)."""
-    t = times.to(coef.dtype)[:, None]  # [K, 1]
-    c0, c1, c2, c3 = (coef[..., i : i + 1, :] for i in range(4))  # [..., 1, 2]
-    pos = c0 + t * (c1 + t * (c2 + t * c3))
-    vel = c1 + t * (2.0 * c2 + 3.0 * t * c3)
-    acc = 2.0 * c2 + 6.0 * t * c3
-    return pos, vel, acc
+def motion_yaw(vel: Tensor, yaw0: Tensor, standstill_speed: float, speed: Tensor | None = None) -> Tensor:
+    """Heading [..., K] (rad): velocity direction where moving, else held; state 0 is ``yaw0`` [...].
 
-
-def motion_yaw(vel: Tensor, yaw0: Tensor, standstill_speed: float) -> Tensor:
-    """Heading [..., K] (rad): velocity direction where moving, else held; state 0 is ``yaw0`` [...]."""
-    speed = torch.linalg.vector_norm(vel, dim=-1)
-    vel_yaw = torch.atan2(vel[..., 1], vel[..., 0])
+    ``speed`` [..., K]: ``|vel|``, if already computed.
+    """
+    if speed is None:
+        speed = torch.linalg.vector_norm(vel, dim=-1)
+    src = torch.cat([yaw0[..., None].to(vel.dtype), torch.atan2(vel[..., 1:, 1], vel[..., 1:, 0])], -1)
     k = torch.arange(vel.shape[-2], device=vel.device)
-    defined = speed >= standstill_speed
-    defined[..., 0] = True
-    src = torch.cat([yaw0[..., None].expand_as(vel_yaw[..., :1]).to(vel_yaw.dtype), vel_yaw[..., 1:]], dim=-1)
-    last = torch.cummax(torch.where(defined, k, torch.zeros_like(k)), dim=-1).values
+    # Index of the last state at or before k where the heading is defined (state 0 always is).
+    last = torch.cummax(k * (speed >= const(standstill_speed, speed)), dim=-1).values
     return src.gather(-1, last)
 
 
 def kinematics(traj: Tensor, standstill_speed: float) -> tuple[Tensor, Tensor, Tensor]:
     """Speed (m/s), tangential acceleration (m/s^2), yaw rate (rad/s), each [..., K], of states [..., K, 7]."""
-    yaw, vel, acc = traj[..., 2], traj[..., 3:5], traj[..., 5:7]
+    yaw, vel = traj[..., 2], traj[..., 3:5]
     speed = torch.linalg.vector_norm(vel, dim=-1)
     c, s = torch.cos(yaw), torch.sin(yaw)
-    accel = acc[..., 0] * c + acc[..., 1] * s
-    lateral = c * acc[..., 1] - s * acc[..., 0]
-    yaw_rate = lateral / speed.clamp_min(standstill_speed)
+    ax, ay = traj[..., 5], traj[..., 6]
+    accel = ax * c + ay * s
+    yaw_rate = (c * ay - s * ax) / speed.clamp_min(const(standstill_speed, speed))
     return speed, accel, yaw_rate
 
 
-def feasible(traj: Tensor, config: PlannerConfig) -> Tensor:
-    """Whether trajectories [..., K, 7] meet the limits at every state (module docstring): bool [...]."""
+def feasible(
+    traj: Tensor, config: PlannerConfig, kin: tuple[Tensor, Tensor, Tensor] | None = None
+) -> Tensor:
+    """Whether trajectories [..., K, 7] meet the limits at every state (module docstring): bool [...].
+
+    ``kin``: their `kinematics`, if already computed.
+    """
     vs = config.standstill_speed_mps
-    speed, accel, yaw_rate = kinematics(traj, vs)
+    speed, accel, yaw_rate = kin if kin is not None else kinematics(traj, vs)
+    c = lambda v: const(v, speed)  # noqa: E731
     lo_v, hi_v = config.speed_range_mps
     lo_a, hi_a = config.accel_range_mps2
     kappa = config.max_curvature_per_m
-    ok = (speed >= lo_v) & (speed < hi_v) & (accel >= lo_a) & (accel <= hi_a)
-    ok = ok & ((yaw_rate * speed).abs() <= config.max_lateral_accel_mps2)
-    ok = ok & (yaw_rate.abs() <= kappa * speed.clamp_min(vs))
-    dyaw = wrap_angle(traj[..., 1:, 2] - traj[..., :-1, 2]).abs()
-    v_step = torch.maximum(speed[..., 1:], speed[..., :-1]).clamp_min(vs)
-    jump_ok = dyaw <= config.heading_jump_slack * kappa * config.dt_s * v_step
+    v_floor = speed.clamp_min(c(vs))
+    ok = (speed >= c(lo_v)) & (speed < c(hi_v)) & (accel >= c(lo_a)) & (accel <= c(hi_a))
+    ok &= (yaw_rate * speed).abs() <= c(config.max_lateral_accel_mps2)
+    ok &= yaw_rate.abs() <= c(kappa) * v_floor
+    yaw = traj[..., 2]
+    dyaw = wrap_angle(yaw[..., 1:] - yaw[..., :-1]).abs()
+    step = c(config.heading_jump_slack * kappa * config.dt_s)
+    jump_ok = dyaw <= step * torch.maximum(v_floor[..., 1:], v_floor[..., :-1])
     # Non-finite states (e.g. terminal points off a lane without extrapolation) are infeasible.
-    return ok.all(-1) & jump_ok.all(-1) & torch.isfinite(traj).all(-1).all(-1)
+    return ok.all(-1) & jump_ok.all(-1) & torch.isfinite(traj).flatten(-2).all(-1)
 
 
 def spline_trajectories(p0: Tensor, v0: Tensor, yaw0: Tensor, pf: Tensor, vf: Tensor, config: PlannerConfig) -> Tensor:
     """States [..., K, 7] of the splines from (``p0``, ``v0``) to (``pf``, ``vf``) over the horizon.
 
     ``p0, v0, pf, vf`` [..., 2] broadcast (m, m/s, ego frame at t); ``yaw0`` [...] is the ego's
-    heading (rad), broadcast likewise, used while the spline is below standstill speed.
+    heading (rad), broadcast likewise, used while the spline is below standstill speed. One
+    matrix product of the Hermite basis with the four ends gives every position, velocity and
+    acceleration.
     """
-    coef = hermite_coefficients(p0, v0, pf, vf, config.horizon_s)
-    times = torch.arange(config.steps, device=coef.device, dtype=coef.dtype) * config.dt_s
-    pos, vel, acc = evaluate_spline(coef, times)
-    yaw = motion_yaw(vel, yaw0.expand(pos.shape[:-2]), config.standstill_speed_mps)
+    p0, v0, pf, vf = torch.broadcast_tensors(p0, v0, pf, vf)
+    shape = p0.shape[:-1]
+    k = config.steps
+    basis = hermite_basis(config.horizon_s, k, p0)
+    ends = torch.stack([p0, v0, pf, vf]).reshape(4, -1)  # [4, N * 2]
+    pva = (basis.view(3 * k, 4) @ ends).view(3, k, *shape, 2).movedim(1, -2)  # [3, ..., K, 2]
+    pos, vel, acc = pva[0], pva[1], pva[2]
+    speed = torch.linalg.vector_norm(vel, dim=-1)
+    yaw = motion_yaw(vel, yaw0.expand(shape), config.standstill_speed_mps, speed)
     return torch.cat([pos, yaw[..., None], vel, acc], dim=-1)
