@@ -118,11 +118,31 @@ class CandidateSplines:
                           self.uses_lanes)
 
 
+@dataclass(frozen=True)
+class StartState:
+    """The ego at t as the candidates start from it (ego frame at t).
+
+    ``xy`` [B, 2] position (m), ``yaw`` [B] heading (rad) and ``head`` [B, 2] its (cos, sin),
+    ``v0`` [B] the speed along the heading with reversing clamped to 0 (m/s; module docstring).
+    """
+
+    xy: Tensor
+    yaw: Tensor
+    head: Tensor
+    v0: Tensor
+
+    @staticmethod
+    def of(ego_state: Tensor) -> StartState:
+        """From ``ego_state`` [B, 7] ``[x, y, yaw, vx, vy, ax, ay]``."""
+        yaw = ego_state[:, 2]
+        head = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
+        v0 = (ego_state[:, 3:5] * head).sum(-1)
+        return StartState(ego_state[:, :2], yaw, head, v0.clamp_min(const(0.0, v0)))
+
+
 def start_speed(ego_state: Tensor) -> Tensor:
     """``v0`` [B] (m/s): speed along the heading, reversing clamped to 0 (module docstring)."""
-    yaw = ego_state[:, 2]
-    v = ego_state[:, 3] * torch.cos(yaw) + ego_state[:, 4] * torch.sin(yaw)
-    return v.clamp_min(const(0.0, v))
+    return StartState.of(ego_state).v0
 
 
 def goal_lanes(rows: LaneRows, goal: Tensor, config: PlannerConfig) -> Tensor:
@@ -213,19 +233,29 @@ def grid_terminals(ego_state: Tensor, v0: Tensor, config: PlannerConfig) -> tupl
 
 def first_in_use(mask: Tensor) -> Tensor:
     """Column order [B, J'] that puts the True entries of ``mask`` [B, J] first, in order; J' = max count (>= 1)."""
+    if mask.shape[0] == 1 and mask.shape[1]:  # one frame: the True columns themselves (fewer ops)
+        idx = mask[0].nonzero()
+        return idx.view(1, -1) if idx.shape[0] else idx.new_zeros(1, 1)
     keep = max(int(mask.sum(1).max()), 1) if mask.numel() else 1
     return torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :keep]
 
 
 def candidate_splines(
-    ego_state: Tensor, goal: Tensor, rows: LaneRows, config: PlannerConfig, only_in_use: bool = False
+    ego_state: Tensor,
+    goal: Tensor,
+    rows: LaneRows,
+    config: PlannerConfig,
+    only_in_use: bool = False,
+    start: StartState | None = None,
 ) -> CandidateSplines:
     """The candidate slots of each frame before the feasibility filter (see `generate_candidates`).
 
-    ``rows``: the frames' lanes as ``LaneRows.build`` prepares them in ego_state's dtype.
+    ``rows``: the frames' lanes as ``LaneRows.build`` prepares them in ego_state's dtype;
+    ``start``: ``StartState.of(ego_state)``, if already made.
     """
     b = ego_state.shape[0]
-    v0 = start_speed(ego_state)
+    start = start or StartState.of(ego_state)
+    v0 = start.v0
     goal = goal.to(ego_state.dtype)
     # The goal and the ego projected onto the rows at once (point 0: goal, 1: ego).
     proj = project_onto_rows(rows, torch.stack([goal[:, :2], ego_state[:, :2]], 1))
@@ -253,9 +283,8 @@ def candidate_splines(
         order = first_in_use(in_use)
         packed = torch.cat([ends, info], -1).gather(1, order[..., None].expand(-1, -1, 8))
         ends, info, in_use = packed[..., :4], packed[..., 4:], in_use.gather(1, order)
-    yaw0 = ego_state[:, 2]
-    start_v = v0[:, None] * torch.stack([torch.cos(yaw0), torch.sin(yaw0)], -1)
-    traj = spline_trajectories(ego_state[:, None, :2], start_v[:, None], yaw0[:, None], ends[..., :2], ends[..., 2:],
+    start_v = v0[:, None] * start.head
+    traj = spline_trajectories(start.xy[:, None], start_v[:, None], start.yaw[:, None], ends[..., :2], ends[..., 2:],
                                config)
     return CandidateSplines(traj, in_use, info, uses_lanes)
 
@@ -285,21 +314,21 @@ def generate_candidates(
     return sp.candidates(sp.in_use & feasible(sp.traj, config))
 
 
-def brake_trajectory(ego_state: Tensor, config: PlannerConfig) -> Tensor:
+def brake_trajectory(ego_state: Tensor, config: PlannerConfig, start: StartState | None = None) -> Tensor:
     """States [B, K, 7]: brake at ``brake_decel_mps2`` along the current heading until stopped.
 
     The plan of last resort when a frame has no valid candidate (always defined, needs no lane).
+    ``start``: ``StartState.of(ego_state)``, if already made.
     """
     c = lambda v: const(v, ego_state)  # noqa: E731
-    v0 = start_speed(ego_state)[:, None]
+    start = start or StartState.of(ego_state)
+    v0 = start.v0[:, None]
     dec = config.brake_decel_mps2
     t = c(tuple(k * config.dt_s for k in range(config.steps)))
     tt = torch.minimum(t, v0 / c(dec))  # [B, K]: time spent braking
     s = v0 * tt - c(0.5 * dec) * tt * tt
     v = (v0 - c(dec) * tt).clamp_min(c(0.0))
     a = torch.where(v > c(1e-6), c(-dec), c(0.0))  # 0 from the stop on
-    yaw0 = ego_state[:, 2:3]
-    head = torch.stack([torch.cos(yaw0), torch.sin(yaw0)], -1)  # [B, 1, 2]
-    sva = torch.stack([s, v, a], -1)[..., None] * head[:, :, None]  # [B, K, 3, 2]: along the heading
-    pos = ego_state[:, None, :2] + sva[:, :, 0]
-    return torch.cat([pos, yaw0.expand_as(s)[..., None], sva[:, :, 1], sva[:, :, 2]], -1)
+    sva = torch.stack([s, v, a], -1)[..., None] * start.head[:, None, None]  # [B, K, 3, 2]: along the heading
+    pos, vel, acc = sva.unbind(2)
+    return torch.cat([start.xy[:, None] + pos, start.yaw[:, None, None].expand(-1, config.steps, 1), vel, acc], -1)

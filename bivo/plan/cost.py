@@ -31,18 +31,20 @@ weighted, so they add up to the total.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from bivo.plan.config import PlannerConfig
 from bivo.plan.lanes import LaneRows, nearest_lane
 from bivo.plan.spline import kinematics
-from bivo.plan.tensors import const
+from bivo.plan.tensors import const, finite
 
 TERMS: tuple[str, ...] = ("lane", "heading", "goal", "control", "collision")
-_EXP_FLOOR = -80.0
+_EXP2_FLOOR = -80.0 * math.log2(math.e)
 #: Agents whose RBF exponent is below -PRUNE_EXPONENT at every candidate are left out of a step.
 PRUNE_EXPONENT = 40.0
 #: A chunk of the collision kernel costs about as much in op overheads as this many (candidate,
@@ -142,7 +144,7 @@ def _near_agents(ego: Tensor, ag: Tensor, ok: Tensor, reach2: float) -> Tensor:
 
 def _near_agents_t(ego: Tensor, ag_t: Tensor, ok_t: Tensor, reach2: float) -> Tensor:
     """`_near_agents` with agents laid out ``ag_t`` [B, 2, T, N] and ``ok_t`` [B, T, N]."""
-    fin = torch.isfinite(ego).all(-1, keepdim=True)
+    fin = finite(ego.sum(-1, keepdim=True))  # the sum is finite iff both coordinates are
     inf = const(float("inf"), ego)
     lo = torch.where(fin, ego, inf).amin(1).transpose(1, 2)[..., None]  # [B, 2, T, 1]
     hi = torch.where(fin, ego, -inf).amax(1).transpose(1, 2)[..., None]
@@ -185,45 +187,54 @@ def collision_term(
         return ego_xy.new_zeros(b, j)
     t = k - 1
     dtype = ego_xy.dtype
-    zero = const(0.0, ego_xy)
     ego = ego_xy[:, :, 1:]  # [B, J, T, 2]
-    ag = agents_xy[:, :, 1:].to(dtype).permute(0, 3, 2, 1).contiguous()  # [B, 2, T, N]
+    ag = agents_xy[:, :, 1:].to(dtype).permute(0, 3, 2, 1)  # [B, 2, T, N]
     w = agents_weight.to(dtype)
-    ok = agents_mask[:, :, 1:].bool().transpose(1, 2) & torch.isfinite(ag).all(1) & (w != zero)[:, None]
-    ag = torch.where(ok[:, None], ag, zero)
+    # A state counts if it is in the mask, finite (x + y is finite iff both are) and weighted.
+    ok = agents_mask[:, :, 1:].bool().transpose(1, 2) & finite(ag[:, 0] + ag[:, 1])
+    ok &= (w != const(0.0, w))[:, None]
     near = _near_agents_t(ego, ag, ok, 2.0 * config.rbf_sigma2_m2 * PRUNE_EXPONENT).reshape(b * t, n)
-    counts = near.sum(1)
-    by_count = torch.sort(counts, descending=True, stable=True)
-    counts_l = by_count.values.tolist()
-    if counts_l[0] == 0:
+    row, agent = near.nonzero(as_tuple=True)  # the (frame-step, agent) pairs in reach, row-major
+    if row.shape[0] == 0:
         return ego_xy.new_zeros(b, j)
-    rows_used = next((i for i, c in enumerate(counts_l) if c == 0), len(counts_l))
-    perm = by_count.indices[:rows_used]  # (frame, step) rows with an agent in reach, most first
-    keep = counts_l[0]
-    # Per row, the agents in reach first (in agent order); the rest of the kept width has weight 0.
-    near = near.index_select(0, perm)
-    order = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :keep]  # [R, n']
-    scale = -0.5 / config.rbf_sigma2_m2
-    ax, ay = (ag[:, i].reshape(b * t, n).index_select(0, perm).gather(1, order) for i in (0, 1))  # [R, n']
-    wt = (w[:, None, :].expand(b, t, n).reshape(b * t, n).index_select(0, perm).gather(1, order)
-          * near.gather(1, order))[:, None, :]  # [R, 1, n']
+    dev = ego_xy.device
+    counts = torch.bincount(row, minlength=b * t)
+    counts_l = counts.tolist()
+    # Rows with an agent in reach, most agents first: chunks of similar widths (`_chunks`).
+    order = sorted((r for r in range(b * t) if counts_l[r]), key=lambda r: -counts_l[r])
+    rank = [0] * (b * t)
+    for i, r in enumerate(order):
+        rank[r] = i
+    keep = counts_l[order[0]]
+    perm = torch.tensor(order, device=dev)
+    # Per sorted row, the agents in reach (in agent order), padded with agent n (weight 0).
+    pos = torch.arange(row.shape[0], device=dev) - (torch.cumsum(counts, 0) - counts)[row]
+    slots = torch.full((len(order), keep), n, dtype=torch.long, device=dev)
+    slots[torch.tensor(rank, device=dev)[row], pos] = agent
+    slots += perm[:, None] * (n + 1)
+    # (x, y, weight) of every (frame-step, agent), and of a weightless agent n at the origin.
+    table = F.pad(torch.stack([ag[:, 0], ag[:, 1], w[:, None, :].expand(b, t, n)]), (0, 1)).view(3, -1)
+    ax, ay, wt = table.index_select(1, slots.view(-1)).view(3, len(order), keep).unbind(0)
+    # In base 2 (exp2 runs twice as fast as exp on CPU): phi = 2^(scale * d^2), scale = -log2(e) / (2 sigma^2).
+    scale = -0.5 / config.rbf_sigma2_m2 * math.log2(math.e)
     # scale * d^2 = scale * [-2 a, 1, |a|^2] . [e, |e|^2, 1]: one matmul gives the exponents.
     a_aug = torch.stack([ax, ay, torch.ones_like(ax), ax * ax + ay * ay], -1)
     a_aug = a_aug * const((-2.0 * scale, -2.0 * scale, scale, scale), ax)  # [R, n', 4]
+    wt = wt[:, None]  # [R, 1, n']
     e = ego.permute(0, 2, 3, 1)  # [B, T, 2, J]
     e_aug = torch.cat([e, (e * e).sum(2, keepdim=True), torch.ones_like(e[:, :, :1])], 2)
     e_aug = e_aug.view(b * t, 4, j).index_select(0, perm)  # [R, 4, J]
     parts = []
-    for s0, s1, width in _chunks(counts_l[:rows_used], j, config.max_chunk_elems):
-        # The exponent is floored at -80 (phi >= 2e-35, nothing next to any real term): exp of
-        # lower values runs a slow underflow path, 20-50x slower on CPU. Rounding can make d^2
-        # slightly negative (phi a hair above 1); harmless, so no upper clamp.
-        phi = torch.bmm(a_aug[s0:s1, :width], e_aug[s0:s1]).clamp_min_(_EXP_FLOOR).exp_()
+    for s0, s1, width in _chunks([counts_l[r] for r in order], j, config.max_chunk_elems):
+        # The exponent is floored at -80 / ln 2 (phi >= 2e-35, nothing next to any real term):
+        # exp of lower values runs a slow underflow path, 20-50x slower on CPU. Rounding can make
+        # d^2 slightly negative (phi a hair above 1); harmless, so no upper clamp.
+        phi = torch.bmm(a_aug[s0:s1, :width], e_aug[s0:s1]).clamp_min_(_EXP2_FLOOR).exp2_()
         parts.append(torch.bmm(wt[s0:s1, :, :width], phi))
-    col = torch.cat(parts).view(rows_used, j) if len(parts) > 1 else parts[0].view(rows_used, j)
+    col = (torch.cat(parts) if len(parts) > 1 else parts[0]).view(len(order), j)
     if b == 1:
         return col.sum(0, keepdim=True)
-    frame = torch.div(perm, t, rounding_mode="floor")
+    frame = torch.tensor([r // t for r in order], device=dev)
     return ego_xy.new_zeros(b, j).index_add_(0, frame, col)
 
 

@@ -128,9 +128,9 @@ class LaneSearch:
     padding vertex (inf); ``vid`` [N + 1] long their vertex index in the frame (V for the
     padding); ``start`` [B * nx * ny + 1] long where each cell's run begins. The cells
     (x, y - 1 .. y + 1) are one run, so a point's 3 x 3 cells are three runs of at most
-    ``width`` vertices. ``seg`` [8, B, V + 2]: columns (ax, ay, dx, dy, len2, yaw, dyaw, pen) of
-    ``LaneRows.table``, flattened, with one invalid segment before and after, so v + 1 is the
-    segment from vertex v and v the one into it. ``has_lane`` [B].
+    ``width`` vertices. ``seg`` [10, B, V + 2]: ``LaneRows.table`` column-major and flattened,
+    with one invalid segment before and after, so v + 1 is the segment from vertex v and v the
+    one into it. ``has_lane`` [B].
     """
 
     vert: Tensor
@@ -152,28 +152,30 @@ class LaneSearch:
         # Unusable vertices (and the padding vertex V) at inf, heading (0, 0): off every gate.
         pad = const((math.inf, math.inf, 0.0, 0.0), vert)[:, None]  # [4, 1]
         vert = torch.where(usable, vert, pad[..., None])
-        cols = rows.table.view(b, v, 10)[..., [_AX, _AY, _DX, _DY, _LEN2, _YAW, _DYAW, _PEN]].permute(2, 0, 1)
-        edge = const((0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, math.inf), rows.table)[:, None, None].expand(8, b, 1)
-        seg = torch.cat([edge, cols, edge], 2)
-        has_lane = usable[0].any(-1)
-        n_use = int(usable.sum())
-        dev = vert.device
+        edge = const((0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, math.inf), rows.table)  # not a segment
+        edge = edge[:, None, None].expand(10, b, 1)
+        seg = torch.cat([edge, rows.table.view(b, v, 10).permute(2, 0, 1), edge], 2)
+        has_lane = rows.row_valid.any(-1)
         padded = torch.cat([vert, pad[:, None].expand(4, b, 1)], 2)
-        if n_use == 0:  # no lane anywhere in the batch: nothing to search
+        dev = vert.device
+        if v:
+            lo = vert[:2].amin((1, 2))
+            hi = torch.where(usable, vert[:2], -pad[:2, :, None]).amax((1, 2))
+            x_lo, y_lo, x_hi, y_hi, n_use = torch.cat([lo, hi, usable.sum().to(lo.dtype)[None]]).tolist()
+        if not v or n_use == 0:  # no lane anywhere in the batch: nothing to search
             return LaneSearch(padded, vert.new_zeros(2), (1, 1), pad, torch.full((1,), v, device=dev),
                               torch.zeros(2, dtype=torch.long, device=dev), 1, seg, has_lane)
-        lo = vert[:2].amin((1, 2))
-        hi = vert[:2].nan_to_num(posinf=-math.inf).amax((1, 2))
         cell = GRID_CELL_M
-        # Two empty cells of margin: every vertex's 3 x 3 cells lie inside, whatever the rounding.
+        # Two empty cells of margin below, three above: every vertex's 3 x 3 cells lie inside,
+        # whatever the rounding.
         origin = lo - const(2.0 * cell, lo)
-        nx, ny = (int(n) + 3 for n in torch.div(hi - origin, const(cell, lo), rounding_mode="floor").tolist())
+        nx, ny = int((x_hi - x_lo) // cell) + 6, int((y_hi - y_lo) // cell) + 6
         n_cells = nx * ny
         key = _cell_of(vert[:2], origin, (nx, ny), 0)  # [B, V]
         if b > 1:
-            key += const(tuple(range(0, b * n_cells, n_cells)), key)[:, None]
+            key += torch.arange(0, b * n_cells, n_cells, device=dev)[:, None]
         key = key.masked_fill_(~usable[0], b * n_cells).view(-1)
-        order = key.sort(stable=True).indices[:n_use]  # by frame, cell, then vertex
+        order = key.sort(stable=True).indices[: int(n_use)]  # by frame, cell, then vertex
         by_cell = torch.cat([vert.reshape(4, b * v).index_select(1, order), pad], 1)
         vid = F.pad(order % v, (0, 1), value=v)
         start = F.pad(torch.cumsum(torch.bincount(key, minlength=b * n_cells + 1)[: b * n_cells], 0), (1, 0))
@@ -188,9 +190,9 @@ def _cell_of(xy: Tensor, origin: Tensor, dims: tuple[int, int], margin: int) -> 
     """
     shape = (2,) + (1,) * (xy.dim() - 1)
     ij = torch.div(xy - origin.view(shape), const(GRID_CELL_M, xy), rounding_mode="floor").long()
-    top = const((dims[0] - 1 - margin, dims[1] - 1 - margin), ij).view(shape)
-    ij = ij.clamp_(const(margin, ij), top)
-    return ij[0].mul_(dims[1]).add_(ij[1])
+    top = torch.tensor([dims[0] - 1 - margin, dims[1] - 1 - margin], device=xy.device).view(shape)
+    ix, iy = ij.clamp_(const(margin, ij), top).unbind(0)
+    return ix.mul_(dims[1]).add_(iy)
 
 
 @dataclass(frozen=True)
@@ -300,8 +302,8 @@ def nearest_lane(
     nx, ny = S.dims
     base = _cell_of(p, S.origin, S.dims, 1) - 1
     if b > 1:
-        base += const(tuple(range(0, b * nx * ny, nx * ny)), base)[:, None]
-    base = (base[:, None] + const((-ny, 0, ny), base)[:, None]).view(-1)  # [B * 3 * M]
+        base += torch.arange(0, b * nx * ny, nx * ny, device=base.device)[:, None]
+    base = (base[:, None] + torch.tensor([-ny, 0, ny], device=base.device)[:, None]).view(-1)  # [B * 3 * M]
     first = S.start.index_select(0, base).view(b, 3, 1, m)
     stop = S.start.index_select(0, base + 3).view(b, 3, 1, m)
     # Entries past a run's end repeat the vertex at its end: more candidates, never fewer.
@@ -362,15 +364,15 @@ def _refine(S: LaneSearch, pts: Tensor, yaw: Tensor, vidx: Tensor) -> tuple[Tens
     on a tie).
     """
     b, m = vidx.shape
-    g = S.seg.gather(2, torch.cat([vidx, vidx + 1], 1).expand(8, b, 2 * m)).view(8, b, 2, m)  # into, out of
-    a, d = g[0:2], g[2:4]
+    g = S.seg.gather(2, torch.cat([vidx, vidx + 1], 1).expand(10, b, 2 * m)).view(10, b, 2, m)  # into, out of
+    _, _, _, _, len2, yaw_a, dyaw, _, _, pen = g.unbind(0)
+    a, d = g[_AX : _AY + 1], g[_DX : _DY + 1]
     q = pts.permute(2, 0, 1)[:, :, None]  # [2, B, 1, M]
-    u = ((q - a) * d).sum(0).div_(g[4]).clamp_(const(0.0, pts), const(1.0, pts))
+    u = ((q - a) * d).sum(0).div_(len2).clamp_(const(0.0, pts), const(1.0, pts))
     diff = q - (a + u * d)
-    d2 = (diff * diff).sum(0).add_(g[7])  # [B, 2, M], inf where not a segment
-    lane_yaw = wrap_angle(g[5] + g[6] * u)
-    after = d2[:, 1] < d2[:, 0]
-    return (
-        torch.where(after, d2[:, 1], d2[:, 0]),
-        wrap_angle(yaw - torch.where(after, lane_yaw[:, 1], lane_yaw[:, 0])),
-    )
+    d2 = (diff * diff).sum(0).add_(pen)  # [B, 2, M], inf where not a segment
+    lane_yaw = wrap_angle(yaw_a + dyaw * u)
+    d2_in, d2_out = d2.unbind(1)
+    after = d2_out < d2_in
+    yaw_in, yaw_out = lane_yaw.unbind(1)
+    return torch.where(after, d2_out, d2_in), wrap_angle(yaw - torch.where(after, yaw_out, yaw_in))

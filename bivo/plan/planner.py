@@ -18,12 +18,19 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bivo.plan.candidates import Candidates, brake_trajectory, candidate_splines, first_in_use, generate_candidates
+from bivo.plan.candidates import (
+    Candidates,
+    StartState,
+    brake_trajectory,
+    candidate_splines,
+    first_in_use,
+    generate_candidates,
+)
 from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import TERMS, CostTerms, goal_and_control, lane_and_heading, trajectory_cost, with_collision
 from bivo.plan.lanes import LaneRows
 from bivo.plan.spline import feasible, kinematics
-from bivo.plan.tensors import const
+from bivo.plan.tensors import const, finite
 
 
 @dataclass(frozen=True)
@@ -101,7 +108,8 @@ def _check(ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor) -
             f"lanes must be [B, L, P, 3] with lanes_mask [B, L, P], got {tuple(lanes.shape)} and "
             f"{tuple(lanes_mask.shape)}"
         )
-    bad = ~(torch.isfinite(ego_state[:, :5]).all(1) & torch.isfinite(goal[:, :3]).all(1))
+    # One sum per frame: finite iff all its terms are (they are far below overflow).
+    bad = ~finite(ego_state[:, :5].sum(1) + goal[:, :3].sum(1))
     if bool(bad.any()):
         raise ValueError(
             f"ego_state[:, :5] and goal[:, :3] must be finite; frames {bad.nonzero().flatten().tolist()} are not"
@@ -152,10 +160,11 @@ def _new_frames(
     dtype = ego_state.dtype
     goal = goal.to(dtype)
     rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
-    sp = candidate_splines(ego_state, goal, rows, cfg, only_in_use=cfg.compact)
+    start = StartState.of(ego_state)
+    sp = candidate_splines(ego_state, goal, rows, cfg, only_in_use=cfg.compact, start=start)
     b, j = sp.in_use.shape
     # The brake plan is costed with the candidates, as one extra column.
-    traj = torch.cat([sp.traj, brake_trajectory(ego_state, cfg)[:, None]], 1)
+    traj = torch.cat([sp.traj, brake_trajectory(ego_state, cfg, start)[:, None]], 1)
     kin = kinematics(traj, cfg.standstill_speed_mps)
     valid = sp.in_use & feasible(sp.traj, cfg, tuple(x[:, :j] for x in kin))
     goal_c, ctrl = goal_and_control(traj, goal, cfg, kin)

@@ -37,7 +37,7 @@ from torch import Tensor
 
 from bivo.plan.config import PlannerConfig
 from bivo.plan.lanes import wrap_angle
-from bivo.plan.tensors import const
+from bivo.plan.tensors import const, finite
 
 _BASES: dict[tuple[float, int, torch.dtype, torch.device], Tensor] = {}
 
@@ -109,8 +109,9 @@ def feasible(
     dyaw = wrap_angle(yaw[..., 1:] - yaw[..., :-1]).abs()
     step = c(config.heading_jump_slack * kappa * config.dt_s)
     jump_ok = dyaw <= step * torch.maximum(v_floor[..., 1:], v_floor[..., :-1])
-    # Non-finite states (e.g. terminal points off a lane without extrapolation) are infeasible.
-    return ok.all(-1) & jump_ok.all(-1) & torch.isfinite(traj).flatten(-2).all(-1)
+    # Non-finite states (e.g. terminal points off a lane without extrapolation) are infeasible
+    # (the sum of a trajectory's states is finite iff all are: they are far below overflow).
+    return ok.all(-1) & jump_ok.all(-1) & finite(traj.sum((-1, -2)))
 
 
 def spline_trajectories(p0: Tensor, v0: Tensor, yaw0: Tensor, pf: Tensor, vf: Tensor, config: PlannerConfig) -> Tensor:

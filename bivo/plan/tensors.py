@@ -1,4 +1,4 @@
-"""Small tensor helpers of the planner's kernels: cached constants.
+"""Small tensor helpers of the planner's kernels: cached constants, a cheaper isfinite.
 
 An elementwise op given a Python number wraps it into a new tensor on every call; on CPU that
 costs about twice the op itself at the planner's sizes (13 against 4.4 us for a multiply of
@@ -23,6 +23,14 @@ def const(value: float | tuple[float, ...], like: Tensor, dtype: torch.dtype | N
     key = (value, dtype, like.device)
     t = _CONSTS.get(key)
     if t is None:
+        if len(_CONSTS) > 4096:  # values that vary (grid sizes, ...) must not grow it without bound
+            _CONSTS.clear()
         with torch.inference_mode(False):
             t = _CONSTS[key] = torch.tensor(value, dtype=dtype, device=like.device)
     return t
+
+
+def finite(x: Tensor) -> Tensor:
+    """``torch.isfinite(x)`` in two elementwise ops (x * 0 == 0 fails exactly for inf and NaN)."""
+    zero = const(0.0, x)
+    return torch.eq(x * zero, zero)
