@@ -71,7 +71,9 @@ def test_agent_on_the_path_changes_the_plan():
     res = planner.plan(ego(10.0), goal, lanes, mask, *blocker)
     assert res.slot.item() != LANE_SLOT_CENTRE_A0
     i = res.index.item()
-    assert res.candidates.accel_mps2[0, i] < 0 or res.candidates.offset_m[0, i] != 0
+    # a = -1 and a = +1 tie exactly here (the blocker is passed or trailed symmetrically); float
+    # rounding picks one of them.
+    assert res.candidates.accel_mps2[0, i] != 0 or res.candidates.offset_m[0, i] != 0
     old = res.slot[0].new_tensor(LANE_SLOT_CENTRE_A0)
     old_cost = res.costs[0, (res.candidates.slot[0] == old).nonzero().item()]
     assert old_cost > 20.0 * 9  # nearly phi = 1 at all 10 future states
