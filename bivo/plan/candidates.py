@@ -54,7 +54,7 @@ from torch import Tensor
 from bivo.plan.config import PlannerConfig
 from bivo.plan.lanes import LaneRows, RowProjection, interpolate_rows, project_onto_rows, wrap_angle
 from bivo.plan.spline import feasible, spline_trajectories
-from bivo.plan.tensors import const
+from bivo.plan.tensors import as_dtype, const
 
 
 @dataclass(frozen=True)
@@ -197,21 +197,28 @@ def _lane_ends(
     rows: LaneRows, ego_state: Tensor, v0: Tensor, config: PlannerConfig, s0: Tensor | None
 ) -> tuple[Tensor, Tensor]:
     """Terminal position and velocity [B, L*O*A, 2] of the lane slots (`lane_terminals`)."""
+    ends = _lane_end_states(rows, ego_state, v0, config, s0)
+    return ends[..., :2], ends[..., 2:]
+
+
+def _lane_end_states(
+    rows: LaneRows, ego_state: Tensor, v0: Tensor, config: PlannerConfig, s0: Tensor | None
+) -> Tensor:
+    """Terminal (x, y, vx, vy) [B, L*O*A, 4] of the lane slots (`lane_terminals`)."""
     b, l_, _ = rows.shape
-    acc = const(config.accelerations, ego_state)
-    off = const(config.lane_offsets_m, ego_state)
-    t = const(config.horizon_s, ego_state)
-    vf = (v0[:, None] + acc * t).clamp_min(const(0.0, v0))  # [B, A]
+    # vf = max(v0 + a T, 0); the arc length travelled is (v0 + vf) / 2 * T.
+    vf = (v0[:, None] + const(tuple(a * config.horizon_s for a in config.accelerations), v0)).clamp_min_(
+        const(0.0, v0))  # [B, A]
     if s0 is None:
         s0 = project_onto_rows(rows, ego_state[:, None, :2]).s  # [B, L, 1]
     s = s0 + ((v0[:, None] + vf) * const(0.5 * config.horizon_s, v0))[:, None, :]  # [B, L, A]
-    xy, yaw, _ = interpolate_rows(rows, s, extrapolate=config.extrapolate_lanes)
-    c, sn = torch.cos(yaw), torch.sin(yaw)
-    normal = torch.stack([-sn, c], -1)  # left of the lane
-    pos = xy[:, :, None] + off[:, None, None] * normal[:, :, None]  # [B, L, O, A, 2]
-    vel = (vf[:, None, :, None] * torch.stack([c, sn], -1))[:, :, None].expand_as(pos)
-    n = l_ * len(config.lane_offsets_m) * len(config.accelerations)
-    return pos.reshape(b, n, 2), vel.reshape(b, n, 2)
+    xy, yaw, _ = interpolate_rows(rows, s, extrapolate=config.extrapolate_lanes, inside=False)
+    head = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)  # [B, L, A, 2]
+    normal = head.flip(-1) * const((-1.0, 1.0), head)  # left of the lane: (-sin, cos)
+    off = const(config.lane_offsets_m, v0)[:, None, None]  # [O, 1, 1]
+    pos = xy[:, :, None] + off * normal[:, :, None]  # [B, L, O, A, 2]
+    vel = (vf[:, None, :, None] * head)[:, :, None].expand_as(pos)
+    return torch.cat([pos, vel], -1).view(b, -1, 4)
 
 
 def grid_terminals(ego_state: Tensor, v0: Tensor, config: PlannerConfig) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -256,7 +263,7 @@ def candidate_splines(
     b = ego_state.shape[0]
     start = start or StartState.of(ego_state)
     v0 = start.v0
-    goal = goal.to(ego_state.dtype)
+    goal = as_dtype(goal, ego_state.dtype)
     # The goal and the ego projected onto the rows at once (point 0: goal, 1: ego).
     proj = project_onto_rows(rows, torch.stack([goal[:, :2], ego_state[:, :2]], 1))
     sel = _goal_lanes_of(rows, proj, goal, config)  # [B, L]
@@ -269,7 +276,7 @@ def candidate_splines(
     need_grid = not only_in_use or not all_lanes
     ends, in_use, info = [], [], []
     if need_lanes:
-        ends.append(torch.cat(_lane_ends(rows, ego_state, v0, config, proj.s[..., 1:2]), -1))
+        ends.append(_lane_end_states(rows, ego_state, v0, config, proj.s[..., 1:2]))
         in_use.append(sel.repeat_interleave(config.candidates_per_lane, dim=1))
         info.append(lane_info)
     if need_grid:
@@ -309,7 +316,7 @@ def generate_candidates(
     ``LaneRows.build`` prepares them in ego_state's dtype, if already built.
     """
     if rows is None:
-        rows = LaneRows.build(lanes.to(ego_state.dtype), lanes_mask.bool())
+        rows = LaneRows.build(as_dtype(lanes, ego_state.dtype), as_dtype(lanes_mask, torch.bool))
     sp = candidate_splines(ego_state, goal, rows, config, only_in_use)
     return sp.candidates(sp.in_use & feasible(sp.traj, config))
 

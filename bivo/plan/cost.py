@@ -41,7 +41,7 @@ from torch import Tensor
 from bivo.plan.config import PlannerConfig
 from bivo.plan.lanes import LaneRows, nearest_lane
 from bivo.plan.spline import kinematics
-from bivo.plan.tensors import const, finite
+from bivo.plan.tensors import as_dtype, const, finite
 
 TERMS: tuple[str, ...] = ("lane", "heading", "goal", "control", "collision")
 _EXP2_FLOOR = -80.0 * math.log2(math.e)
@@ -120,7 +120,7 @@ def goal_and_control(
     k = traj.shape[2]
     goal_w = _weight(config, config.w_goal * config.goal_scale, k, traj)
     ctrl = control_terms(traj, config, kin).sum(-1)
-    return goal_w * goal_term(traj, goal.to(traj.dtype)), _weight(config, config.w_control, k, traj) * ctrl
+    return goal_w * goal_term(traj, as_dtype(goal, traj.dtype)), _weight(config, config.w_control, k, traj) * ctrl
 
 
 def lane_and_heading(traj: Tensor, rows: LaneRows, config: PlannerConfig) -> tuple[Tensor, Tensor]:
@@ -188,10 +188,10 @@ def collision_term(
     t = k - 1
     dtype = ego_xy.dtype
     ego = ego_xy[:, :, 1:]  # [B, J, T, 2]
-    ag = agents_xy[:, :, 1:].to(dtype).permute(0, 3, 2, 1)  # [B, 2, T, N]
-    w = agents_weight.to(dtype)
+    ag = as_dtype(agents_xy[:, :, 1:], dtype).permute(0, 3, 2, 1)  # [B, 2, T, N]
+    w = as_dtype(agents_weight, dtype)
     # A state counts if it is in the mask, finite (x + y is finite iff both are) and weighted.
-    ok = agents_mask[:, :, 1:].bool().transpose(1, 2) & finite(ag[:, 0] + ag[:, 1])
+    ok = as_dtype(agents_mask[:, :, 1:], torch.bool).transpose(1, 2) & finite(ag[:, 0] + ag[:, 1])
     ok &= (w != const(0.0, w))[:, None]
     near = _near_agents_t(ego, ag, ok, 2.0 * config.rbf_sigma2_m2 * PRUNE_EXPONENT).reshape(b * t, n)
     row, agent = near.nonzero(as_tuple=True)  # the (frame-step, agent) pairs in reach, row-major
@@ -202,25 +202,26 @@ def collision_term(
     counts_l = counts.tolist()
     # Rows with an agent in reach, most agents first: chunks of similar widths (`_chunks`).
     order = sorted((r for r in range(b * t) if counts_l[r]), key=lambda r: -counts_l[r])
-    rank = [0] * (b * t)
-    for i, r in enumerate(order):
-        rank[r] = i
     keep = counts_l[order[0]]
     perm = torch.tensor(order, device=dev)
-    # Per sorted row, the agents in reach (in agent order), padded with agent n (weight 0).
+    # Per row, the agents in reach (in agent order), padded with agent n (weight 0); then the
+    # rows in `order`. Indices into the (frame-step, agent) table below.
     pos = torch.arange(row.shape[0], device=dev) - (torch.cumsum(counts, 0) - counts)[row]
-    slots = torch.full((len(order), keep), n, dtype=torch.long, device=dev)
-    slots[torch.tensor(rank, device=dev)[row], pos] = agent
-    slots += perm[:, None] * (n + 1)
-    # (x, y, weight) of every (frame-step, agent), and of a weightless agent n at the origin.
-    table = F.pad(torch.stack([ag[:, 0], ag[:, 1], w[:, None, :].expand(b, t, n)]), (0, 1)).view(3, -1)
-    ax, ay, wt = table.index_select(1, slots.view(-1)).view(3, len(order), keep).unbind(0)
-    # In base 2 (exp2 runs twice as fast as exp on CPU): phi = 2^(scale * d^2), scale = -log2(e) / (2 sigma^2).
+    slots = torch.full((b * t, keep), n, dtype=torch.long, device=dev)
+    slots[row, pos] = agent
+    slots = slots.index_select(0, perm).add_(perm[:, None] * (n + 1))
+    # In base 2 (exp2 runs twice as fast as exp on CPU): phi = 2^(scale d^2), scale = -log2(e) / (2 sigma^2);
+    # scale d^2 = [-2 scale a, scale, scale |a|^2] . [e, |e|^2, 1]: one matmul gives the exponents.
+    # Per (frame-step, agent): those four factors and the weight; agent n: all 0.
     scale = -0.5 / config.rbf_sigma2_m2 * math.log2(math.e)
-    # scale * d^2 = scale * [-2 a, 1, |a|^2] . [e, |e|^2, 1]: one matmul gives the exponents.
-    a_aug = torch.stack([ax, ay, torch.ones_like(ax), ax * ax + ay * ay], -1)
-    a_aug = a_aug * const((-2.0 * scale, -2.0 * scale, scale, scale), ax)  # [R, n', 4]
-    wt = wt[:, None]  # [R, 1, n']
+    ax, ay = ag.unbind(1)  # [B, T, N]
+    sc = const(scale, ax)
+    a2 = (ax * ax).add_(ay * ay).mul_(sc)
+    factors = torch.stack([ax * const(-2.0 * scale, ax), ay * const(-2.0 * scale, ax), sc.expand_as(ax), a2,
+                           w[:, None, :].expand(b, t, n)])
+    factors = F.pad(factors, (0, 1)).view(5, -1).index_select(1, slots.view(-1)).view(5, len(order), keep)
+    a_aug = factors[:4].permute(1, 2, 0)  # [R, n', 4]
+    wt = factors[4, :, None]  # [R, 1, n']
     e = ego.permute(0, 2, 3, 1)  # [B, T, 2, J]
     e_aug = torch.cat([e, (e * e).sum(2, keepdim=True), torch.ones_like(e[:, :, :1])], 2)
     e_aug = e_aug.view(b * t, 4, j).index_select(0, perm)  # [R, 4, J]
@@ -248,7 +249,7 @@ def frame_terms(
     planner that costs one frame's candidates against several agent sets computes these once.
     """
     if rows is None:
-        rows = LaneRows.build(lanes.to(traj.dtype), lanes_mask.bool())
+        rows = LaneRows.build(as_dtype(lanes, traj.dtype), as_dtype(lanes_mask, torch.bool))
     lane, heading = lane_and_heading(traj, rows, config)
     goal_c, ctrl = goal_and_control(traj, goal, config)
     return CostTerms(lane=lane, heading=heading, goal=goal_c, control=ctrl, collision=traj.new_zeros(traj.shape[:2]))

@@ -45,9 +45,10 @@ class LaneRows:
     """Prepared lane rows of a batch (ego frame, metres, radians).
 
     ``xy`` [B, L, P, 2], ``yaw`` [B, L, P]; ``point_valid`` [B, L, P] (the prefix);
-    ``seg`` [B, L, P-1, 2] segment vectors; ``seg_len`` [B, L, P-1]; ``seg_valid`` [B, L, P-1];
-    ``cum`` [B, L, P] arc length at each point from the row's first point (constant after the
-    last valid point, so rows are sorted for ``searchsorted``); ``n_seg`` [B, L] long;
+    ``seg`` [B, L, P-1, 2] segment vectors, ``seg_len`` [B, L, P-1] and ``seg_valid``
+    [B, L, P-1] (properties, read from ``table``); ``cum`` [B, L, P] arc length at each point
+    from the row's first point (constant after the last valid point, so rows are sorted for
+    ``searchsorted``); ``n_seg`` [B, L] long;
     ``row_valid`` [B, L] (at least one segment). ``table`` [B, L, P, 10]: per point i, the
     segment from it to point i + 1 as (ax, ay, dx, dy, len2, yaw, dyaw, cum, len, pen): start,
     vector, squared length (>= 1e-12), heading at the start, wrapped heading change along it,
@@ -58,9 +59,6 @@ class LaneRows:
     xy: Tensor
     yaw: Tensor
     point_valid: Tensor
-    seg: Tensor
-    seg_len: Tensor
-    seg_valid: Tensor
     cum: Tensor
     n_seg: Tensor
     row_valid: Tensor
@@ -76,29 +74,34 @@ class LaneRows:
         valid = torch.cumprod(lanes_mask.to(torch.int8), dim=-1).bool()
         zero = const(0.0, lanes)
         pts = torch.where(valid[..., None], lanes, zero)
-        xy, yaw = pts[..., :2], pts[..., 2]
-        # Per point, the segment to the next one (the last point's is not a segment).
-        seg = torch.diff(xy, dim=2, append=xy[:, :, -1:])
+        # Per point, the step to the next one (the last point's is not a segment): dx, dy, dyaw.
+        step = F.pad(pts[:, :, 1:] - pts[:, :, :-1], (0, 0, 0, 1))
+        seg = step[..., :2]
         seg_valid = F.pad(valid[..., 1:], (0, 1))  # valid is a prefix: point i + 1 valid means i is too
         seg_len = torch.where(seg_valid, torch.linalg.vector_norm(seg, dim=-1), zero)
         cum = F.pad(torch.cumsum(seg_len[..., :-1], dim=-1), (1, 0))  # arc length at each point
         n_seg = seg_valid.sum(-1)
         len2 = (seg * seg).sum(-1).clamp_min_(const(1e-12, lanes))
-        dyaw = wrap_angle(torch.diff(yaw, dim=-1, append=yaw[..., -1:]))
         pen = torch.where(seg_valid, zero, const(math.inf, lanes))
-        table = torch.cat([xy, seg, torch.stack([len2, yaw, dyaw, cum, seg_len, pen], -1)], -1)
-        return LaneRows(
-            xy=xy,
-            yaw=yaw,
-            point_valid=valid,
-            seg=seg[:, :, :-1],
-            seg_len=seg_len[..., :-1],
-            seg_valid=seg_valid[..., :-1],
-            cum=cum,
-            n_seg=n_seg,
-            row_valid=n_seg.bool(),
-            table=table,
-        )
+        yaw = pts[..., 2]
+        per_point = torch.stack([len2, yaw, wrap_angle(step[..., 2]), cum, seg_len, pen], -1)
+        table = torch.cat([pts[..., :2], seg, per_point], -1)
+        return LaneRows(pts[..., :2], yaw, valid, cum, n_seg, n_seg.bool(), table)
+
+    @property
+    def seg(self) -> Tensor:
+        """[B, L, P-1, 2] segment vectors."""
+        return self.table[:, :, :-1, _DX : _DY + 1]
+
+    @property
+    def seg_len(self) -> Tensor:
+        """[B, L, P-1] segment lengths (0 where not a segment)."""
+        return self.table[:, :, :-1, _LEN]
+
+    @property
+    def seg_valid(self) -> Tensor:
+        """[B, L, P-1] bool: a segment between two valid points."""
+        return self.table[:, :, :-1, _PEN] == 0
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -120,17 +123,16 @@ class LaneRows:
 class LaneSearch:
     """A batch's lane vertices laid out for `nearest_lane` (built once per `LaneRows`).
 
-    Vertices are flattened, v = l * P + i. ``vert`` [4, B, V + 1]: x, y, cos yaw, sin yaw of
-    each; a vertex no valid segment touches sits at x = y = inf with heading (0, 0), and so does
-    the extra vertex V (padding). The grid: cells of ``GRID_CELL_M`` from ``origin`` [2] (x0, y0),
-    ``dims`` (nx, ny) cells, cell c = ix * ny + iy, frame f's cells numbered f * nx * ny + c.
-    ``by_cell`` [4, N + 1]: the usable vertices sorted by (frame, cell, vertex), then one
-    padding vertex (inf); ``vid`` [N + 1] long their vertex index in the frame (V for the
-    padding); ``start`` [B * nx * ny + 1] long where each cell's run begins. The cells
-    (x, y - 1 .. y + 1) are one run, so a point's 3 x 3 cells are three runs of at most
-    ``width`` vertices. ``seg`` [10, B, V + 2]: ``LaneRows.table`` column-major and flattened,
-    with one invalid segment before and after, so v + 1 is the segment from vertex v and v the
-    one into it. ``has_lane`` [B].
+    Vertices are flattened, v = l * P + i. ``vert`` [4, B, V]: x, y, cos yaw, sin yaw of each;
+    a vertex no valid segment touches sits at x = y = inf with heading (0, 0). The grid: cells
+    of ``GRID_CELL_M`` from ``origin`` [2] (x0, y0), ``dims`` (nx, ny) cells, cell c = ix * ny +
+    iy, frame f's cells numbered f * nx * ny + c. ``by_cell`` [4, N + 1]: the usable vertices
+    sorted by (frame, cell, vertex), then one padding vertex (inf); ``vid`` [N + 1] long their
+    vertex index in the frame (V for the padding); ``start`` [B * nx * ny + 1] long where each
+    cell's run begins. The cells (x, y - 1 .. y + 1) are one run, so a point's 3 x 3 cells are
+    three runs of at most ``width`` vertices. ``seg`` [10, B, V + 2]: ``LaneRows.table``
+    column-major and flattened, with one invalid segment before and after, so v + 1 is the
+    segment from vertex v and v the one into it. ``has_lane`` [B].
     """
 
     vert: Tensor
@@ -149,21 +151,21 @@ class LaneSearch:
         v = l_ * p
         usable = (rows.point_valid & rows.row_valid[..., None]).view(1, b, v)
         vert = torch.stack([rows.xy[..., 0], rows.xy[..., 1], torch.cos(rows.yaw), torch.sin(rows.yaw)]).view(4, b, v)
-        # Unusable vertices (and the padding vertex V) at inf, heading (0, 0): off every gate.
+        # Unusable vertices (and the padding vertex) at inf, heading (0, 0): off every gate.
         pad = const((math.inf, math.inf, 0.0, 0.0), vert)[:, None]  # [4, 1]
         vert = torch.where(usable, vert, pad[..., None])
         edge = const((0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, math.inf), rows.table)  # not a segment
         edge = edge[:, None, None].expand(10, b, 1)
         seg = torch.cat([edge, rows.table.view(b, v, 10).permute(2, 0, 1), edge], 2)
         has_lane = rows.row_valid.any(-1)
-        padded = torch.cat([vert, pad[:, None].expand(4, b, 1)], 2)
         dev = vert.device
         if v:
-            lo = vert[:2].amin((1, 2))
-            hi = torch.where(usable, vert[:2], -pad[:2, :, None]).amax((1, 2))
+            xy = vert[:2]
+            lo = xy.amin((1, 2))
+            hi = torch.where(usable, xy, const(-math.inf, xy)).amax((1, 2))
             x_lo, y_lo, x_hi, y_hi, n_use = torch.cat([lo, hi, usable.sum().to(lo.dtype)[None]]).tolist()
         if not v or n_use == 0:  # no lane anywhere in the batch: nothing to search
-            return LaneSearch(padded, vert.new_zeros(2), (1, 1), pad, torch.full((1,), v, device=dev),
+            return LaneSearch(vert, vert.new_zeros(2), (1, 1), pad, torch.full((1,), v, device=dev),
                               torch.zeros(2, dtype=torch.long, device=dev), 1, seg, has_lane)
         cell = GRID_CELL_M
         # Two empty cells of margin below, three above: every vertex's 3 x 3 cells lie inside,
@@ -171,27 +173,30 @@ class LaneSearch:
         origin = lo - const(2.0 * cell, lo)
         nx, ny = int((x_hi - x_lo) // cell) + 6, int((y_hi - y_lo) // cell) + 6
         n_cells = nx * ny
-        key = _cell_of(vert[:2], origin, (nx, ny), 0)  # [B, V]
+        key = _cell_of(xy, origin, (nx, ny))  # [B, V]; inside the grid (unusable ones: any value)
         if b > 1:
             key += torch.arange(0, b * n_cells, n_cells, device=dev)[:, None]
         key = key.masked_fill_(~usable[0], b * n_cells).view(-1)
         order = key.sort(stable=True).indices[: int(n_use)]  # by frame, cell, then vertex
-        by_cell = torch.cat([vert.reshape(4, b * v).index_select(1, order), pad], 1)
+        by_cell = torch.cat([vert.view(4, b * v).index_select(1, order), pad], 1)
         vid = F.pad(order % v, (0, 1), value=v)
         start = F.pad(torch.cumsum(torch.bincount(key, minlength=b * n_cells + 1)[: b * n_cells], 0), (1, 0))
         width = int((start[3:] - start[:-3]).max())
-        return LaneSearch(padded, origin, (nx, ny), by_cell, vid, start, width, seg, has_lane)
+        return LaneSearch(vert, origin, (nx, ny), by_cell, vid, start, width, seg, has_lane)
 
 
-def _cell_of(xy: Tensor, origin: Tensor, dims: tuple[int, int], margin: int) -> Tensor:
+def _cell_of(xy: Tensor, origin: Tensor, dims: tuple[int, int], margin: int | None = None) -> Tensor:
     """Grid cell ``ix * ny + iy`` [...] long of points ``xy`` [2, ...], clamped to ``margin`` cells inside.
 
-    Clamped after the conversion to integers, so any point (inf, NaN) gets a cell of the grid.
+    Clamped after the conversion to integers, so any point (inf, NaN) gets a cell of the grid;
+    ``margin`` None: not clamped (points known to lie inside).
     """
     shape = (2,) + (1,) * (xy.dim() - 1)
     ij = torch.div(xy - origin.view(shape), const(GRID_CELL_M, xy), rounding_mode="floor").long()
-    top = torch.tensor([dims[0] - 1 - margin, dims[1] - 1 - margin], device=xy.device).view(shape)
-    ix, iy = ij.clamp_(const(margin, ij), top).unbind(0)
+    if margin is not None:
+        top = torch.tensor([dims[0] - 1 - margin, dims[1] - 1 - margin], device=xy.device).view(shape)
+        ij = ij.clamp_(const(margin, ij), top)
+    ix, iy = ij.unbind(0)
     return ix.mul_(dims[1]).add_(iy)
 
 
@@ -247,25 +252,28 @@ def project_onto_rows(rows: LaneRows, pts: Tensor) -> RowProjection:
     return RowProjection(*out.unbind(-1))
 
 
-def interpolate_rows(rows: LaneRows, s: Tensor, extrapolate: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+def interpolate_rows(
+    rows: LaneRows, s: Tensor, extrapolate: bool = True, inside: bool = True
+) -> tuple[Tensor, Tensor, Tensor | None]:
     """Points at arc lengths ``s`` [B, L, M] along each row: xy [B, L, M, 2], yaw [B, L, M], inside [B, L, M].
 
     Linear between the row's points. Outside [0, length] the first/last segment is extended as
     a straight line when ``extrapolate`` (yaw held at the end point); otherwise those points are
-    NaN. ``inside`` says whether ``s`` lay on the row. Rows without a segment give NaN.
+    NaN. ``inside`` says whether ``s`` lay on the row (None if not asked for with ``inside``).
+    Rows without a segment give NaN.
     """
-    k = torch.searchsorted(rows.cum.contiguous(), s.contiguous(), right=True).sub_(1)
+    k = torch.searchsorted(rows.cum, s.contiguous(), right=True).sub_(1)
     k = torch.minimum(k.clamp_min_(0), rows.last_seg)
     g = rows.table.gather(2, k[..., None].expand(-1, -1, -1, 10))  # [B, L, M, 10]
     u = (s - g[..., _CUM]) / g[..., _LEN].clamp_min(const(1e-9, s))
     xy = g[..., _AX : _AY + 1] + u[..., None] * g[..., _DX : _DY + 1]
     yaw = _interp_yaw(g[..., _YAW], g[..., _DYAW], u)
-    inside = (s >= const(0.0, s)) & (s <= rows.cum[:, :, -1:])
+    on_row = (s >= const(0.0, s)) & (s <= rows.cum[:, :, -1:]) if inside or not extrapolate else None
     keep = rows.row_valid[:, :, None]
     if not extrapolate:
-        keep = keep & inside
+        keep = keep & on_row
     nan = const(math.nan, xy)
-    return torch.where(keep[..., None], xy, nan), torch.where(keep, yaw, nan), inside
+    return torch.where(keep[..., None], xy, nan), torch.where(keep, yaw, nan), on_row if inside else None
 
 
 def nearest_lane(

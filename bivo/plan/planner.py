@@ -30,7 +30,7 @@ from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import TERMS, CostTerms, goal_and_control, lane_and_heading, trajectory_cost, with_collision
 from bivo.plan.lanes import LaneRows
 from bivo.plan.spline import feasible, kinematics
-from bivo.plan.tensors import const, finite
+from bivo.plan.tensors import as_dtype, const, finite
 
 
 @dataclass(frozen=True)
@@ -126,18 +126,34 @@ def _check_agents(xy: Tensor, mask: Tensor, weight: Tensor, b: int, k: int) -> N
         )
 
 
-@dataclass(frozen=True)
+@dataclass
 class _FramePart:
-    """What `Planner.plan` computes from the frames alone, kept for the next call on the same frames."""
+    """What `Planner.plan` computes from the frames alone, kept for the next call on the same frames.
+
+    The brake plan (the pick of frames with no valid candidate) and its terms are made on
+    first need (`brake`): most batches never need them.
+    """
 
     inputs: tuple[Tensor, ...]  # (ego_state, goal, lanes, lanes_mask), held so their ids stay theirs
     versions: tuple[int, ...]  # their version counters: an in-place change is a miss
     cand: Candidates
-    traj: Tensor  # [B, J + 1, K, 7]: the candidates and the brake plan
-    terms: CostTerms  # `frame_terms` of traj (collision 0)
+    terms: CostTerms  # `frame_terms` of cand.traj (collision 0), [B, J]
+    rows: LaneRows
+    start: StartState
+    goal: Tensor  # in the candidates' dtype
+    _brake: tuple[Tensor, CostTerms] | None = None
 
     def matches(self, inputs: tuple[Tensor, ...], versions: tuple[int, ...] | None) -> bool:
         return versions == self.versions and all(a is b for a, b in zip(inputs, self.inputs))
+
+    def brake(self, cfg: PlannerConfig) -> tuple[Tensor, CostTerms]:
+        """The brake plans [B, 1, K, 7] and their agent-independent terms [B, 1]."""
+        if self._brake is None:
+            traj = brake_trajectory(self.inputs[0], cfg, self.start)[:, None]
+            lane, heading = lane_and_heading(traj, self.rows, cfg)
+            goal_c, ctrl = goal_and_control(traj, self.goal, cfg)
+            self._brake = traj, CostTerms(lane, heading, goal_c, ctrl, torch.zeros_like(lane))
+        return self._brake
 
 
 def _versions(tensors: tuple[Tensor, ...]) -> tuple[int, ...] | None:
@@ -150,38 +166,32 @@ def _versions(tensors: tuple[Tensor, ...]) -> tuple[int, ...] | None:
 
 def _new_frames(
     ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor, cfg: PlannerConfig
-) -> tuple[Candidates, Tensor, CostTerms]:
-    """The candidates, [candidates | brake plan] [B, J + 1, K, 7] and their agent-independent terms.
+) -> tuple[Candidates, CostTerms, LaneRows, StartState, Tensor]:
+    """The candidates, their agent-independent terms, and what a brake plan needs later.
 
     The kinematics of every spline are computed once, for the feasibility filter and the
     control term; with ``cfg.compact`` the valid candidates are gathered before the lane terms
     (the costly part) are computed.
     """
     dtype = ego_state.dtype
-    goal = goal.to(dtype)
-    rows = LaneRows.build(lanes.to(dtype), lanes_mask.bool())
+    goal = as_dtype(goal, dtype)
+    rows = LaneRows.build(as_dtype(lanes, dtype), as_dtype(lanes_mask, torch.bool))
     start = StartState.of(ego_state)
     sp = candidate_splines(ego_state, goal, rows, cfg, only_in_use=cfg.compact, start=start)
-    b, j = sp.in_use.shape
-    # The brake plan is costed with the candidates, as one extra column.
-    traj = torch.cat([sp.traj, brake_trajectory(ego_state, cfg, start)[:, None]], 1)
+    traj = sp.traj
     kin = kinematics(traj, cfg.standstill_speed_mps)
-    valid = sp.in_use & feasible(sp.traj, cfg, tuple(x[:, :j] for x in kin))
+    valid = sp.in_use & feasible(traj, cfg, kin)
     goal_c, ctrl = goal_and_control(traj, goal, cfg, kin)
-    info = torch.cat([sp.info, const((0.0, 0.0, -1.0, -1.0), traj).expand(b, 1, 4)], 1)
-    per_slot = torch.cat([info, goal_c[..., None], ctrl[..., None]], -1)  # [B, J + 1, 6]
+    per_slot = torch.cat([sp.info, goal_c[..., None], ctrl[..., None]], -1)  # [B, J, 6]
     if cfg.compact:
-        order = torch.cat([first_in_use(valid), torch.full((b, 1), j, dtype=torch.long, device=traj.device)], 1)
+        order = first_in_use(valid)
         traj = traj.gather(1, order[..., None, None].expand(-1, -1, *traj.shape[2:]))
         per_slot = per_slot.gather(1, order[..., None].expand(-1, -1, 6))
-        valid = valid.gather(1, order[:, :-1])
-        j = order.shape[1] - 1
+        valid = valid.gather(1, order)
     lane, heading = lane_and_heading(traj, rows, cfg)
-    slot = per_slot[:, :j, 2:4].long()
-    cand = Candidates(traj[:, :j], valid, slot[..., 0], slot[..., 1], per_slot[:, :j, 0], per_slot[:, :j, 1],
-                      sp.uses_lanes)
-    terms = CostTerms(lane, heading, per_slot[..., 4], per_slot[..., 5], traj.new_zeros(b, j + 1))
-    return cand, traj, terms
+    offset, accel, slot, lane_row, goal_c, ctrl = per_slot.unbind(-1)
+    cand = Candidates(traj, valid, slot.long(), lane_row.long(), offset, accel, sp.uses_lanes)
+    return cand, CostTerms(lane, heading, goal_c, ctrl, torch.zeros_like(lane)), rows, start, goal
 
 
 class Planner:
@@ -278,32 +288,40 @@ class Planner:
         """`plan`'s body; ``use_cache``: look up and keep the frame part (class docstring)."""
         _check(ego_state, goal, lanes, lanes_mask)
         part = self._frame_part(ego_state, goal, lanes, lanes_mask, use_cache)
-        cand, traj = part.cand, part.traj
-        b, _, k, _ = traj.shape
+        cand, traj = part.cand, part.cand.traj
+        b, j, k, _ = traj.shape
         if agents_xy is None:
             agents_xy, agents_mask, agents_weight = _no_agents(b, k, traj)
         _check_agents(agents_xy, agents_mask, agents_weight, b, k)
-        terms = with_collision(part.terms, traj, agents_xy, agents_mask, agents_weight, self.config)
+        cfg = self.config
+        terms = with_collision(part.terms, traj, agents_xy, agents_mask, agents_weight, cfg)
         total = terms.total
-        j = cand.num
-        costs = torch.where(cand.valid, total[:, :j], const(float("inf"), total))
+        costs = torch.where(cand.valid, total, const(float("inf"), total))
         best = costs.argmin(1, keepdim=True)
         has_valid = cand.valid.any(1, keepdim=True)
-        pick = torch.where(has_valid, best, j)  # column j: the brake plan
+        pick = best
+        all_terms = terms
+        if not bool(has_valid.all()):  # some frame has no valid candidate: its pick is the brake plan
+            brake, brake_terms = part.brake(cfg)
+            brake_terms = with_collision(brake_terms, brake, agents_xy, agents_mask, agents_weight, cfg)
+            traj = torch.cat([traj, brake], 1)
+            terms = CostTerms(*(torch.cat([getattr(terms, n), getattr(brake_terms, n)], 1) for n in TERMS))
+            total = terms.total
+            pick = torch.where(has_valid, best, j)  # column j: the brake plan
         # Every term and the total of the pick, in one gather.
-        picked = torch.stack([*(getattr(terms, name) for name in TERMS), total], 1)  # [B, 6, J + 1]
-        picked = picked.gather(2, pick[:, None].expand(-1, picked.shape[1], -1))[..., 0]
-        slot = torch.where(has_valid, cand.slot.gather(1, best), -1)[:, 0]
+        picked = torch.stack([*(getattr(terms, name) for name in TERMS), total], 1)  # [B, 6, J (+ 1)]
+        picked = picked.gather(2, pick[:, None].expand(-1, picked.shape[1], -1)).view(b, picked.shape[1])
+        minus = torch.where(has_valid, best, -1)
         return PlanResult(
-            traj=traj.gather(1, pick[..., None, None].expand(-1, -1, *traj.shape[2:]))[:, 0],
+            traj=traj.gather(1, pick[..., None, None].expand(-1, -1, *traj.shape[2:])).view(b, k, traj.shape[3]),
             cost=picked[:, -1],
             terms=CostTerms(*picked[:, :-1].unbind(1)),
-            index=torch.where(has_valid, best, -1)[:, 0],
-            slot=slot,
-            fallback=~has_valid[:, 0],
+            index=minus.view(b),
+            slot=torch.where(has_valid, cand.slot.gather(1, best), minus).view(b),
+            fallback=~has_valid.view(b),
             candidates=cand,
             costs=costs,
-            all_terms=terms.map(lambda t: t[:, :j]),
+            all_terms=all_terms,
         )
 
     def hindsight_cost(

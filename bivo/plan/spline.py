@@ -66,15 +66,21 @@ def hermite_basis(duration_s: float, steps: int, like: Tensor) -> Tensor:
 def motion_yaw(vel: Tensor, yaw0: Tensor, standstill_speed: float, speed: Tensor | None = None) -> Tensor:
     """Heading [..., K] (rad): velocity direction where moving, else held; state 0 is ``yaw0`` [...].
 
-    ``speed`` [..., K]: ``|vel|``, if already computed.
+    ``vel`` [..., K, 2]; ``speed`` [..., K]: ``|vel|``, if already computed.
     """
     if speed is None:
         speed = torch.linalg.vector_norm(vel, dim=-1)
-    src = torch.cat([yaw0[..., None].to(vel.dtype), torch.atan2(vel[..., 1:, 1], vel[..., 1:, 0])], -1)
-    k = torch.arange(vel.shape[-2], device=vel.device)
+    return _held_yaw(vel.movedim(-2, 0), yaw0, standstill_speed, speed.movedim(-1, 0)).movedim(0, -1)
+
+
+def _held_yaw(vel: Tensor, yaw0: Tensor, standstill_speed: float, speed: Tensor) -> Tensor:
+    """`motion_yaw` with the states first: ``vel`` [K, ..., 2], ``speed`` [K, ...]; returns [K, ...]."""
+    src = torch.atan2(vel[..., 1], vel[..., 0])
+    src[0] = yaw0
+    k = const(tuple(range(vel.shape[0])), speed, torch.long).view(-1, *([1] * (speed.dim() - 1)))
     # Index of the last state at or before k where the heading is defined (state 0 always is).
-    last = torch.cummax(k * (speed >= const(standstill_speed, speed)), dim=-1).values
-    return src.gather(-1, last)
+    last = torch.cummax(k * (speed >= const(standstill_speed, speed)), dim=0).values
+    return src.gather(0, last)
 
 
 def kinematics(traj: Tensor, standstill_speed: float) -> tuple[Tensor, Tensor, Tensor]:
@@ -126,9 +132,8 @@ def spline_trajectories(p0: Tensor, v0: Tensor, yaw0: Tensor, pf: Tensor, vf: Te
     shape = p0.shape[:-1]
     k = config.steps
     basis = hermite_basis(config.horizon_s, k, p0)
-    ends = torch.stack([p0, v0, pf, vf]).reshape(4, -1)  # [4, N * 2]
-    pva = (basis.view(3 * k, 4) @ ends).view(3, k, *shape, 2).movedim(1, -2)  # [3, ..., K, 2]
-    pos, vel, acc = pva[0], pva[1], pva[2]
+    ends = torch.stack([p0, v0, pf, vf]).view(4, -1)  # [4, N * 2]
+    pos, vel, acc = (basis.view(3 * k, 4) @ ends).view(3, k, *shape, 2).unbind(0)  # each [K, ..., 2]
     speed = torch.linalg.vector_norm(vel, dim=-1)
-    yaw = motion_yaw(vel, yaw0.expand(shape), config.standstill_speed_mps, speed)
-    return torch.cat([pos, yaw[..., None], vel, acc], dim=-1)
+    yaw = _held_yaw(vel, yaw0.expand(shape), config.standstill_speed_mps, speed)
+    return torch.cat([pos, yaw[..., None], vel, acc], dim=-1).movedim(0, -2)

@@ -34,3 +34,8 @@ def finite(x: Tensor) -> Tensor:
     """``torch.isfinite(x)`` in two elementwise ops (x * 0 == 0 fails exactly for inf and NaN)."""
     zero = const(0.0, x)
     return torch.eq(x * zero, zero)
+
+
+def as_dtype(x: Tensor, dtype: torch.dtype) -> Tensor:
+    """``x`` in ``dtype``: itself when it already is (``.to`` would still cost an op)."""
+    return x if x.dtype == dtype else x.to(dtype)
