@@ -2,6 +2,7 @@
 
 Run: .venv/bin/python benchmarks/planner.py [--frames 64] [--samples 1000] [--visible 20]
                                            [--repeats 30] [--threads 1 2] [--device cpu]
+                                           [--compare main [--rounds 100]]
 Scene per frame (float32, ego frame): the cache's 16 lane rows of 40 points (three lanes
 ahead, two oncoming, two turning branches, parallel streets), a goal on the ego's lane near
 the constant-speed point, ``--visible`` agents driving along the lanes (weight 1) and
@@ -14,21 +15,30 @@ Sides, measured in the same run on the same inputs:
              the replay's case, where every method plans the same frames with its own agents);
   loop:      the same candidates, then the cost of one candidate at a time (a Python loop over
              candidates, each call vectorised over agents and steps), then the argmin.
+  --compare REF: the planner as it is at git revision REF (its bivo/plan modules, loaded
+             side by side), alternating with this one call by call on the same frames, so both
+             see the same machine load; prints both and their ratio per round.
 Prints the load average, per torch thread count the median (and best) ms per step for one
 frame and frames/s for ``--frames`` frames in one batch (against ``--frames`` single-frame
-calls), the speed-ups over the loop, and whether both sides chose the same plans. On a small,
-shared CPU one intra-op thread is usually fastest for a single frame (the ops are small); more
-threads pay off for batches. The code is device-agnostic: ``--device cuda`` runs the same step
-on a GPU.
+calls), the CPU time of this thread per step (``time.thread_time``: on a shared machine it
+leaves out the time the process waits for a core), the speed-ups over the loop, and whether
+both sides chose the same plans. On a small, shared CPU one intra-op thread is usually
+fastest for a single frame (the ops are small); more threads pay off for batches. The code is
+device-agnostic: ``--device cuda`` runs the same step on a GPU.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
@@ -119,15 +129,84 @@ def loop_plan(planner: Planner, ego, goal, lanes, mask, xy, am, w) -> torch.Tens
     return torch.tensor(slots)
 
 
-def timings(fn, repeats: int) -> tuple[float, float]:
-    """(median, best) wall time of ``fn`` in ms, after one warm-up call."""
+def timings(fn, repeats: int) -> tuple[float, float, float]:
+    """(median, best, median CPU) time of ``fn`` in ms, after one warm-up call."""
     fn()
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        c, t = time.thread_time(), time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times), 1e3 * min(times)
+        cpu.append(time.thread_time() - c)
+    return 1e3 * statistics.median(times), 1e3 * min(times), 1e3 * statistics.median(cpu)
+
+
+#: The modules of the standalone planner, as `--compare` loads them from another revision.
+PLANNER_MODULES = ("planner", "cost", "candidates", "spline", "lanes", "config", "tensors")
+
+
+def planner_at(ref: str):
+    """The ``bivo.plan.planner`` module as it is at git revision ``ref``, imported as ``bivo_at_ref``.
+
+    Its modules are written to a temporary package with their ``bivo.plan.`` imports renamed;
+    ones the revision lacks are left out.
+    """
+    repo = Path(__file__).resolve().parents[1]
+    tmp = Path(tempfile.mkdtemp(prefix="bivo_ref_"))
+    pkg = tmp / "bivo_at_ref" / "plan"
+    pkg.mkdir(parents=True)
+    (pkg.parent / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    for name in PLANNER_MODULES:
+        out = subprocess.run(["git", "-C", str(repo), "show", f"{ref}:bivo/plan/{name}.py"], capture_output=True,
+                             text=True)
+        if out.returncode == 0:
+            (pkg / f"{name}.py").write_text(out.stdout.replace("bivo.plan.", "bivo_at_ref.plan."))
+    sys.path.insert(0, str(tmp))
+    return importlib.import_module("bivo_at_ref.plan.planner"), importlib.import_module("bivo_at_ref.plan.config")
+
+
+def compare(ref: str, inputs, rounds: int) -> None:
+    """This planner against the one at ``ref``, call by call on one frame (module docstring)."""
+    mod, cfg_mod = planner_at(ref)
+    sides = {
+        "this, new frame": Planner(PlannerConfig(frame_cache=0)),
+        f"{ref}, new frame": mod.Planner(_config(cfg_mod, frame_cache=0)),
+        "this, same frame again": Planner(PlannerConfig()),
+        f"{ref}, same frame again": mod.Planner(_config(cfg_mod)),
+    }
+    plans = [sides[k].plan(*inputs).slot.tolist() for k in ("this, new frame", f"{ref}, new frame")]
+    same = plans[0] == plans[1]
+    wall = {k: [] for k in sides}
+    cpu = {k: [] for k in sides}
+    for p in sides.values():
+        p.plan(*inputs)
+    load0 = os.getloadavg()[0]
+    for _ in range(rounds):
+        for k, p in sides.items():
+            c, t = time.thread_time(), time.perf_counter()
+            p.plan(*inputs)
+            wall[k].append(time.perf_counter() - t)
+            cpu[k].append(time.thread_time() - c)
+    print()
+    print(f"against {ref}, alternating call by call, {rounds} rounds, torch threads {torch.get_num_threads()}, "
+          f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}; same plan: {same}")
+    print(f"{'':34s} {'median ms':>10s} {'best ms':>9s} {'CPU ms':>8s}")
+    for k in sides:
+        print(f"{k:34s} {1e3 * statistics.median(wall[k]):10.2f} {1e3 * min(wall[k]):9.2f} "
+              f"{1e3 * statistics.median(cpu[k]):8.2f}")
+    for case in ("new frame", "same frame again"):
+        a, b = cpu[f"this, {case}"], cpu[f"{ref}, {case}"]
+        ratio = statistics.median([x / y for x, y in zip(a, b)])
+        walls = statistics.median(wall[f"this, {case}"]) / statistics.median(wall[f"{ref}, {case}"])
+        print(f"this / {ref}, {case}: {ratio:.2f} (median over rounds of the CPU-time ratio), "
+              f"{walls:.2f} (wall medians)")
+
+
+def _config(cfg_mod, **kw):
+    """The other revision's PlannerConfig with those of ``kw`` it knows."""
+    fields = cfg_mod.PlannerConfig.__dataclass_fields__
+    return cfg_mod.PlannerConfig(**{k: v for k, v in kw.items() if k in fields})
 
 
 def main() -> None:
@@ -144,6 +223,8 @@ def main() -> None:
         help="torch intra-op thread counts to measure (default: 1 and all cores)",
     )
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--compare", metavar="REF", help="also time the planner of git revision REF, interleaved")
+    ap.add_argument("--rounds", type=int, default=100, help="rounds of the --compare run")
     args = ap.parse_args()
     planner = Planner(PlannerConfig(frame_cache=0))  # every call plans new frames
     cached = Planner(PlannerConfig())  # keeps the frames' candidates between calls
@@ -176,30 +257,34 @@ def main() -> None:
           f"cached frame {same_c}")
     for threads in args.threads:
         torch.set_num_threads(threads)
-        t_gen, b_gen = timings(lambda: (planner.candidates(*one[:4], only_in_use=True).compact(), sync()), args.repeats)
-        t_plan, b_plan = timings(lambda: run(one), args.repeats)
-        t_warm, b_warm = timings(lambda: run(one, cached), args.repeats)
-        t_loop, b_loop = timings(lambda: loop_plan(planner, *one), max(3, args.repeats // 10))
-        t_batch, b_batch = timings(lambda: run(batch), max(3, args.repeats // 5))
-        t_singles, b_singles = timings(lambda: [run([x[b : b + 1] for x in batch]) for b in range(args.frames)], 3)
+        t_gen = timings(lambda: (planner.candidates(*one[:4], only_in_use=True).compact(), sync()), args.repeats)
+        t_plan = timings(lambda: run(one), args.repeats)
+        t_warm = timings(lambda: run(one, cached), args.repeats)
+        t_loop = timings(lambda: loop_plan(planner, *one), max(3, args.repeats // 10))
+        t_batch = timings(lambda: run(batch), max(3, args.repeats // 5))
+        t_singles = timings(lambda: [run([x[b : b + 1] for x in batch]) for b in range(args.frames)], 3)
         print()
         print(f"torch threads {torch.get_num_threads()}")
-        print(f"{'':44s} {'median ms':>10s} {'best ms':>9s} {'frames/s':>9s}")
+        print(f"{'':44s} {'median ms':>10s} {'best ms':>9s} {'CPU ms':>8s} {'frames/s':>9s}")
         rows = [
-            ("1 frame: candidates (generate + compact)", t_gen, b_gen, 1),
-            ("1 frame: Planner.plan, new frame", t_plan, b_plan, 1),
-            ("1 frame: Planner.plan, same frame again", t_warm, b_warm, 1),
-            ("1 frame: per-candidate loop", t_loop, b_loop, 1),
-            (f"{args.frames} frames: one Planner.plan call", t_batch, b_batch, args.frames),
-            (f"{args.frames} frames: {args.frames} single-frame calls", t_singles, b_singles, args.frames),
+            ("1 frame: candidates (generate + compact)", t_gen, 1),
+            ("1 frame: Planner.plan, new frame", t_plan, 1),
+            ("1 frame: Planner.plan, same frame again", t_warm, 1),
+            ("1 frame: per-candidate loop", t_loop, 1),
+            (f"{args.frames} frames: one Planner.plan call", t_batch, args.frames),
+            (f"{args.frames} frames: {args.frames} single-frame calls", t_singles, args.frames),
         ]
-        for name, med, best, n in rows:
-            print(f"{name:44s} {med:10.2f} {best:9.2f} {1e3 * n / med:9.0f}")
-        print(f"speed-up of Planner.plan over the per-candidate loop (1 frame, medians): {t_loop / t_plan:6.1f}x "
-              f"(new frame), {t_loop / t_warm:6.1f}x (same frame again)")
+        for name, (med, best, cpu), n in rows:
+            print(f"{name:44s} {med:10.2f} {best:9.2f} {cpu:8.2f} {1e3 * n / med:9.0f}")
+        print(f"speed-up of Planner.plan over the per-candidate loop (1 frame, medians): {t_loop[0] / t_plan[0]:6.1f}x "
+              f"(new frame), {t_loop[0] / t_warm[0]:6.1f}x (same frame again); CPU time: "
+              f"{t_loop[2] / t_plan[2]:6.1f}x, {t_loop[2] / t_warm[2]:6.1f}x")
         print(
-            f"speed-up of one {args.frames}-frame call over single-frame calls (medians): {t_singles / t_batch:6.1f}x"
+            f"speed-up of one {args.frames}-frame call over single-frame calls (medians): "
+            f"{t_singles[0] / t_batch[0]:6.1f}x"
         )
+        if args.compare:
+            compare(args.compare, one, args.rounds)
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ _EXP2_FLOOR = -80.0 * math.log2(math.e)
 PRUNE_EXPONENT = 40.0
 #: A chunk of the collision kernel costs about as much in op overheads as this many (candidate,
 #: agent) pairs: rows of (frame, step) pairs join a chunk while padding them wastes less.
-_CHUNK_OVERHEAD_PAIRS = 4096
+_CHUNK_OVERHEAD_PAIRS = 16384
 
 
 @dataclass(frozen=True)
@@ -131,6 +131,35 @@ def lane_and_heading(traj: Tensor, rows: LaneRows, config: PlannerConfig) -> tup
             _weight(config, config.w_heading, k, traj) * head2.sum(-1))
 
 
+@dataclass(frozen=True)
+class EgoSide:
+    """The candidates' side of `collision_term`, the same for every agent set.
+
+    ``lo``, ``hi`` [B, 2, T, 1]: per (frame, step t = 1 .. K-1) the bounding box of the
+    candidates' finite positions (m); ``e_aug`` [B * T, 4, J]: (x, y, |e|^2, 1) per candidate.
+    """
+
+    lo: Tensor
+    hi: Tensor
+    e_aug: Tensor
+
+    @staticmethod
+    def of(ego_xy: Tensor) -> EgoSide:
+        """From the candidates' positions ``ego_xy`` [B, J, K, 2] (state 0 left out)."""
+        b, j, k, _ = ego_xy.shape
+        e = ego_xy[:, :, 1:].permute(0, 3, 2, 1)  # [B, 2, T, J]
+        lo, hi = _box(e)
+        e_aug = torch.cat([e, (e * e).sum(1, keepdim=True), torch.ones_like(e[:, :1])], 1)  # [B, 4, T, J]
+        return EgoSide(lo, hi, e_aug.transpose(1, 2).reshape(b * (k - 1), 4, j))
+
+
+def _box(e: Tensor) -> tuple[Tensor, Tensor]:
+    """Per (frame, step), the box [B, 2, T, 1] of positions ``e`` [B, 2, T, J] that are finite."""
+    fin = finite(e[:, :1] + e[:, 1:])  # the sum is finite iff both coordinates are
+    inf = const(float("inf"), e)
+    return torch.where(fin, e, inf).amin(-1, keepdim=True), torch.where(fin, e, -inf).amax(-1, keepdim=True)
+
+
 def _near_agents(ego: Tensor, ag: Tensor, ok: Tensor, reach2: float) -> Tensor:
     """bool [B, T, N]: agent n may come within ``sqrt(reach2)`` m of some candidate at step t.
 
@@ -139,18 +168,16 @@ def _near_agents(ego: Tensor, ag: Tensor, ok: Tensor, reach2: float) -> Tensor:
     its distance to each of them; False is exact (no candidate is within reach there). Candidates
     with non-finite positions (unused slots) do not widen the box.
     """
-    return _near_agents_t(ego, ag.permute(0, 3, 2, 1), ok.transpose(1, 2), reach2)
+    lo, hi = _box(ego.permute(0, 3, 2, 1))
+    return _near_agents_t(lo, hi, ag.permute(0, 3, 2, 1), ok.transpose(1, 2), reach2)
 
 
-def _near_agents_t(ego: Tensor, ag_t: Tensor, ok_t: Tensor, reach2: float) -> Tensor:
-    """`_near_agents` with agents laid out ``ag_t`` [B, 2, T, N] and ``ok_t`` [B, T, N]."""
-    fin = finite(ego.sum(-1, keepdim=True))  # the sum is finite iff both coordinates are
-    inf = const(float("inf"), ego)
-    lo = torch.where(fin, ego, inf).amin(1).transpose(1, 2)[..., None]  # [B, 2, T, 1]
-    hi = torch.where(fin, ego, -inf).amax(1).transpose(1, 2)[..., None]
-    gap = torch.maximum(lo - ag_t, ag_t - hi).clamp_min_(const(0.0, ego))  # [B, 2, T, N]
+def _near_agents_t(lo: Tensor, hi: Tensor, ag_t: Tensor, ok_t: Tensor, reach2: float) -> Tensor:
+    """`_near_agents` for boxes ``lo``, ``hi`` [B, 2, T, 1] and agents ``ag_t`` [B, 2, T, N], ``ok_t`` [B, T, N]."""
+    gap = torch.maximum(lo - ag_t, ag_t - hi).clamp_min_(const(0.0, lo))  # [B, 2, T, N]
     gap = gap * gap
-    return ((gap[:, 0] + gap[:, 1]) < const(reach2, ego)) & ok_t
+    gx, gy = gap.unbind(1)
+    return ((gx + gy) < const(reach2, lo)) & ok_t
 
 
 def _chunks(counts: list[int], j: int, max_elems: int) -> list[tuple[int, int, int]]:
@@ -167,7 +194,12 @@ def _chunks(counts: list[int], j: int, max_elems: int) -> list[tuple[int, int, i
 
 
 def collision_term(
-    ego_xy: Tensor, agents_xy: Tensor, agents_mask: Tensor, agents_weight: Tensor, config: PlannerConfig
+    ego_xy: Tensor,
+    agents_xy: Tensor,
+    agents_mask: Tensor,
+    agents_weight: Tensor,
+    config: PlannerConfig,
+    ego: EgoSide | None = None,
 ) -> Tensor:
     """``sum_n sum_{k>=1} w_n exp(-d_nk^2 / (2 sigma^2))`` [B, J] (unweighted by ``w_collision``).
 
@@ -179,7 +211,8 @@ def collision_term(
     keep and cut into chunks of similar counts; per chunk, one batched matmul gives the
     exponents ``-(|e|^2 + |a|^2 - 2 e.a) / (2 sigma^2)`` laid out [agents, candidates] and a
     second one their weighted sum, a (1 x n) (n x J) product (a matrix times one column, the
-    other way round, is 9x slower on CPU). No loop runs over candidates or agents.
+    other way round, is 9x slower on CPU). No loop runs over candidates or agents. ``ego``:
+    ``EgoSide.of(ego_xy)``, if already made.
     """
     b, j, k, _ = ego_xy.shape
     n = agents_xy.shape[1]
@@ -187,13 +220,13 @@ def collision_term(
         return ego_xy.new_zeros(b, j)
     t = k - 1
     dtype = ego_xy.dtype
-    ego = ego_xy[:, :, 1:]  # [B, J, T, 2]
+    ego = ego or EgoSide.of(ego_xy)
     ag = as_dtype(agents_xy[:, :, 1:], dtype).permute(0, 3, 2, 1)  # [B, 2, T, N]
     w = as_dtype(agents_weight, dtype)
     # A state counts if it is in the mask, finite (x + y is finite iff both are) and weighted.
     ok = as_dtype(agents_mask[:, :, 1:], torch.bool).transpose(1, 2) & finite(ag[:, 0] + ag[:, 1])
     ok &= (w != const(0.0, w))[:, None]
-    near = _near_agents_t(ego, ag, ok, 2.0 * config.rbf_sigma2_m2 * PRUNE_EXPONENT).reshape(b * t, n)
+    near = _near_agents_t(ego.lo, ego.hi, ag, ok, 2.0 * config.rbf_sigma2_m2 * PRUNE_EXPONENT).reshape(b * t, n)
     row, agent = near.nonzero(as_tuple=True)  # the (frame-step, agent) pairs in reach, row-major
     if row.shape[0] == 0:
         return ego_xy.new_zeros(b, j)
@@ -222,16 +255,18 @@ def collision_term(
     factors = F.pad(factors, (0, 1)).view(5, -1).index_select(1, slots.view(-1)).view(5, len(order), keep)
     a_aug = factors[:4].permute(1, 2, 0)  # [R, n', 4]
     wt = factors[4, :, None]  # [R, 1, n']
-    e = ego.permute(0, 2, 3, 1)  # [B, T, 2, J]
-    e_aug = torch.cat([e, (e * e).sum(2, keepdim=True), torch.ones_like(e[:, :, :1])], 2)
-    e_aug = e_aug.view(b * t, 4, j).index_select(0, perm)  # [R, 4, J]
+    e_aug = ego.e_aug.index_select(0, perm)  # [R, 4, J]
     parts = []
-    for s0, s1, width in _chunks([counts_l[r] for r in order], j, config.max_chunk_elems):
+    chunks = _chunks([counts_l[r] for r in order], j, config.max_chunk_elems)
+    for s0, s1, width in chunks:
+        a_c, e_c, w_c = a_aug, e_aug, wt
+        if len(chunks) > 1:
+            a_c, e_c, w_c = a_aug[s0:s1, :width], e_aug[s0:s1], wt[s0:s1, :, :width]
         # The exponent is floored at -80 / ln 2 (phi >= 2e-35, nothing next to any real term):
         # exp of lower values runs a slow underflow path, 20-50x slower on CPU. Rounding can make
         # d^2 slightly negative (phi a hair above 1); harmless, so no upper clamp.
-        phi = torch.bmm(a_aug[s0:s1, :width], e_aug[s0:s1]).clamp_min_(_EXP2_FLOOR).exp2_()
-        parts.append(torch.bmm(wt[s0:s1, :, :width], phi))
+        phi = torch.bmm(a_c, e_c).clamp_min_(_EXP2_FLOOR).exp2_()
+        parts.append(torch.bmm(w_c, phi))
     col = (torch.cat(parts) if len(parts) > 1 else parts[0]).view(len(order), j)
     if b == 1:
         return col.sum(0, keepdim=True)
@@ -262,9 +297,13 @@ def with_collision(
     agents_mask: Tensor,
     agents_weight: Tensor,
     config: PlannerConfig,
+    ego: EgoSide | None = None,
 ) -> CostTerms:
-    """``terms`` (from `frame_terms`) with the weighted collision term of ``traj`` against the agents."""
-    col = collision_term(traj[..., :2], agents_xy, agents_mask, agents_weight, config)
+    """``terms`` (from `frame_terms`) with the weighted collision term of ``traj`` against the agents.
+
+    ``ego``: ``EgoSide.of(traj[..., :2])``, if already made.
+    """
+    col = collision_term(traj[..., :2], agents_xy, agents_mask, agents_weight, config, ego)
     return replace(terms, collision=_weight(config, config.w_collision, traj.shape[2], col) * col)
 
 

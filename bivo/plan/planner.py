@@ -27,7 +27,15 @@ from bivo.plan.candidates import (
     generate_candidates,
 )
 from bivo.plan.config import PlannerConfig
-from bivo.plan.cost import TERMS, CostTerms, goal_and_control, lane_and_heading, trajectory_cost, with_collision
+from bivo.plan.cost import (
+    TERMS,
+    CostTerms,
+    EgoSide,
+    goal_and_control,
+    lane_and_heading,
+    trajectory_cost,
+    with_collision,
+)
 from bivo.plan.lanes import LaneRows
 from bivo.plan.spline import feasible, kinematics
 from bivo.plan.tensors import as_dtype, const, finite
@@ -142,9 +150,16 @@ class _FramePart:
     start: StartState
     goal: Tensor  # in the candidates' dtype
     _brake: tuple[Tensor, CostTerms] | None = None
+    _ego: EgoSide | None = None
 
     def matches(self, inputs: tuple[Tensor, ...], versions: tuple[int, ...] | None) -> bool:
         return versions == self.versions and all(a is b for a, b in zip(inputs, self.inputs))
+
+    def ego(self) -> EgoSide:
+        """The candidates' side of the collision term."""
+        if self._ego is None:
+            self._ego = EgoSide.of(self.cand.traj[..., :2])
+        return self._ego
 
     def brake(self, cfg: PlannerConfig) -> tuple[Tensor, CostTerms]:
         """The brake plans [B, 1, K, 7] and their agent-independent terms [B, 1]."""
@@ -294,7 +309,7 @@ class Planner:
             agents_xy, agents_mask, agents_weight = _no_agents(b, k, traj)
         _check_agents(agents_xy, agents_mask, agents_weight, b, k)
         cfg = self.config
-        terms = with_collision(part.terms, traj, agents_xy, agents_mask, agents_weight, cfg)
+        terms = with_collision(part.terms, traj, agents_xy, agents_mask, agents_weight, cfg, part.ego())
         total = terms.total
         costs = torch.where(cand.valid, total, const(float("inf"), total))
         best = costs.argmin(1, keepdim=True)
