@@ -5,11 +5,12 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import numpy as np
 import torch
 
 from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import collision_term, control_terms, trajectory_cost
-from bivo.plan.lanes import LaneRows, nearest_lane
+from bivo.plan.lanes import LaneRows, nearest_lane, wrap_angle
 
 F64 = torch.float64
 CFG = PlannerConfig()
@@ -181,3 +182,111 @@ def test_pruned_agents_change_nothing_and_reach_is_exact():
     two = torch.stack([close, far])[None]
     near2 = _near_agents(ego[:1, :, 1:], two, torch.ones(1, 2, K - 1, dtype=torch.bool), reach**2)
     assert near2[0, :, 0].all() and not near2[0, :, 1].any()
+
+
+def _lane_frames():
+    """Four frames [4, 16, 40, 3] (float64): the benchmark's rows with ragged prefixes (its
+    turning branches repeat the straight rows' points exactly: ties), the same rows bent and
+    shifted, no lane at all, and sparse short rows (vertices 5-8 m apart, so that the nearest
+    vertex often lies just outside a point's 3 x 3 grid cells)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    from planner import lane_rows
+
+    g = torch.Generator().manual_seed(3)
+    lanes, mask = lane_rows()
+    lanes = lanes.double()[None].repeat(4, 1, 1, 1)
+    mask = mask[None].repeat(4, 1, 1)
+    mask[0] = torch.arange(P) < torch.randint(0, P + 1, (16, 1), generator=g)
+    lanes[1, ..., :2] += torch.randn(16, P, 2, generator=g, dtype=F64) * 0.4 + torch.tensor([3.0, -1.0], dtype=F64)
+    lanes[1, ..., 2] += torch.randn(16, P, generator=g, dtype=F64) * 0.2
+    mask[2] = False
+    lanes[3, :, :, :2] = torch.rand(16, 1, 2, generator=g, dtype=F64) * 60 - 20 + torch.cumsum(
+        torch.rand(16, P, 2, generator=g, dtype=F64) * 6 - 1.5, 1)
+    lanes[3, :, :, 2] = (torch.rand(16, P, generator=g, dtype=F64) * 2 - 1) * math.pi
+    mask[3] = torch.arange(P) < 3
+    return lanes, mask
+
+
+def _lane_points(lanes, n):
+    """Per frame n points [B, n, 2] and headings [B, n]: a third near lane points (heading along
+    the lane), a third anywhere (most far from every lane), a third midway between consecutive
+    points of frame 0's rows (two nearest vertices at exactly equal distance)."""
+    g = torch.Generator().manual_seed(4)
+    b = lanes.shape[0]
+    k = n // 3
+    pick = torch.randint(0, 16 * P, (b, k), generator=g)
+    flat = lanes.reshape(b, -1, 3)
+    near = flat.gather(1, pick[..., None].expand(-1, -1, 3))
+    near_xy = near[..., :2] + torch.randn(b, k, 2, generator=g, dtype=F64) * 1.2
+    near_yaw = near[..., 2] + torch.randn(b, k, generator=g, dtype=F64) * 0.3
+    far_xy = torch.rand(b, k, 2, generator=g, dtype=F64) * torch.tensor([140.0, 90.0], dtype=F64) - torch.tensor(
+        [30.0, 45.0], dtype=F64)
+    far_yaw = (torch.rand(b, k, generator=g, dtype=F64) * 2 - 1) * math.pi
+    i = torch.randint(0, P - 1, (b, n - 2 * k), generator=g)
+    r = torch.randint(0, 5, (b, n - 2 * k), generator=g)  # the five straight rows
+    mid = (lanes[0, r, i, :2] + lanes[0, r, i + 1, :2]) / 2 + torch.tensor([0.0, 0.7], dtype=F64)
+    mid_yaw = lanes[0, r, i, 2]
+    return torch.cat([near_xy, far_xy, mid], 1), torch.cat([near_yaw, far_yaw, mid_yaw], 1)
+
+
+def test_nearest_lane_equals_a_dense_reference():
+    """The grid search (and its fallback) against a point-by-point float64 reference."""
+    import plan_reference as ref
+
+    import bivo.plan.lanes as lanes_mod
+
+    lanes, mask = _lane_frames()
+    pts, yaw = _lane_points(lanes, 300)
+    exp = [ref.nearest_lane(lanes[b].numpy(), mask[b].numpy(), pts[b].numpy(), yaw[b].numpy()) for b in range(4)]
+    exp_d2 = torch.tensor(np.stack([e[0] for e in exp]))
+    exp_dyaw = torch.tensor(np.stack([e[1] for e in exp]))
+    default = lanes_mod.GRID_CELL_M
+    # The default grid; a tiny one (nearly every point searched over all vertices); a huge one
+    # (every point certified by its cells): the same answers.
+    for cell in (default, 0.2, 60.0):
+        lanes_mod.GRID_CELL_M = cell
+        try:
+            rows = LaneRows.build(lanes, mask)
+            d2, dyaw, has = nearest_lane(rows, pts, yaw, CFG.lane_heading_gate_rad, CFG.max_chunk_elems)
+        finally:
+            lanes_mod.GRID_CELL_M = default
+        torch.testing.assert_close(d2, exp_d2, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(wrap_angle(dyaw - exp_dyaw), torch.zeros_like(dyaw), rtol=0, atol=1e-9)
+        assert has.tolist() == [True, True, False, True]
+    # float32: squared distances to float rounding; a heading may come from another vertex
+    # where two are equally near to within rounding.
+    d2, dyaw, _ = nearest_lane(LaneRows.build(lanes.float(), mask), pts.float(), yaw.float(),
+                               CFG.lane_heading_gate_rad, CFG.max_chunk_elems)
+    near = exp_d2 < 100.0
+    torch.testing.assert_close(d2.double()[near], exp_d2[near], rtol=1e-4, atol=2e-3)
+    agree = wrap_angle(dyaw.double() - exp_dyaw).abs() < 1e-4
+    assert agree.float().mean() > 0.99
+
+
+def test_nearest_lane_of_non_finite_points_is_defined():
+    """NaN or infinite states (a padded candidate slot) give a result, not an index error."""
+    lanes, mask = _lane_frames()
+    pts = torch.tensor([[[math.nan, 0.0], [math.inf, 2.0], [1e30, -1e30], [5.0, 0.0]]], dtype=F64).expand(4, -1, -1)
+    yaw = torch.zeros(4, 4, dtype=F64)
+    d2, dyaw, _ = nearest_lane(LaneRows.build(lanes, mask), pts, yaw, CFG.lane_heading_gate_rad, CFG.max_chunk_elems)
+    assert torch.isfinite(d2[1, 3]) and d2.shape == (4, 4)
+
+
+def test_nearest_lane_never_reads_another_frames_vertices():
+    """Hand case: frame 0's lane ends at x = 0, frame 1's begins at x = 4 (both along y = 0, 1 m
+    apart, heading 0). A frame-0 point at (3.5, 0.2) lies 0.54 m from frame 1's first vertex and
+    3.5 m from its own lane's end: its answer is that end, 3.5^2 + 0.2^2 m^2."""
+    lanes = torch.zeros(2, 1, 31, 3, dtype=F64)
+    lanes[0, 0, :, 0] = torch.arange(-30.0, 1.0, dtype=F64)
+    lanes[1, 0, :27, 0] = torch.arange(4.0, 31.0, dtype=F64)
+    mask = torch.ones(2, 1, 31, dtype=torch.bool)
+    mask[1, 0, 27:] = False
+    pts = torch.tensor([[[3.5, 0.2]], [[3.5, 0.2]]], dtype=F64)
+    d2, dyaw, has = nearest_lane(LaneRows.build(lanes, mask), pts, torch.zeros(2, 1, dtype=F64),
+                                 CFG.lane_heading_gate_rad, CFG.max_chunk_elems)
+    torch.testing.assert_close(d2, torch.tensor([[3.5**2 + 0.2**2], [0.5**2 + 0.2**2]], dtype=F64),
+                               rtol=1e-12, atol=1e-12)
+    assert has.tolist() == [True, True] and dyaw.abs().max() < 1e-12

@@ -126,11 +126,13 @@ class LaneSearch:
     Vertices are flattened, v = l * P + i. ``vert`` [4, B, V]: x, y, cos yaw, sin yaw of each;
     a vertex no valid segment touches sits at x = y = inf with heading (0, 0). The grid: cells
     of ``GRID_CELL_M`` from ``origin`` [2] (x0, y0), ``dims`` (nx, ny) cells, cell c = ix * ny +
-    iy, frame f's cells numbered f * nx * ny + c. ``by_cell`` [4, N + 1]: the usable vertices
-    sorted by (frame, cell, vertex), then one padding vertex (inf); ``vid`` [N + 1] long their
-    vertex index in the frame (V for the padding); ``start`` [B * nx * ny + 1] long where each
-    cell's run begins. The cells (x, y - 1 .. y + 1) are one run, so a point's 3 x 3 cells are
-    three runs of at most ``width`` vertices. ``seg`` [10, B, V + 2]: ``LaneRows.table``
+    iy, frame f's cells numbered f * (nx * ny + 1) + c; each frame's cell nx * ny lies past its
+    grid and holds one padding vertex (inf), so reading past the end of a frame's last run finds
+    that padding, never another frame's vertex. ``by_cell`` [4, N + B]: the usable vertices and
+    the paddings sorted by (frame, cell, vertex); ``vid`` [N + B] long their vertex index in the
+    frame (V for a padding); ``start`` [B * (nx * ny + 1) + 1] long where each cell's run
+    begins. The cells (x, y - 1 .. y + 1) are one run, so a point's 3 x 3 cells are three runs
+    of at most ``width`` vertices. ``seg`` [10, B, V + 2]: ``LaneRows.table``
     column-major and flattened, with one invalid segment before and after, so v + 1 is the
     segment from vertex v and v the one into it. ``has_lane`` [B].
     """
@@ -173,14 +175,18 @@ class LaneSearch:
         origin = lo - const(2.0 * cell, lo)
         nx, ny = int((x_hi - x_lo) // cell) + 6, int((y_hi - y_lo) // cell) + 6
         n_cells = nx * ny
+        stride = n_cells + 1  # a frame's cells, then its padding's
         key = _cell_of(xy, origin, (nx, ny))  # [B, V]; inside the grid (unusable ones: any value)
+        key = torch.cat([key, key.new_full((b, 1), n_cells)], 1)  # [B, V + 1]: then the frame's padding
         if b > 1:
-            key += torch.arange(0, b * n_cells, n_cells, device=dev)[:, None]
-        key = key.masked_fill_(~usable[0], b * n_cells).view(-1)
-        order = key.sort(stable=True).indices[: int(n_use)]  # by frame, cell, then vertex
-        by_cell = torch.cat([vert.view(4, b * v).index_select(1, order), pad], 1)
-        vid = F.pad(order % v, (0, 1), value=v)
-        start = F.pad(torch.cumsum(torch.bincount(key, minlength=b * n_cells + 1)[: b * n_cells], 0), (1, 0))
+            key += torch.arange(0, b * stride, stride, device=dev)[:, None]
+        key[:, :-1].masked_fill_(~usable[0], b * stride)  # unusable: after every frame, cut below
+        key = key.view(-1)
+        order = key.sort(stable=True).indices[: int(n_use) + b]  # by frame, cell, then vertex
+        vert1 = torch.cat([vert, pad[..., None].expand(4, b, 1)], 2)  # [4, B, V + 1]
+        by_cell = vert1.reshape(4, b * (v + 1)).index_select(1, order)
+        vid = order % (v + 1)
+        start = F.pad(torch.cumsum(torch.bincount(key, minlength=b * stride + 1)[: b * stride], 0), (1, 0))
         width = int((start[3:] - start[:-3]).max())
         return LaneSearch(vert, origin, (nx, ny), by_cell, vid, start, width, seg, has_lane)
 
@@ -310,11 +316,13 @@ def nearest_lane(
     nx, ny = S.dims
     base = _cell_of(p, S.origin, S.dims, 1) - 1
     if b > 1:
-        base += torch.arange(0, b * nx * ny, nx * ny, device=base.device)[:, None]
-    base = (base[:, None] + torch.tensor([-ny, 0, ny], device=base.device)[:, None]).view(-1)  # [B * 3 * M]
+        base += torch.arange(0, b * (nx * ny + 1), nx * ny + 1, device=base.device)[:, None]
+    base = (base[:, None] + torch.tensor([-ny, 0, ny], device=base.device)[:, None]).reshape(-1)  # [B * 3 * M]
     first = S.start.index_select(0, base).view(b, 3, 1, m)
     stop = S.start.index_select(0, base + 3).view(b, 3, 1, m)
-    # Entries past a run's end repeat the vertex at its end: more candidates, never fewer.
+    # Entries past a run's end repeat the entry after it: a vertex of the same frame (an extra
+    # candidate with its own key and index, which changes no certified minimum) or the frame's
+    # padding (inf).
     width = S.width
     idx = torch.minimum(first + const(tuple(range(width)), first)[:, None], stop).view(-1)  # [B * 3 * W * M]
     cand = S.by_cell.index_select(1, idx).view(4, b, 3 * width, m)
