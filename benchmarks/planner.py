@@ -17,7 +17,8 @@ Sides, measured in the same run on the same inputs:
              candidates, each call vectorised over agents and steps), then the argmin.
   --compare REF: the planner as it is at git revision REF (its bivo/plan modules, loaded
              side by side), alternating with this one call by call on the same frames, so both
-             see the same machine load; prints both and their ratio per round.
+             see the same machine load; prints both and their ratio per round, and whether both
+             chose the same plans (one frame and the ``--frames`` batch).
 Prints the load average, per torch thread count the median (and best) ms per step for one
 frame and frames/s for ``--frames`` frames in one batch (against ``--frames`` single-frame
 calls), the CPU time of this thread per step (``time.thread_time``: on a shared machine it
@@ -30,9 +31,11 @@ device-agnostic: ``--device cuda`` runs the same step on a GPU.
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import math
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -148,11 +151,12 @@ PLANNER_MODULES = ("planner", "cost", "candidates", "spline", "lanes", "config",
 def planner_at(ref: str):
     """The ``bivo.plan.planner`` module as it is at git revision ``ref``, imported as ``bivo_at_ref``.
 
-    Its modules are written to a temporary package with their ``bivo.plan.`` imports renamed;
-    ones the revision lacks are left out.
+    Its modules are written to a temporary package (removed at exit) with their ``bivo.plan.``
+    imports renamed; ones the revision lacks are left out.
     """
     repo = Path(__file__).resolve().parents[1]
     tmp = Path(tempfile.mkdtemp(prefix="bivo_ref_"))
+    atexit.register(shutil.rmtree, tmp, True)
     pkg = tmp / "bivo_at_ref" / "plan"
     pkg.mkdir(parents=True)
     (pkg.parent / "__init__.py").write_text("")
@@ -166,8 +170,9 @@ def planner_at(ref: str):
     return importlib.import_module("bivo_at_ref.plan.planner"), importlib.import_module("bivo_at_ref.plan.config")
 
 
-def compare(ref: str, inputs, rounds: int) -> None:
-    """This planner against the one at ``ref``, call by call on one frame (module docstring)."""
+def compare(ref: str, inputs, batch, rounds: int) -> None:
+    """This planner against the one at ``ref``, call by call on one frame ``inputs`` (module
+    docstring); their plans compared on it and on ``batch``."""
     mod, cfg_mod = planner_at(ref)
     sides = {
         "this, new frame": Planner(PlannerConfig(frame_cache=0)),
@@ -175,8 +180,10 @@ def compare(ref: str, inputs, rounds: int) -> None:
         "this, same frame again": Planner(PlannerConfig()),
         f"{ref}, same frame again": mod.Planner(_config(cfg_mod)),
     }
-    plans = [sides[k].plan(*inputs).slot.tolist() for k in ("this, new frame", f"{ref}, new frame")]
-    same = plans[0] == plans[1]
+    same = {}
+    for name, x in (("1 frame", inputs), (f"{batch[0].shape[0]} frames", batch)):
+        a, b = (sides[k].plan(*x) for k in ("this, new frame", f"{ref}, new frame"))
+        same[name] = bool((a.slot == b.slot).all())
     wall = {k: [] for k in sides}
     cpu = {k: [] for k in sides}
     for p in sides.values():
@@ -190,7 +197,8 @@ def compare(ref: str, inputs, rounds: int) -> None:
             cpu[k].append(time.thread_time() - c)
     print()
     print(f"against {ref}, alternating call by call, {rounds} rounds, torch threads {torch.get_num_threads()}, "
-          f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}; same plan: {same}")
+          f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}; same plans: "
+          + ", ".join(f"{k} {v}" for k, v in same.items()))
     print(f"{'':34s} {'median ms':>10s} {'best ms':>9s} {'CPU ms':>8s}")
     for k in sides:
         print(f"{k:34s} {1e3 * statistics.median(wall[k]):10.2f} {1e3 * min(wall[k]):9.2f} "
@@ -284,7 +292,7 @@ def main() -> None:
             f"{t_singles[0] / t_batch[0]:6.1f}x"
         )
         if args.compare:
-            compare(args.compare, one, args.rounds)
+            compare(args.compare, one, batch, args.rounds)
 
 
 if __name__ == "__main__":
