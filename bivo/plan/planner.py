@@ -18,10 +18,27 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bivo.plan.candidates import Candidates, brake_trajectory, generate_candidates
+from bivo.plan.candidates import (
+    Candidates,
+    StartState,
+    brake_trajectory,
+    candidate_splines,
+    first_in_use,
+    generate_candidates,
+)
 from bivo.plan.config import PlannerConfig
-from bivo.plan.cost import CostTerms, frame_terms, trajectory_cost, with_collision
+from bivo.plan.cost import (
+    TERMS,
+    CostTerms,
+    EgoSide,
+    goal_and_control,
+    lane_and_heading,
+    trajectory_cost,
+    with_collision,
+)
 from bivo.plan.lanes import LaneRows
+from bivo.plan.spline import feasible, kinematics
+from bivo.plan.tensors import as_dtype, const, finite
 
 
 @dataclass(frozen=True)
@@ -99,7 +116,8 @@ def _check(ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor) -
             f"lanes must be [B, L, P, 3] with lanes_mask [B, L, P], got {tuple(lanes.shape)} and "
             f"{tuple(lanes_mask.shape)}"
         )
-    bad = ~(torch.isfinite(ego_state[:, :5]).all(1) & torch.isfinite(goal[:, :3]).all(1))
+    # One sum per frame: finite iff all its terms are (they are far below overflow).
+    bad = ~finite(ego_state[:, :5].sum(1) + goal[:, :3].sum(1))
     if bool(bad.any()):
         raise ValueError(
             f"ego_state[:, :5] and goal[:, :3] must be finite; frames {bad.nonzero().flatten().tolist()} are not"
@@ -116,18 +134,41 @@ def _check_agents(xy: Tensor, mask: Tensor, weight: Tensor, b: int, k: int) -> N
         )
 
 
-@dataclass(frozen=True)
+@dataclass
 class _FramePart:
-    """What `Planner.plan` computes from the frames alone, kept for the next call on the same frames."""
+    """What `Planner.plan` computes from the frames alone, kept for the next call on the same frames.
+
+    The brake plan (the pick of frames with no valid candidate) and its terms are made on
+    first need (`brake`): most batches never need them.
+    """
 
     inputs: tuple[Tensor, ...]  # (ego_state, goal, lanes, lanes_mask), held so their ids stay theirs
     versions: tuple[int, ...]  # their version counters: an in-place change is a miss
     cand: Candidates
-    traj: Tensor  # [B, J + 1, K, 7]: the candidates and the brake plan
-    terms: CostTerms  # `frame_terms` of traj (collision 0)
+    terms: CostTerms  # `frame_terms` of cand.traj (collision 0), [B, J]
+    rows: LaneRows
+    start: StartState
+    goal: Tensor  # in the candidates' dtype
+    _brake: tuple[Tensor, CostTerms] | None = None
+    _ego: EgoSide | None = None
 
     def matches(self, inputs: tuple[Tensor, ...], versions: tuple[int, ...] | None) -> bool:
         return versions == self.versions and all(a is b for a, b in zip(inputs, self.inputs))
+
+    def ego(self) -> EgoSide:
+        """The candidates' side of the collision term."""
+        if self._ego is None:
+            self._ego = EgoSide.of(self.cand.traj[..., :2])
+        return self._ego
+
+    def brake(self, cfg: PlannerConfig) -> tuple[Tensor, CostTerms]:
+        """The brake plans [B, 1, K, 7] and their agent-independent terms [B, 1]."""
+        if self._brake is None:
+            traj = brake_trajectory(self.inputs[0], cfg, self.start)[:, None]
+            lane, heading = lane_and_heading(traj, self.rows, cfg)
+            goal_c, ctrl = goal_and_control(traj, self.goal, cfg)
+            self._brake = traj, CostTerms(lane, heading, goal_c, ctrl, torch.zeros_like(lane))
+        return self._brake
 
 
 def _versions(tensors: tuple[Tensor, ...]) -> tuple[int, ...] | None:
@@ -136,6 +177,36 @@ def _versions(tensors: tuple[Tensor, ...]) -> tuple[int, ...] | None:
         return tuple(t._version for t in tensors)
     except RuntimeError:
         return None
+
+
+def _new_frames(
+    ego_state: Tensor, goal: Tensor, lanes: Tensor, lanes_mask: Tensor, cfg: PlannerConfig
+) -> tuple[Candidates, CostTerms, LaneRows, StartState, Tensor]:
+    """The candidates, their agent-independent terms, and what a brake plan needs later.
+
+    The kinematics of every spline are computed once, for the feasibility filter and the
+    control term; with ``cfg.compact`` the valid candidates are gathered before the lane terms
+    (the costly part) are computed.
+    """
+    dtype = ego_state.dtype
+    goal = as_dtype(goal, dtype)
+    rows = LaneRows.build(as_dtype(lanes, dtype), as_dtype(lanes_mask, torch.bool))
+    start = StartState.of(ego_state)
+    sp = candidate_splines(ego_state, goal, rows, cfg, only_in_use=cfg.compact, start=start)
+    traj = sp.traj
+    kin = kinematics(traj, cfg.standstill_speed_mps)
+    valid = sp.in_use & feasible(traj, cfg, kin)
+    goal_c, ctrl = goal_and_control(traj, goal, cfg, kin)
+    per_slot = torch.cat([sp.info, goal_c[..., None], ctrl[..., None]], -1)  # [B, J, 6]
+    if cfg.compact:
+        order = first_in_use(valid)
+        traj = traj.gather(1, order[..., None, None].expand(-1, -1, *traj.shape[2:]))
+        per_slot = per_slot.gather(1, order[..., None].expand(-1, -1, 6))
+        valid = valid.gather(1, order)
+    lane, heading = lane_and_heading(traj, rows, cfg)
+    offset, accel, slot, lane_row, goal_c, ctrl = per_slot.unbind(-1)
+    cand = Candidates(traj, valid, slot.long(), lane_row.long(), offset, accel, sp.uses_lanes)
+    return cand, CostTerms(lane, heading, goal_c, ctrl, torch.zeros_like(lane)), rows, start, goal
 
 
 class Planner:
@@ -164,14 +235,7 @@ class Planner:
         for part in self._frames:
             if versions is not None and part.matches(inputs, versions):
                 return part
-        rows = LaneRows.build(lanes.to(ego_state.dtype), lanes_mask.bool())
-        cand = generate_candidates(ego_state, goal, lanes, lanes_mask, cfg, only_in_use=cfg.compact, rows=rows)
-        if cfg.compact:
-            cand = cand.compact()
-        brake = brake_trajectory(ego_state, cfg)
-        # The brake plan is costed with the candidates, as one extra column.
-        traj = torch.cat([cand.traj, brake[:, None]], 1)
-        part = _FramePart(inputs, versions or (), cand, traj, frame_terms(traj, goal, lanes, lanes_mask, cfg, rows))
+        part = _FramePart(inputs, versions or (), *_new_frames(ego_state, goal, lanes, lanes_mask, cfg))
         if versions is not None and cfg.frame_cache > 0:
             self._frames = [part, *self._frames[: cfg.frame_cache - 1]]
         return part
@@ -239,30 +303,40 @@ class Planner:
         """`plan`'s body; ``use_cache``: look up and keep the frame part (class docstring)."""
         _check(ego_state, goal, lanes, lanes_mask)
         part = self._frame_part(ego_state, goal, lanes, lanes_mask, use_cache)
-        cand, traj = part.cand, part.traj
-        b, _, k, _ = traj.shape
+        cand, traj = part.cand, part.cand.traj
+        b, j, k, _ = traj.shape
         if agents_xy is None:
             agents_xy, agents_mask, agents_weight = _no_agents(b, k, traj)
         _check_agents(agents_xy, agents_mask, agents_weight, b, k)
-        terms = with_collision(part.terms, traj, agents_xy, agents_mask, agents_weight, self.config)
+        cfg = self.config
+        terms = with_collision(part.terms, traj, agents_xy, agents_mask, agents_weight, cfg, part.ego())
         total = terms.total
-        j = cand.num
-        costs = torch.where(cand.valid, total[:, :j], torch.full_like(total[:, :j], float("inf")))
-        best = costs.argmin(1)
-        has_valid = cand.valid.any(1)
-        pick = torch.where(has_valid, best, torch.full_like(best, j))  # column j: the brake plan
-        rows = torch.arange(traj.shape[0], device=traj.device)
-        slot = torch.where(has_valid, cand.slot[rows, best], -1)
+        costs = torch.where(cand.valid, total, const(float("inf"), total))
+        best = costs.argmin(1, keepdim=True)
+        has_valid = cand.valid.any(1, keepdim=True)
+        pick = best
+        all_terms = terms
+        if not bool(has_valid.all()):  # some frame has no valid candidate: its pick is the brake plan
+            brake, brake_terms = part.brake(cfg)
+            brake_terms = with_collision(brake_terms, brake, agents_xy, agents_mask, agents_weight, cfg)
+            traj = torch.cat([traj, brake], 1)
+            terms = CostTerms(*(torch.cat([getattr(terms, n), getattr(brake_terms, n)], 1) for n in TERMS))
+            total = terms.total
+            pick = torch.where(has_valid, best, j)  # column j: the brake plan
+        # Every term and the total of the pick, in one gather.
+        picked = torch.stack([*(getattr(terms, name) for name in TERMS), total], 1)  # [B, 6, J (+ 1)]
+        picked = picked.gather(2, pick[:, None].expand(-1, picked.shape[1], -1)).view(b, picked.shape[1])
+        minus = torch.where(has_valid, best, -1)
         return PlanResult(
-            traj=traj[rows, pick],
-            cost=total[rows, pick],
-            terms=terms.map(lambda t: t[rows, pick]),
-            index=torch.where(has_valid, best, -1),
-            slot=slot,
-            fallback=~has_valid,
+            traj=traj.gather(1, pick[..., None, None].expand(-1, -1, *traj.shape[2:])).view(b, k, traj.shape[3]),
+            cost=picked[:, -1],
+            terms=CostTerms(*picked[:, :-1].unbind(1)),
+            index=minus.view(b),
+            slot=torch.where(has_valid, cand.slot.gather(1, best), minus).view(b),
+            fallback=~has_valid.view(b),
             candidates=cand,
             costs=costs,
-            all_terms=terms.map(lambda t: t[:, :j]),
+            all_terms=all_terms,
         )
 
     def hindsight_cost(
