@@ -19,6 +19,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "verify", help="read every chunk and check the index structure (exit 1 on faults)"
     )
     verify.add_argument("path", metavar="PATH", help="cache folder or fsspec URL")
+    verify.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(run=run)
 
 
@@ -87,8 +88,8 @@ def _info(path: str) -> int:
     return 0
 
 
-def _verify(path: str) -> int:
-    report = verify_cache(path)
+def _verify(path: str, progress: bool = True) -> int:
+    report = verify_cache(path, progress=progress)
     print(report.format())
     return 0 if report.ok else 1
 
@@ -96,4 +97,4 @@ def _verify(path: str) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.cache_command == "info":
         return _info(args.path)
-    return _verify(args.path)
+    return _verify(args.path, progress=not args.quiet)

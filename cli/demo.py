@@ -15,7 +15,13 @@ import shutil
 import time
 from pathlib import Path
 
+from bivo.errors import BivoError
+
+from .known_warnings import quiet_known_warnings
 from .synth import positive_int
+
+#: The nuScenes version the demo synthesizes and preprocesses.
+VERSION = "v1.0-trainval"
 
 
 def add_parser(sub) -> None:
@@ -66,7 +72,45 @@ def _fit_driver_sensor(cache: Path, out: Path, epochs: int, seed: int) -> Path:
     return ckpt
 
 
+def test_scenes(scenes: int, version: str = VERSION) -> int:
+    """Scenes of bivo's test split (`bivo.data.splits`) in a synthetic dataset of `scenes` scenes."""
+    from bivo.data.splits import split_scenes
+    from bivo.data.synth.dataset import scene_names
+
+    return len(split_scenes([split for _, split in scene_names(version, scenes)])["test"])
+
+
+def check_scenes(scenes: int, version: str = VERSION) -> None:
+    """BivoError, before anything runs, when `scenes` synthetic scenes leave bivo's test split empty.
+
+    Table II is computed on the test split: the odd positions of the nuScenes val scenes among
+    the synthetic dataset's scenes (which interleave the official splits, `scene_names`).
+    """
+    if test_scenes(scenes, version):
+        return
+    from nuscenes.utils.splits import create_splits_scenes
+
+    from bivo.data.splits import VAL_SPLITS
+    from bivo.data.synth.dataset import VERSION_SPLITS, scene_names
+
+    most = sum(len(create_splits_scenes()[s]) for s in VERSION_SPLITS[version])
+    smallest = next((n for n in range(1, most + 1) if test_scenes(n, version)), None)
+    val = sum(1 for _, split in scene_names(version, scenes) if split in VAL_SPLITS)
+    why = (f"its {val} nuScenes val scene goes to val (test is every second val scene)" if val == 1 else
+           f"it has {val} nuScenes val scenes and too few train scenes to hold test scenes out")
+    fix = f"use --scenes {smallest} or more" if smallest else f"no number of {version} scenes has one"
+    raise BivoError(f"--scenes {scenes} leaves bivo's test split, which Table II is computed on, empty: {why}; "
+                    f"the synthetic scenes interleave {' and '.join(VERSION_SPLITS[version])} as nuScenes lists them; "
+                    f"{fix}")
+
+
 def run(args) -> int:
+    check_scenes(args.scenes)  # before anything is written
+    with quiet_known_warnings():  # Lightning's, as in bivo fit (cli/known_warnings.py)
+        return _run(args)
+
+
+def _run(args) -> int:
     from bivo.data.cache import open_cache
     from bivo.data.preprocess import preprocess
     from bivo.data.synth.dataset import SynthConfig, synthesize
@@ -89,7 +133,7 @@ def run(args) -> int:
 
     t = st.start(f"preprocess (bivo preprocess) -> {cache}")
     if not (cache / "zarr.json").exists():
-        preprocess(dataroot, "v1.0-trainval", cache, workers=2, overwrite=True)
+        preprocess(dataroot, VERSION, cache, workers=2, overwrite=True)
     c = open_cache(cache)
     st.done(t, f"{c.n_frames} frames, {c.n_occluded} occluded trajectories, {c.n_drivers} driver samples")
 

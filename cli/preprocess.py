@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import time
 
+from bivo.data.cache.schema import SCHEMA_VERSION
 from bivo.data.config import PreprocessConfig
 from bivo.data.preprocess import preprocess
 
@@ -14,7 +15,7 @@ from .synth import positive_int
 def add_parser(sub) -> None:
     p = sub.add_parser("preprocess", help="convert nuScenes into an occlusion-aware Zarr cache",
                        description="Read nuScenes with the official devkit and write the BiVO cache "
-                                   "(schema 1; see docs/cache-format.md).")
+                                   f"(schema {SCHEMA_VERSION}; see docs/cache-format.md).")
     p.add_argument("--dataroot", required=True, help="nuScenes root (holds <version>/ and maps/)")
     p.add_argument("--version", default="v1.0-trainval", help="table folder, e.g. v1.0-trainval, v1.0-mini")
     p.add_argument("--out", required=True, help="cache to create, e.g. cache/v1.0-trainval.zarr")
@@ -26,7 +27,7 @@ def add_parser(sub) -> None:
                    help="processes (default: all cores)")
     p.add_argument("--config", default=None, help="YAML of preprocessing options (see docs/preprocessing.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing cache")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bars, no announcement of the devkit load")
     p.set_defaults(run=run)
 
 

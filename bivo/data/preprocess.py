@@ -16,6 +16,7 @@ states x_{t-T:t} in its own frame and the ground-truth occupancy of the grid ahe
 from __future__ import annotations
 
 import gc
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -186,13 +187,19 @@ def _map_key(name: str, cfg: PreprocessConfig) -> tuple:
 
 
 def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: str | None = None,
-            scenes_file: str | Path | None = None, timings: dict | None = None) -> tuple[list[SceneInput], dict]:
-    """Loads the devkit, selects scenes and builds the per-map context. Returns (jobs, attrs)."""
+            scenes_file: str | Path | None = None, timings: dict | None = None,
+            announce: bool = False) -> tuple[list[SceneInput], dict]:
+    """Loads the devkit, selects scenes and builds the per-map context. Returns (jobs, attrs).
+
+    `announce`: a line on stderr before the devkit load (the slow part without a bar).
+    """
     global _CFG, _CATEGORIES
     from bivo.data.lanes import LaneGraph
     from bivo.data.raster import MapRaster
 
     t0 = time.perf_counter()
+    if announce:
+        print(devkit_load_line(dataroot, version), file=sys.stderr, flush=True)
     nusc = load_nuscenes(dataroot, version)
     scenes = select_scenes(nusc, split=split, scenes_file=scenes_file)
     with no_gc():
@@ -224,6 +231,19 @@ def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: st
     return jobs, attrs
 
 
+def devkit_load_line(dataroot: str | Path, version: str) -> str:
+    """'loading nuScenes v1.0-trainval from DIR with nuscenes-devkit 1.2.0 ...': what `bivo preprocess` waits for."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as package_version
+
+    try:
+        devkit = f"nuscenes-devkit {package_version('nuscenes-devkit')}"
+    except PackageNotFoundError:
+        devkit = "the nuscenes-devkit"
+    return (f"loading nuScenes {version} from {dataroot} with {devkit} (the tables and each scene's records; "
+            "about half a minute for trainval)")
+
+
 def preprocess(dataroot: str | Path, version: str, out: str | Path, cfg: PreprocessConfig | None = None,
                split: str | None = None, scenes_file: str | Path | None = None, workers: int = 1,
                overwrite: bool = False, progress: bool = True) -> Path:
@@ -232,7 +252,7 @@ def preprocess(dataroot: str | Path, version: str, out: str | Path, cfg: Preproc
 
     cfg = cfg or PreprocessConfig()
     _precheck(Path(out), overwrite)
-    jobs, attrs = prepare(dataroot, version, cfg, split=split, scenes_file=scenes_file)
+    jobs, attrs = prepare(dataroot, version, cfg, split=split, scenes_file=scenes_file, announce=progress)
     return build_cache(out, jobs, process_scene, attrs=attrs, config=cfg.to_dict(), workers=workers,
                        overwrite=overwrite, progress=progress, start_method="fork")
 

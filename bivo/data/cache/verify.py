@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import zarr
+from tqdm import tqdm
 
 from bivo.errors import BivoError
 
@@ -223,9 +224,12 @@ def _chunk_regions(arr: zarr.Array, first: int, last: int):
 
 
 def _read_all(
-    path: str, arr: zarr.Array, spec: ArraySpec | None, report: VerifyReport, keep: bool
+    path: str, arr: zarr.Array, spec: ArraySpec | None, report: VerifyReport, keep: bool, bar: Any = None
 ) -> np.ndarray | None:
-    """Decode every chunk of `arr`, checking values; return the whole array if `keep`."""
+    """Decode every chunk of `arr`, checking values; return the whole array if `keep`.
+
+    `bar`: a tqdm bar in bytes, advanced by each span's decoded size (readable or not).
+    """
     faults_before = len(report.faults)
     parts: list[np.ndarray] = []
     if arr.ndim == 0:  # not in the schema; only a foreign scalar array could be 0-d
@@ -251,6 +255,8 @@ def _read_all(
                         f"unreadable: {type(err).__name__}: {err}"
                     )
         report.summary["chunks"] += (last - first) * int(np.prod(arr.cdata_shape[1:], dtype=np.int64))
+        if bar is not None:
+            bar.update((rows.stop - rows.start) * _row_bytes(arr))
         if block is None:
             continue
         report.summary["bytes_decoded"] += int(block.nbytes)
@@ -320,10 +326,15 @@ def _structure_faults(root: zarr.Group, attrs: Mapping) -> list[str]:
     return faults
 
 
-def verify_cache(path: str | Path, storage_options: dict | None = None) -> VerifyReport:
+def _row_bytes(arr: zarr.Array) -> int:
+    return int(np.prod(arr.shape[1:], dtype=np.int64)) * arr.dtype.itemsize
+
+
+def verify_cache(path: str | Path, storage_options: dict | None = None, progress: bool = False) -> VerifyReport:
     """Read every chunk of the cache at `path` and check it; never raises for faults found.
 
     Raises `BivoError` only when `path` is not a bivo cache of a known schema version.
+    `progress`: a tqdm bar (on stderr) over the bytes decoded, array by array.
     """
     root = _open_raw(path, storage_options)
     attrs = dict(root.attrs)
@@ -353,17 +364,21 @@ def verify_cache(path: str | Path, storage_options: dict | None = None) -> Verif
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         members = sorted((p, a) for p, a in root.members(max_depth=None) if isinstance(a, zarr.Array))
-    for p, arr in members:
-        report.summary["arrays"] += 1
-        n_missing, first = missing_chunks(arr, p, keys)
-        if n_missing:
-            report.faults.append(
-                f"{p}: {n_missing} of {arr.nchunks} chunks missing (first: chunk {list(first)}; "
-                "would read as fill value)"
-            )
-        got = _read_all(p, arr, SPECS.get(p), report, keep=p in keep)
-        if got is not None:
-            index[p] = got
+    total = sum(arr.nbytes for _, arr in members if arr.ndim)
+    with tqdm(total=total, desc="verify", unit="B", unit_scale=True, unit_divisor=1024,
+              disable=not progress) as bar:
+        for p, arr in members:
+            bar.set_postfix_str(p, refresh=False)
+            report.summary["arrays"] += 1
+            n_missing, first = missing_chunks(arr, p, keys)
+            if n_missing:
+                report.faults.append(
+                    f"{p}: {n_missing} of {arr.nchunks} chunks missing (first: chunk {list(first)}; "
+                    "would read as fill value)"
+                )
+            got = _read_all(p, arr, SPECS.get(p), report, keep=p in keep, bar=bar)
+            if got is not None:
+                index[p] = got
 
     missing = keep - index.keys()
     if missing:

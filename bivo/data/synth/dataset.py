@@ -340,12 +340,15 @@ def _write_scenes(root: Path, tables: Path, cfg: SynthConfig, names: list[tuple[
     predict: dict[str, list[str]] = {}
     stats = {"critical_scenes": 0, "cue_events": 0, "annotations": 0, "instances": 0,
              "critical_kinds": {}}
+    # One step per scene once its records are in the tables; the bar closes (at 100 %) after the
+    # tables are finished, so it covers all the writing.
+    bar = tqdm(total=len(jobs), desc="bivo synth", unit="scene", disable=not progress)
     try:
         results = pool.imap(_scene_records, jobs, chunksize=1) if pool else map(_scene_records, jobs)
-        bar = tqdm(results, total=len(jobs), desc="bivo synth", unit="scene", disable=not progress)
-        for job, rec in zip(jobs, bar):
+        for job, rec in zip(jobs, results):
             for t in streamed:
                 writers[t].extend(rec[t])
+            bar.update()
             predict[job.name] = rec["predict"]
             s = rec["stats"]
             stats["critical_scenes"] += bool(s["critical"])
@@ -355,8 +358,10 @@ def _write_scenes(root: Path, tables: Path, cfg: SynthConfig, names: list[tuple[
             stats["annotations"] += s["annotations"]
             stats["instances"] += s["agents"]
     finally:
+        bar.set_postfix_str("closing the tables")
         for wr in writers.values():
             wr.close()
+        bar.close()
     split_of = dict(names)
     pred = {}
     for split in ("train", "val", "mini_train", "mini_val"):
