@@ -81,7 +81,7 @@ def report_error(command: str, err: BaseException) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv and argv[0] in train_cmd.SUBCOMMANDS:
+    if argv and argv[0] in (*train_cmd.SUBCOMMANDS, *train_cmd.REFUSED):
         return train_cmd.main(argv)
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -1,12 +1,15 @@
-"""`bivo fit | validate | test | predict`: Lightning's CLI over bivo's models and DataModules.
+"""`bivo fit | validate | test`: Lightning's CLI over bivo's models and DataModules.
 
 `bivo fit --model driver-sensor --data.cache cache/X.zarr` is LightningCLI with the short
 model name resolved to its LightningModule and, unless `--data` names another, the
-DataModule that model trains on. Everything else is LightningCLI's own: `--config cfg.yaml`,
-`--print_config`, `--trainer.max_epochs 5`, `--trainer.accelerator gpu --trainer.devices 4`,
-`--ckpt_path` for validate/test. Logs and checkpoints go to `DIR/version_N/` (checkpoints in
-its `checkpoints/`), DIR being `--trainer.default_root_dir` (default `runs/<model>`), with
-TensorBoard when installed, else Lightning's CSV logger.
+DataModule that model trains on. Everything else is LightningCLI's own: `--config cfg.yaml`
+(configs/ has one per model and scale), `--print_config`, `--trainer.max_epochs 5`,
+`--trainer.accelerator gpu --trainer.devices 4`, `--ckpt_path` for validate/test. Logs and
+checkpoints go to `DIR/version_N/` (checkpoints in its `checkpoints/`), DIR being
+`--trainer.default_root_dir` (default `runs/<model>`), with TensorBoard when installed, else
+Lightning's CSV logger. A `ModelCheckpoint` (`--checkpoint.*`) keeps the best checkpoint by
+the model's validation metric (`MODELS`) and `last.ckpt`; `bivo fit` ends by printing the log
+folder and both checkpoints. `bivo predict` is not offered (`PREDICT_REFUSAL`).
 
 Errors are one line and exit status 2 (`cli.main.report_error`): an option jsonargparse
 rejects, an option value a constructor rejects or `_OPTION_RULES` catches (all before the
@@ -18,23 +21,36 @@ from __future__ import annotations
 import importlib.util
 import math
 import re
-import warnings
 from typing import Any
 
 from bivo.errors import BivoError
 
-SUBCOMMANDS = ("fit", "validate", "test", "predict")
+from .known_warnings import quiet_known_warnings
 
-# Short name -> (LightningModule, its DataModule, default DataModule arguments).
-MODELS: dict[str, tuple[str, str, dict]] = {
-    "driver-sensor": ("bivo.models.driver_sensor.DriverSensor", "bivo.data.datamodules.DriverSensorDataModule", {}),
+SUBCOMMANDS = ("fit", "validate", "test")
+#: Lightning subcommands bivo refuses, with a line saying why (`PREDICT_REFUSAL`).
+REFUSED = ("predict",)
+#: Why `bivo predict` is not a subcommand (one line, exit status 2).
+PREDICT_REFUSAL = ("bivo predict is not offered: the DriverSensor's predictions are used fused into M_ego, which "
+                   "bivo fuse writes into the cache (fused/ego_ogm); the generators sample through an exported "
+                   "artifact (bivo export, bivo.plan.artifacts)")
+
+# Short name -> (LightningModule, its DataModule, default DataModule arguments, the validation
+# metric the default ModelCheckpoint keeps the lowest of). The DriverSensor's is the Brier
+# score (MSE) of the occupancy it predicts, the probabilities `bivo fuse` fuses; the
+# generators' the -ELBO per trajectory, Table I's quantity.
+MODELS: dict[str, tuple[str, str, dict, str]] = {
+    "driver-sensor": ("bivo.models.driver_sensor.DriverSensor", "bivo.data.datamodules.DriverSensorDataModule", {},
+                      "val/mse"),
     "generator": ("bivo.models.generator.BiVOGenerator", "bivo.data.datamodules.GeneratorDataModule",
-                  {"conditioning": "fused"}),
+                  {"conditioning": "fused"}, "val/neg_elbo"),
     "traj-cvae": ("bivo.models.generator.TrajectoryCVAE", "bivo.data.datamodules.GeneratorDataModule",
-                  {"conditioning": "obs"}),
+                  {"conditioning": "obs"}, "val/neg_elbo"),
     "simple-cvae": ("bivo.models.generator.SimpleCVAE", "bivo.data.datamodules.GeneratorDataModule",
-                    {"conditioning": "none"}),
+                    {"conditioning": "none"}, "val/neg_elbo"),
 }
+#: The default ModelCheckpoint (`--checkpoint.*`): the best checkpoint is `best-epoch=E-step=S.ckpt`.
+CHECKPOINT_DEFAULTS = {"save_last": True, "mode": "min", "save_top_k": 1, "filename": "best-{epoch}-{step}"}
 
 
 def _resolve(argv: list[str]) -> tuple[list[str], str]:
@@ -134,11 +150,38 @@ def _value_error_line(err: BaseException) -> str | None:
     return next((ln.strip() for ln in str(hit).splitlines() if ln.strip()), type(hit).__name__)
 
 
+def monitor_of(model_class_path: str | None) -> str | None:
+    """The validation metric the default ModelCheckpoint keeps for a model class (None: not one of bivo's)."""
+    return next((m[3] for m in MODELS.values() if m[0] == model_class_path), None)
+
+
+def _follows_root(save_dir: Any, default: Any) -> bool:
+    """Whether a logger's save_dir is one of bivo's defaults (`runs/<model>`), which follow --trainer.default_root_dir.
+
+    A printed config (`--print_config`) holds the default save_dir of the model it was printed
+    for, so a rerun with `--config` and another root dir must move it too; a save_dir the user
+    chose stays.
+    """
+    names = {*MODELS, "model"}
+    return save_dir == default or (isinstance(save_dir, str) and save_dir.startswith("runs/")
+                                   and save_dir[len("runs/"):] in names)
+
+
 def _cli_class():
+    from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.cli import LightningCLI
 
     class _BivoCLI(LightningCLI):
         """LightningCLI with bivo's checks: options before anything is built, one-line errors, the root dir."""
+
+        #: The validation metric of the model named by `--model` (None: a class path or a config file).
+        monitor: str | None = None
+
+        def add_arguments_to_parser(self, parser: Any) -> None:
+            parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+            parser.set_defaults({f"checkpoint.{k}": v for k, v in CHECKPOINT_DEFAULTS.items()})
+            if self.monitor is not None:
+                parser.set_defaults({"checkpoint.monitor": self.monitor})
 
         def parse_arguments(self, parser: Any, args: Any) -> None:
             super().parse_arguments(parser, args)
@@ -153,8 +196,12 @@ def _cli_class():
             init = logger.get("init_args") if hasattr(logger, "get") else None
             default = self.trainer_defaults.get("default_root_dir")
             # Lightning's convention: logs (and so checkpoints) under the root dir the user gives.
-            if root and hasattr(init, "get") and init.get("save_dir") == default:
+            if root and hasattr(init, "get") and _follows_root(init.get("save_dir"), default):
                 init["save_dir"] = root
+            ckpt = cfg.get("checkpoint")
+            model = cfg.get("model")
+            if ckpt is not None and ckpt.get("monitor") is None and hasattr(model, "get"):
+                ckpt["monitor"] = monitor_of(model.get("class_path"))  # a config file naming bivo's class
 
         def instantiate_classes(self) -> None:
             try:
@@ -179,6 +226,10 @@ def _cli_class():
                 self._raise_checkpoint_error(err)
                 raise
 
+        def after_fit(self) -> None:
+            if self.trainer.is_global_zero:
+                print(where_written(self.trainer), flush=True)
+
         def _raise_checkpoint_error(self, err: BaseException) -> None:
             from bivo.models.checkpoints import describe_load_error
 
@@ -190,6 +241,26 @@ def _cli_class():
     return _BivoCLI
 
 
+def where_written(trainer: Any) -> str:
+    """What `bivo fit` wrote: the log folder, the best checkpoint (with its metric) and the last one."""
+    if trainer.fast_dev_run:
+        return "fast_dev_run: nothing written (Lightning runs it without loggers and checkpoints)"
+    lines = [f"logs: {trainer.log_dir}" if trainer.loggers else "logs: none (--trainer.logger false)"]
+    cb = trainer.checkpoint_callback
+    if cb is None:
+        lines.append("checkpoints: none (--trainer.enable_checkpointing false)")
+        return "\n".join(lines)
+    if cb.best_model_path:
+        score = cb.best_model_score
+        metric = f" ({cb.monitor} {float(score):.4f})" if cb.monitor and score is not None else ""
+        lines.append(f"best checkpoint{metric}: {cb.best_model_path}")
+    elif cb.monitor:
+        lines.append(f"best checkpoint: none ({cb.monitor} was not logged: no validation ran)")
+    if cb.last_model_path:
+        lines.append(f"last checkpoint: {cb.last_model_path}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> int:
     """Runs LightningCLI; argv starts with the subcommand."""
     import lightning as L
@@ -197,13 +268,15 @@ def main(argv: list[str]) -> int:
     from .main import report_error
 
     sub, rest = argv[0], argv[1:]
+    if sub in REFUSED:
+        return report_error("bivo predict", BivoError(PREDICT_REFUSAL))
     strict = {"exit_on_error": False}  # parse errors are raised, and reported in one line below
     try:
         rest, name = _resolve(rest)
-        with warnings.catch_warnings():
-            # bivo passes args= itself (the rewritten --model); sys.argv holds the same command.
-            warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
-            _cli_class()(
+        cli = _cli_class()
+        cli.monitor = MODELS[name][3] if name in MODELS else None
+        with quiet_known_warnings():
+            cli(
                 model_class=L.LightningModule, datamodule_class=L.LightningDataModule, subclass_mode_model=True,
                 subclass_mode_data=True, args=[sub, *rest],
                 trainer_defaults={"default_root_dir": f"runs/{name}", "logger": _logger(name)},

@@ -120,8 +120,8 @@ def checkpoint(cache_path, tmp_path_factory):
               "--trainer.limit_train_batches", "3", "--trainer.limit_val_batches", "1", "--model.num_classes", "10",
               "--trainer.enable_progress_bar", "false", cwd=work)
     assert r.returncode == 0, r.stderr[-3000:]
-    ckpts = list((work / "runs" / "driver-sensor").glob("version_*/checkpoints/*.ckpt"))
-    assert len(ckpts) == 1
+    ckpts = list((work / "runs" / "driver-sensor").glob("version_*/checkpoints/best-*.ckpt"))  # and last.ckpt
+    assert len(ckpts) == 1 and (ckpts[0].parent / "last.ckpt").is_file()
     assert (ckpts[0].parent.parent / "metrics.csv").exists() or list(ckpts[0].parent.parent.glob("events.*"))
     return ckpts[0]
 

@@ -285,7 +285,7 @@ def test_a_bivo_fit_checkpoint_with_its_cache(cache_path, tmp_path):
                         "--model.num_classes", "5", "--trainer.enable_progress_bar", "false"],
                        capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
-    (ckpt,) = (tmp_path / "runs" / "driver-sensor").glob("version_*/checkpoints/*.ckpt")
+    ckpt = next((tmp_path / "runs" / "driver-sensor").glob("version_*/checkpoints/last.ckpt"))  # no validation: no best
     out = E.export_checkpoint(ckpt, tmp_path / "art")
     meta = json.loads((out / "model.json").read_text())
     attrs = open_cache(cache_path).attrs

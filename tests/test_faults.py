@@ -501,6 +501,6 @@ def test_11_default_root_dir_holds_the_logs_and_checkpoints(cache_path, tmp_path
               "--trainer.enable_progress_bar", "false", "--trainer.default_root_dir", "elsewhere/ds", cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     run = tmp_path / "elsewhere" / "ds" / "version_0"
-    assert len(list((run / "checkpoints").glob("*.ckpt"))) == 1
+    assert sorted(p.name.split("-")[0] for p in (run / "checkpoints").glob("*.ckpt")) == ["best", "last.ckpt"]
     assert (run / "config.yaml").is_file() and ((run / "metrics.csv").is_file() or list(run.glob("events.*")))
     assert not (tmp_path / "runs").exists()
