@@ -3,23 +3,28 @@
     bivo render --cache PATH --frame N --out fig.png [--artifacts DIR]
     bivo render --cache PATH --scene NAME --frame-in-scene K --out fig.png
     bivo render --cache PATH --scene NAME --out strip.png | anim.gif [--artifacts DIR]
+    ... [--layers road hidden agents plans goal] [--plans Oracle "Occlusion agnostic" BiVO]
 
 `--frame N` is the global frame row of the cache (0 .. frames - 1, as in `frames/*` and
 `plan_frames.csv`); `--frame-in-scene K` is the K-th keyframe (0-based) of `--scene`. The
 layers are those of `bivo.plan.render`; the plans are Oracle, Occlusion agnostic and, with
 `fused/ego_ogm` in the cache, the DriverSensor heuristic; `--artifacts` (a `bivo export`
 folder with `generator/`, and optionally `traj-cvae/`) adds BiVO (whose samples are drawn)
-and the Trajectory CVAE, as `bivo evaluate plan` builds them. Everything is checked and
-computed before anything is written; the file is written to a temporary name and renamed.
+and the Trajectory CVAE, as `bivo evaluate plan` builds them. `--layers` picks what is drawn
+(default all of `bivo.plan.render.LAYERS`), `--plans` whose plans (default all). Everything
+is checked and computed before anything is written; the file is written to a temporary name
+and renamed.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from bivo.errors import BivoError
+from bivo.plot import FRAME_LAYERS as LAYERS
 
 from .synth import positive_int
 
@@ -46,7 +51,11 @@ def add_parser(sub) -> None:
                    help="strip: this many evenly spaced keyframes with a complete ego future (default 5)")
     p.add_argument("--every", type=positive_int, default=1, help="GIF: every K-th keyframe of the scene (default 1)")
     p.add_argument("--fps", type=float, default=2.0, help="GIF frames per second (default 2: real time)")
-    p.add_argument("--dpi", type=positive_int, help="pixels per inch (default 100 for PNG, 60 for GIF)")
+    p.add_argument("--dpi", type=positive_int, help="pixels per inch (default 100: 1140 x 800 px a frame)")
+    p.add_argument("--layers", nargs="+", metavar="LAYER", choices=LAYERS, default=list(LAYERS),
+                   help=f"what to draw (default all: {' '.join(LAYERS)}; the ego and a scale bar always)")
+    p.add_argument("--plans", nargs="+", metavar="METHOD",
+                   help="draw only these methods' plans, e.g. Oracle 'Occlusion agnostic' BiVO (default all)")
     p.set_defaults(run=run)
 
 
@@ -117,7 +126,8 @@ def _frames(cache: Any, frame: int | None, scene: str | None, frame_in_scene: in
 
 def render(cache_path: str | Path, out: str | Path, frame: int | None = None, scene: str | None = None,
            frame_in_scene: int | None = None, artifacts: str | Path | None = None, samples: int = 1000,
-           seed: int = 0, panels: int = 5, every: int = 1, fps: float = 2.0, dpi: int | None = None) -> dict:
+           seed: int = 0, panels: int = 5, every: int = 1, fps: float = 2.0, dpi: int | None = None,
+           layers: Sequence[str] = LAYERS, plans: Sequence[str] | None = None) -> dict:
     """Check the inputs, plan the frames, draw them to ``out`` (see the module docstring); BivoError on bad input.
 
     Returns ``{"path", "kind" (frame / strip / gif), "frames" (cache rows), "size_px", "methods", "seconds"}``.
@@ -142,21 +152,28 @@ def render(cache_path: str | Path, out: str | Path, frame: int | None = None, sc
         views = R.frame_views(cache, rows, methods, seed=seed)
     except ValueError as err:
         raise BivoError(str(err)) from None
+    planned = list(dict.fromkeys(n for v in views for n in v.plans))
+    if plans is not None:
+        unknown = [m for m in plans if m not in planned]
+        if unknown:
+            raise BivoError(f"--plans {unknown[0]!r}: not a method planned here ({', '.join(planned) or 'none'})")
     grid = cache.ego_grid
     ego_size = tuple(cache.attrs.get("config", {}).get("ego_size_m", (1.73, 4.084)))
+    kw = {"layers": layers, "plans": plans}
     if kind == "frame":
-        d = dpi or 100
-        R.write_frame_png(out, views[0], grid, d, ego_size)
+        d = dpi or R.PNG_DPI
+        R.write_frame_png(out, views[0], grid, d, ego_size, **kw)
         size = R.frame_size_px(d)
     elif kind == "strip":
-        d = dpi or 100
-        R.write_strip_png(out, views, grid, d, ego_size)
+        d = dpi or R.PNG_DPI
+        R.write_strip_png(out, views, grid, d, ego_size, **kw)
         size = R.strip_size_px(len(views), d)
     else:
-        d = dpi or 60
-        R.write_gif(out, views, grid, d, fps, ego_size)
+        d = dpi or R.GIF_DPI
+        R.write_gif(out, views, grid, d, fps, ego_size, **kw)
         size = R.frame_size_px(d)
-    planned = list(dict.fromkeys(n for v in views for n in v.plans))
+    if plans is not None:
+        planned = [m for m in planned if m in plans]
     return {"path": str(out), "kind": kind, "frames": rows, "size_px": size, "methods": planned,
             "seconds": time.perf_counter() - t0}
 
@@ -164,7 +181,7 @@ def render(cache_path: str | Path, out: str | Path, frame: int | None = None, sc
 def run(args) -> int:
     res = render(args.cache, args.out, frame=args.frame, scene=args.scene, frame_in_scene=args.frame_in_scene,
                  artifacts=args.artifacts, samples=args.samples, seed=args.seed, panels=args.panels,
-                 every=args.every, fps=args.fps, dpi=args.dpi)
+                 every=args.every, fps=args.fps, dpi=args.dpi, layers=args.layers, plans=args.plans)
     frames = res["frames"]
     what = {"frame": f"frame {frames[0]}", "strip": f"{len(frames)} frames ({frames[0]}..{frames[-1]})",
             "gif": f"{len(frames)} frames ({frames[0]}..{frames[-1]})"}[res["kind"]]

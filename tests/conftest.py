@@ -70,3 +70,23 @@ def stand_in_fused_path(cache_path, tmp_path_factory):
         warnings.simplefilter("ignore")  # consolidated metadata is not in the v3 spec yet
         zarr.consolidate_metadata(str(dst))
     return dst
+
+
+@pytest.fixture(scope="session")
+def generator_artifacts(stand_in_fused_path, tmp_path_factory):
+    """An artifacts folder with generator/: an untrained BiVO generator, exported (bivo export)."""
+    import lightning as L
+
+    from bivo.models.export import export_checkpoint
+    from bivo.models.generator import BiVOGenerator
+
+    tmp = tmp_path_factory.mktemp("generator-art")
+    L.seed_everything(0, verbose=False)
+    model = BiVOGenerator()
+    model.hparams["_class_path"] = "bivo.models.generator.BiVOGenerator"
+    trainer = L.Trainer(max_steps=0, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False)
+    trainer.strategy.connect(model)
+    trainer.save_checkpoint(str(tmp / "generator.ckpt"))
+    export_checkpoint(tmp / "generator.ckpt", tmp / "arts" / "generator", cache=stand_in_fused_path)
+    return tmp / "arts"

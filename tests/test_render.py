@@ -27,23 +27,9 @@ def fused_cache(stand_in_fused_path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def artifacts(fused_cache, tmp_path_factory) -> Path:
-    """An artifacts folder with generator/: an untrained BiVO generator, exported (bivo export)."""
-    import lightning as L
-
-    from bivo.models.export import export_checkpoint
-    from bivo.models.generator import BiVOGenerator
-
-    tmp = tmp_path_factory.mktemp("render-art")
-    L.seed_everything(0, verbose=False)
-    model = BiVOGenerator()
-    model.hparams["_class_path"] = "bivo.models.generator.BiVOGenerator"
-    trainer = L.Trainer(max_steps=0, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False)
-    trainer.strategy.connect(model)
-    trainer.save_checkpoint(str(tmp / "generator.ckpt"))
-    export_checkpoint(tmp / "generator.ckpt", tmp / "arts" / "generator", cache=fused_cache)
-    return tmp / "arts"
+def artifacts(generator_artifacts) -> Path:
+    """An artifacts folder with generator/: an untrained BiVO generator, exported (conftest.py)."""
+    return generator_artifacts
 
 
 def _bivo(capsys, *args: str) -> tuple[int, str, str]:
@@ -352,3 +338,126 @@ def test_evaluate_plan_over_seed_folders_and_pi_e_definitions(fused_cache, artif
     agn = next(r["open_loop_all"] for r in res["table"] if r["method"] == "Occlusion agnostic")
     assert diff["mean"] == pytest.approx(rows["BiVO"]["open_loop_all"] - agn)
     assert "paired differences" in text and "BiVO (2 seeds)" in text
+
+
+# --------------------------------------------------------------------------------------------
+# One figure style: frame ids, legible text, the same figure in bivo evaluate plan
+
+
+def _texts(fig) -> list:
+    """The visible, non-empty text artists of a drawn figure with their window extents (pixels)."""
+    from matplotlib.text import Text
+
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    return [(t, t.get_window_extent(r)) for t in fig.findobj(Text) if t.get_visible() and t.get_text().strip()]
+
+
+def test_gif_text_is_legible_and_inside_the_image_at_the_default_size(fused_cache):
+    """Every text of a GIF image at the default dpi is at least 10 px tall and inside the image, with five plans."""
+    import matplotlib.pyplot as plt
+
+    c = open_cache(fused_cache)
+    frame, _ = _occluded_frame(c)
+    (view,) = R.frame_views(c, [frame], [])
+    p = view.plans["Oracle"]
+    plans = {**view.plans, "Trajectory CVAE": p + 1.0, "DriverSensor": p + 1.0, "BiVO": p}
+    costs = {**view.hindsight, "Trajectory CVAE": 2.0, "DriverSensor": 2.0, "BiVO": 1.0}
+    view = dataclasses.replace(view, plans=plans, hindsight=costs)
+    fig, _, _ = R.frame_figure(view, c.ego_grid, R.GIF_DPI)
+    w, h = R.frame_size_px(R.GIF_DPI)
+    texts = _texts(fig)
+    labels = [t.get_text() for t, _ in texts]
+    assert "DriverSensor: 2.00\n(same plan as Trajectory CVAE)" in labels  # the longest plan label, broken
+    assert any(view.sample_token in s for s in labels) and len(view.sample_token) == 32
+    for t, box in texts:
+        lines = t.get_text().count("\n") + 1
+        assert box.height / lines >= 10, (t.get_text(), box.height)
+        assert box.x0 >= 0 and box.y0 >= 0 and box.x1 <= w and box.y1 <= h, (t.get_text(), box)
+    plt.close(fig)
+
+
+def test_every_strip_panel_names_its_frame(cache_path):
+    import matplotlib.pyplot as plt
+
+    c = open_cache(cache_path)
+    rows = R.strip_frames(c, 0, 3)
+    views = R.frame_views(c, rows)
+    fig = plt.figure()
+    # write_strip_png closes its figure: draw the same panels through draw_view and read their titles.
+    for k, v in enumerate(views):
+        ax = fig.add_subplot(1, 3, k + 1)
+        R.draw_view(ax, v, c.ego_grid, title=v.short_title)
+        span = c.scene_frames(0)
+        assert ax.get_title() == (f"{c.scene_names[0]}, keyframe {rows[k] - span.start + 1}/{len(span)} "
+                                  f"({v.time_s:.1f} s), frame row {rows[k]}")
+    plt.close(fig)
+
+
+def test_strip_titles_do_not_overlap(cache_path, tmp_path, monkeypatch):
+    """The strip's panel titles (frame id and costs) each stay within their own panel's width."""
+    from bivo import plot as P
+
+    c = open_cache(cache_path)
+    views = R.frame_views(c, R.strip_frames(c, 0, 3))
+    seen = {}
+    monkeypatch.setattr(P, "save_figure", lambda fig, path, dpi=100, close=True: seen.setdefault("fig", fig))
+    R.write_strip_png(tmp_path / "s.png", views, c.ego_grid, 100)
+    fig = seen["fig"]
+    texts = _texts(fig)
+    titles = [(t, b) for t, b in texts if "keyframe " in t.get_text()]
+    assert len(titles) == 3
+    for (_, a), (_, b) in zip(titles, titles[1:], strict=False):
+        assert a.x1 < b.x0
+    w = fig.get_figwidth() * fig.dpi
+    assert all(0 <= b.x0 and b.x1 <= w for _, b in texts)
+
+
+def test_layers_and_plans_choose_what_is_drawn(fused_cache):
+    import matplotlib.pyplot as plt
+
+    c = open_cache(fused_cache)
+    frame, _ = _occluded_frame(c)
+    (view,) = R.frame_views(c, [frame])
+    fig, ax, info = R.frame_figure(view, c.ego_grid, 50, layers=["road", "plans"], plans=["Oracle"])
+    labels = [h.get_label() for h in info["handles"]]
+    assert info["road_layers"] and set(info["road_layers"]) <= set(labels)
+    assert not any(s.startswith(("hidden", "visible", "goal")) for s in labels)
+    assert info["fused_image"] is None and len(ax.patches) == 1  # the ego's box only
+    assert [h.get_label().split(":")[0] for h in info["plan_handles"]] == ["Oracle"]
+    plt.close(fig)
+    with pytest.raises(ValueError, match="unknown layers"):
+        R.draw_view(ax, view, c.ego_grid, layers=["roads"])
+
+
+def test_unknown_plan_name_is_one_line(cache_path, tmp_path, capsys):
+    rc, _, err = _bivo(capsys, "--cache", str(cache_path), "--frame", "0", "--plans", "BiVO", "--out",
+                       str(tmp_path / "f.png"))
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "--plans 'BiVO'" in err
+    assert not (tmp_path / "f.png").exists()
+
+
+def test_evaluate_plan_figure_is_bivo_renders_figure(fused_cache, tmp_path, monkeypatch):
+    """`bivo evaluate plan`'s critical-frame figure is pixel for pixel the `bivo render` figure of that frame."""
+    from bivo.plan import report
+    from bivo.plan.replay import evaluate
+
+    frames = []
+    draw = report.plot_critical_frame
+
+    def spy(path, data, cache, **kw):
+        frames.append(int(data["frame"]))
+        return draw(path, data, cache, **kw)
+
+    monkeypatch.setattr(report, "plot_critical_frame", spy)
+    out = tmp_path / "plan"
+    res = evaluate(fused_cache, [], out, split="all", closed_loop_keyframes=11, max_scenes=1)
+    assert frames and len(res["figures"]) == len(frames)
+    c = open_cache(fused_cache)
+    (view,) = R.frame_views(c, frames[:1])
+    ego = tuple(c.attrs["config"].get("ego_size_m", (1.73, 4.084)))
+    R.write_frame_png(tmp_path / "render.png", view, c.ego_grid, 100, ego)
+    with Image.open(res["figures"][0]) as a, Image.open(tmp_path / "render.png") as b:
+        ia, ib = np.asarray(a.convert("RGB")).astype(int), np.asarray(b.convert("RGB")).astype(int)
+    assert ia.shape == ib.shape == (*R.frame_size_px(100)[::-1], 3)
+    assert (np.abs(ia - ib).max(-1) > 0).mean() < 1e-3

@@ -1,20 +1,11 @@
-"""Figures of single frames in the style of the paper: data layers, hidden agents, samples, plans.
+"""Figures of cache frames, planned: the data layers, hidden agents, samples and each method's plan.
 
 A figure shows one keyframe in the **ego frame at t** (metres; +x along the ego heading, +y to
-the left; the ego grid's extent, 80 m x 80 m by default). Layers, bottom to top:
-
-- road, from the frame's ``frames/road`` raster channels (by name, ``road_channels``):
-  drivable area, lanes, car parks, walkways, pedestrian crossings, dividers, stop lines; the
-  lane centrelines of ``frames/lanes`` as thin dotted lines;
-- hidden space: the cells with ``obs_ogm == 2`` (not in line of sight from the ego), shaded;
-- M_ego (``fused/ego_ogm``), where the cache has it, over the hidden cells only: P(occupied)
-  on a blue (free) - red (occupied) scale whose opacity grows with the distance from 0.5
-  (0.5 is "no evidence" and stays transparent);
-- agents (truth, their boxes at t and their true futures): visible agents filled blue, hidden
-  ones (not visible from the ego) with a red dashed outline and a dashed future;
-- the occlusion model's samples (BiVO's when present): thin lines from t to t+T, a dot at t;
-- each method's chosen plan (thick lines, t .. t+T), the goal (true ego state at t+T), the
-  ego's box (black) and a 10 m scale bar.
+the left; the ego grid's extent, 80 m x 80 m by default), drawn with the layers and style of
+:mod:`bivo.plot` (road layers in the devkit's map colours, lane centrelines, hidden space,
+M_ego over it, agents (truth: visible blue, hidden red dashed), the occlusion model's samples
+(BiVO's when present), each method's chosen plan, the goal, the ego, a 10 m scale bar); every
+panel's title names its frame (scene, keyframe, frame row; a single frame adds the sample token).
 
 :func:`frame_views` reads the frames from a cache and plans them with the replay's methods
 (:mod:`bivo.plan.methods`, planned as :func:`bivo.plan.replay.run_open_loop` does: logged ego
@@ -33,9 +24,7 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import uuid
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,46 +32,23 @@ from typing import Any
 import numpy as np
 import torch
 
-from bivo.data.geometry import box_corners
+from bivo import plot as P
 from bivo.data.grid import GridSpec
 from bivo.plan.config import PlannerConfig
 from bivo.plan.methods import Method, SampledMethod
 from bivo.plan.planner import Planner
 from bivo.plan.replay import LoggedScenes, collate, ordered_methods, subsample_samples
 
-#: Road channels drawn, in painting order, with their fill colours (others are not drawn).
-ROAD_STYLE: dict[str, tuple[str, str]] = {
-    "drivable_area": ("#e2e2e2", "drivable area"),
-    "carpark_area": ("#e6e4ee", "car park"),
-    "walkway": ("#f1ede4", "walkway"),
-    "lane": ("#d5d5d5", "lane"),
-    "ped_crossing": ("#f4e7b0", "pedestrian crossing"),
-    "lane_divider": ("#bcbcbc", "lane / road divider"),
-    "road_divider": ("#bcbcbc", "lane / road divider"),
-    "stop_line": ("#d3a5a5", "stop line"),
-}
-HIDDEN_RGBA = (0.22, 0.25, 0.36, 0.45)  # shade of obs_ogm == 2 cells
-HIDDEN_EDGE = "#2b2f45"  # their outline
-VISIBLE_COLOUR = "#1f5fbf"
-HIDDEN_COLOUR = "#d0202a"
-HIDDEN_FILL = (0.82, 0.13, 0.16, 0.22)  # inside a hidden agent's dashed outline
-EGO_COLOUR = "#000000"
+#: The method whose samples are drawn (the first sampled method whose name starts with it).
 SAMPLE_METHOD = "BiVO"
-#: Plan colours and line styles by method name (other methods cycle through EXTRA_COLOURS).
-PLAN_STYLE: dict[str, tuple[str, str]] = {
-    "Oracle": ("#000000", "-"),
-    "Occlusion agnostic": ("#8a8a8a", "--"),
-    "BiVO": ("#1b9e77", "-"),
-    "Trajectory CVAE": ("#d95f02", "-."),
-    "DriverSensor": ("#a6761d", ":"),
-}
-EXTRA_COLOURS = ("#e7298a", "#66a61e", "#e6ab02", "#7570b3")
-SAMPLE_COLOUR = "#1b9e77"
-FUSED_CMAP = "Purples"
+#: What a figure can draw (``layers=`` of :func:`draw_view`, ``--layers`` of bivo render).
+LAYERS = P.FRAME_LAYERS
 #: Single-frame figure: inches (width, height); the map is a square on the left.
 FRAME_FIGSIZE_IN = (11.4, 8.0)
 #: Strip figure: inches per panel, inches for the legend column, height.
 STRIP_PANEL_IN, STRIP_LEGEND_IN, STRIP_HEIGHT_IN = 4.4, 3.2, 5.0
+#: Pixels per inch of PNG figures and of GIF images (text at bivo.plot.FONT_PT is 11 px or more).
+PNG_DPI, GIF_DPI = 100, 100
 
 
 @dataclass
@@ -96,7 +62,8 @@ class FrameView:
     ``lanes_mask`` [L, P] centrelines. ``goal`` [7] the true ego state at t+T (None: the ego
     future is incomplete, no plans). ``plans``: method name -> chosen states [11, 7];
     ``hindsight``: its hindsight cost; ``samples``: method name -> (xy [S, 11, 2], mask [S, 11])
-    after the start filter, at most ``max_plot_samples`` of ``samples_total[name]``.
+    after the start filter, at most ``max_plot_samples`` of ``samples_total[name]``;
+    ``sample_token`` the nuScenes sample of the keyframe.
     """
 
     frame: int
@@ -121,12 +88,18 @@ class FrameView:
     hindsight: dict[str, float] = field(default_factory=dict)
     samples: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     samples_total: dict[str, int] = field(default_factory=dict)
+    sample_token: str = ""
 
     @property
     def title(self) -> str:
-        """'scene-0014, frame 765 (keyframe 6/40, 2.5 s into the scene)'."""
-        return (f"{self.scene_name}, frame {self.frame} (keyframe {self.frame_in_scene + 1}/{self.scene_frames}, "
-                f"{self.time_s:.1f} s into the scene)")
+        """'scene-0014, keyframe 13/40 (6.0 s), frame row 772' and the sample token on a second line."""
+        return P.frame_title(self.scene_name, self.frame_in_scene, self.scene_frames, self.frame, self.time_s,
+                             self.sample_token or None)
+
+    @property
+    def short_title(self) -> str:
+        """The title without the sample token (for the panels of a strip)."""
+        return P.frame_title(self.scene_name, self.frame_in_scene, self.scene_frames, self.frame, self.time_s)
 
     @property
     def n_hidden(self) -> int:
@@ -171,6 +144,7 @@ def frame_views(
     frame_scene = cache.frames["scene"][:]
     channels = list(cache.attrs.get("road_channels", []))
     names = cache.scene_names
+    tokens = cache.frames["sample_token"]
     views: dict[int, FrameView] = {}
     torch.manual_seed(seed)
     for s in sorted({int(frame_scene[f]) for f in frames}):
@@ -190,7 +164,7 @@ def frame_views(
                 agents_state=it["agents_state"], agents_size=it["agents_size"],
                 agents_visible=np.asarray(it["agents_visible"], bool), agents_xy=it["agents_xy"],
                 agents_mask=it["agents_mask"], lanes=it["lanes"], lanes_mask=np.asarray(it["lanes_mask"], bool),
-                goal=it["goal"] if full else None,
+                goal=it["goal"] if full else None, sample_token=str(tokens[f]),
             )
         plannable = [f for f in wanted if views[f].goal is not None]
         for c0 in range(0, len(plannable), max(1, batch_size)):
@@ -254,193 +228,47 @@ def pick_frame(frames_csv: str | Path, tol: float = 1e-6) -> tuple[int, str]:
 # Drawing
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plan_style(names: Sequence[str]) -> dict[str, tuple[str, str]]:
-    """Colour and line style of each method's plan."""
-    out, k = {}, 0
-    for n in names:
-        if n in PLAN_STYLE:
-            out[n] = PLAN_STYLE[n]
-        else:
-            out[n] = (EXTRA_COLOURS[k % len(EXTRA_COLOURS)], "-")
-            k += 1
-    return out
-
-
-def road_rgb(road: np.ndarray, channels: Sequence[str]) -> tuple[np.ndarray, list[str]]:
-    """The road raster [C, H, W] as an RGB image [H, W, 3] (white off-road) and the layer names drawn."""
-    from matplotlib.colors import to_rgb
-
-    h, w = road.shape[-2:]
-    img = np.ones((h, w, 3))
-    drawn: list[str] = []
-    for name, (colour, label) in ROAD_STYLE.items():
-        if name not in channels:
-            continue
-        m = np.asarray(road[channels.index(name)]) > 0
-        if m.any():
-            img[m] = to_rgb(colour)
-            if label not in drawn:
-                drawn.append(label)
-    return img, drawn
-
-
-def hidden_rgba(obs_ogm: np.ndarray) -> np.ndarray:
-    """[H, W, 4]: :data:`HIDDEN_RGBA` on cells with ``obs_ogm == 2``, transparent elsewhere."""
-    out = np.zeros((*obs_ogm.shape, 4))
-    out[np.asarray(obs_ogm) == 2] = HIDDEN_RGBA
-    return out
-
-
-def hidden_outline(obs_ogm: np.ndarray, grid: GridSpec) -> list[np.ndarray]:
-    """Segments [2, 2] (ego-frame metres) along the cell edges between hidden and other cells."""
-    hid = np.asarray(obs_ogm) == 2
-    res, x0, y1 = grid.resolution_m, grid.x_min, grid.y_max
-    segs = []
-    r, c = np.nonzero(hid[:-1] != hid[1:])  # edge below row r
-    y = y1 - (r + 1) * res
-    segs += [np.array([[x0 + cc * res, yy], [x0 + (cc + 1) * res, yy]]) for cc, yy in zip(c, y, strict=True)]
-    r, c = np.nonzero(hid[:, :-1] != hid[:, 1:])  # edge right of column c
-    x = x0 + (c + 1) * res
-    segs += [np.array([[xx, y1 - rr * res], [xx, y1 - (rr + 1) * res]]) for rr, xx in zip(r, x, strict=True)]
-    return segs
-
-
-def fused_rgba(fused: np.ndarray, obs_ogm: np.ndarray, max_alpha: float = 0.8) -> np.ndarray:
-    """[H, W, 4]: M_ego on the hidden cells: colour :data:`FUSED_CMAP` (p), opacity ``max_alpha * p``.
-
-    p = P(occupied): cells the drivers' evidence clears (p near 0) stay transparent, showing the
-    hidden-space shade; "no evidence" (0.5) is half strength; occupied evidence is the darkest.
-    """
-    import matplotlib
-
-    p = np.clip(np.asarray(fused, np.float64), 0.0, 1.0)
-    out = matplotlib.colormaps[FUSED_CMAP](0.25 + 0.75 * p)
-    out[..., 3] = np.where(np.asarray(obs_ogm) == 2, max_alpha * p, 0.0)
-    return out
-
-
-def draw_view(ax: Any, view: FrameView, grid: GridSpec, ego_size_m: tuple[float, float] = (1.73, 4.084),
-              sample_method: str = SAMPLE_METHOD, legend_costs: bool = True) -> dict[str, Any]:
-    """Draw ``view`` into the matplotlib axes ``ax`` (data coordinates = ego-frame metres).
-
-    Returns the legend handles of the scene (``handles``) and of the plans (``plan_handles``,
-    labelled with their hindsight costs when ``legend_costs``), the road layers drawn
-    (``road_layers``), the M_ego image or None (``fused_image``), and the scale bar artist
-    (``scale_bar``).
-    """
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch, Polygon
-    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
-
-    extent = (grid.x_min, grid.x_max, grid.y_min, grid.y_max)
-    img, layers = road_rgb(view.road, view.road_channels)
-    ax.imshow(img, extent=extent, origin="upper", interpolation="nearest", zorder=0)
-    for line, ok in zip(view.lanes, view.lanes_mask, strict=True):
-        if ok.sum() >= 2:
-            ax.plot(line[ok, 0], line[ok, 1], color="#ffffff", lw=0.8, ls=(0, (2, 2)), zorder=1)
-    ax.imshow(hidden_rgba(view.obs_ogm), extent=extent, origin="upper", interpolation="nearest", zorder=2)
-    from matplotlib.collections import LineCollection
-
-    ax.add_collection(LineCollection(hidden_outline(view.obs_ogm, grid), colors=HIDDEN_EDGE, linewidths=0.6,
-                                     zorder=3.5))
-    fused_image = None
-    if view.fused is not None:
-        fused_image = ax.imshow(fused_rgba(view.fused, view.obs_ogm), extent=extent, origin="upper",
-                                interpolation="nearest", zorder=3)
-    st, size = np.asarray(view.agents_state), np.asarray(view.agents_size)
-    vis, xy, mask = view.agents_visible, np.asarray(view.agents_xy), np.asarray(view.agents_mask)
-    for a in range(len(st)):
-        corners = box_corners(st[a, :2], st[a, 2], size[a, 0], size[a, 1])
-        m = mask[a]
-        if vis[a]:
-            ax.add_patch(Polygon(corners, closed=True, fc=VISIBLE_COLOUR, ec="#0f2f60", lw=0.6, alpha=0.9, zorder=5))
-            if m[1:].any():
-                ax.plot(xy[a, m, 0], xy[a, m, 1], color=VISIBLE_COLOUR, lw=0.9, alpha=0.7, zorder=4)
-        else:
-            ax.add_patch(Polygon(corners, closed=True, fc=HIDDEN_FILL, ec=HIDDEN_COLOUR, lw=1.5,
-                                 ls=(0, (3, 1.5)), zorder=6))
-            if m[1:].any():
-                ax.plot(xy[a, m, 0], xy[a, m, 1], color=HIDDEN_COLOUR, lw=1.1, ls=(0, (3, 2)), alpha=0.9, zorder=6)
-    sample_label = None
+def sample_key(view: FrameView, sample_method: str = SAMPLE_METHOD) -> str | None:
+    """The method of ``view.samples`` drawn: ``sample_method``, else the first whose name starts with it."""
     if sample_method in view.samples:
-        sx, sm = view.samples[sample_method]
-        segs = [sx[k, sm[k]] for k in range(len(sx)) if sm[k].sum() >= 2]
-        if segs:
-            ax.add_collection(LineCollection(segs, colors=SAMPLE_COLOUR, linewidths=0.6, alpha=0.35, zorder=7))
-        starts = np.array([sx[k, sm[k]][0] for k in range(len(sx)) if sm[k].any()]).reshape(-1, 2)
-        ax.scatter(starts[:, 0], starts[:, 1], s=5, color=SAMPLE_COLOUR, edgecolors="none", alpha=0.8, zorder=7)
-        total = view.samples_total.get(sample_method, len(sx))
-        sample_label = f"{sample_method} samples ({len(sx)} of {total} shown)" if legend_costs else \
-            f"{sample_method} samples"
-    ego = box_corners(np.zeros(2), 0.0, ego_size_m[0], ego_size_m[1])
-    ax.add_patch(Polygon(ego, closed=True, fc="white", ec=EGO_COLOUR, lw=1.6, zorder=9))
-    ax.plot([0.1 * ego_size_m[1], 0.5 * ego_size_m[1]], [0, 0], color=EGO_COLOUR, lw=1.6, zorder=9)
-    styles = plan_style(list(view.plans))
-    plan_handles = []
-    for i, (name, p) in enumerate(view.plans.items()):
-        colour, ls = styles[name]
-        ax.plot(p[:, 0], p[:, 1], color=colour, ls=ls, lw=2.6 - 0.3 * min(i, 4), zorder=10 + i,
-                solid_capstyle="round", dash_capstyle="round")
-        ax.plot(p[-1, 0], p[-1, 1], marker="o", ms=4, color=colour, zorder=10 + i)
-        label, cost = name, view.hindsight.get(name)
-        if legend_costs and cost is not None:
-            label += f": {cost:.2f}"
-            same = next((o for o in list(view.plans)[:i] if np.allclose(view.plans[o][:, :2], p[:, :2], atol=1e-6)),
-                        None)
-            if same is not None:
-                label += f" (same plan as {same})"
-        plan_handles.append(Line2D([], [], color=colour, ls=ls, lw=2.4, label=label))
-    if view.goal is not None:
-        ax.plot(view.goal[0], view.goal[1], marker="*", color="gold", mec="k", ms=13, ls="none", zorder=20)
-    bar = AnchoredSizeBar(ax.transData, 10.0, "10 m", loc="lower left", pad=0.4, borderpad=0.6, sep=3,
-                          frameon=True, size_vertical=0.6, color="k", fontproperties={"size": 8})
-    bar.patch.set_alpha(0.85)
-    ax.add_artist(bar)
-    ax.set_xlim(grid.x_min, grid.x_max)
-    ax.set_ylim(grid.y_min, grid.y_max)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m, ego frame at t)", fontsize=8)
-    ax.set_ylabel("y (m)", fontsize=8)
-    ax.tick_params(labelsize=7)
-    handles = []
-    for colour, label in ROAD_STYLE.values():
-        if label in layers and label not in [h.get_label() for h in handles]:
-            handles.append(Patch(fc=colour, ec="#999999", lw=0.5, label=label))
-    handles += [
-        Patch(fc=HIDDEN_RGBA, ec=HIDDEN_EDGE, lw=0.6, label="hidden space (obs_ogm = occluded)"),
-        Patch(fc="white", ec=EGO_COLOUR, lw=1.6, label="ego (at t)"),
-        Patch(fc=VISIBLE_COLOUR, ec="#0f2f60", label="visible agent + true future"),
-        Patch(fc=HIDDEN_FILL, ec=HIDDEN_COLOUR, ls="--", lw=1.5, label="hidden agent (truth) + true future"),
-    ]
-    if sample_label:
-        handles.append(Line2D([], [], color=SAMPLE_COLOUR, lw=0.8, alpha=0.6, marker=".", ms=6, label=sample_label))
-    if view.goal is not None:
-        handles.append(Line2D([], [], marker="*", color="gold", mec="k", ms=11, ls="none",
-                              label="goal (true ego state at t+5 s)"))
-    return {"handles": handles, "plan_handles": plan_handles, "road_layers": layers, "fused_image": fused_image,
-            "scale_bar": bar}
+        return sample_method
+    return next((k for k in view.samples if k.startswith(sample_method)), None)
 
 
-def _fused_colourbar(fig: Any, cax: Any,
-                     label: str = "M_ego P(occupied), hidden cells\n(0: cleared by drivers, 0.5: no evidence)") -> None:
-    """A colour bar of :func:`fused_rgba`'s colours and opacities (over white)."""
-    from matplotlib.cm import ScalarMappable
-    from matplotlib.colors import ListedColormap, Normalize
+def draw_view(ax: Any, view: FrameView, grid: GridSpec, ego_size_m: tuple[float, float] = P.EGO_SIZE_M,
+              sample_method: str = SAMPLE_METHOD, legend_costs: bool = True, layers: Collection[str] = LAYERS,
+              plans: Collection[str] | None = None, title: str | None = None) -> dict[str, Any]:
+    """Draw ``view`` into the axes ``ax`` (data coordinates = ego-frame metres) with :func:`bivo.plot.draw_frame`.
 
-    p = np.linspace(0, 1, 256)
-    cmap = ListedColormap(fused_rgba(p[None], np.full((1, 256), 2))[0])
-    cb = fig.colorbar(ScalarMappable(Normalize(0, 1), cmap), cax=cax)
-    cb.set_label(label, fontsize=7)
-    cb.ax.tick_params(labelsize=7)
+    ``layers``: which of :data:`LAYERS` to draw (the ego and the scale bar always are);
+    ``plans``: the methods whose plans are drawn (None: all). Returns draw_frame's dict: the
+    legend handles of the scene (``handles``) and of the plans (``plan_handles``, labelled with
+    their hindsight costs when ``legend_costs``), the road layers drawn (``road_layers``), the
+    M_ego image or None (``fused_image``) and the scale bar (``scale_bar``).
+    """
+    layers = set(layers)
+    unknown = layers - set(LAYERS)
+    if unknown:
+        raise ValueError(f"unknown layers {sorted(unknown)}; known: {', '.join(LAYERS)}")
+    key = sample_key(view, sample_method) if "samples" in layers else None
+    sx = sm = None
+    label = "samples"
+    if key is not None:
+        sx, sm = view.samples[key]
+        total = view.samples_total.get(key, len(sx))
+        label = f"{key} samples ({len(sx)} of {total} shown)" if legend_costs else f"{key} samples"
+    shown = {n: p for n, p in view.plans.items() if plans is None or n in plans} if "plans" in layers else {}
+    agents = "agents" in layers
+    return P.draw_frame(
+        ax, grid, road=view.road if "road" in layers else None, road_channels=view.road_channels,
+        obs_ogm=view.obs_ogm if {"hidden", "fused"} & layers else None, hidden="hidden" in layers,
+        fused=view.fused if "fused" in layers else None,
+        agents_state=view.agents_state if agents else None, agents_size=view.agents_size,
+        agents_visible=view.agents_visible, agents_xy=view.agents_xy, agents_mask=view.agents_mask,
+        lanes=view.lanes if "lanes" in layers else None, lanes_mask=view.lanes_mask,
+        samples_xy=sx, samples_mask=sm, samples_label=label,
+        plans=shown, plan_costs=view.hindsight if legend_costs else None,
+        goal=view.goal if "goal" in layers else None, ego_size_m=ego_size_m, title=title)
 
 
 def frame_size_px(dpi: int) -> tuple[int, int]:
@@ -453,99 +281,110 @@ def strip_size_px(panels: int, dpi: int) -> tuple[int, int]:
     return round((panels * STRIP_PANEL_IN + STRIP_LEGEND_IN) * dpi), round(STRIP_HEIGHT_IN * dpi)
 
 
-def frame_figure(view: FrameView, grid: GridSpec, dpi: int = 100, ego_size_m: tuple[float, float] = (1.73, 4.084),
-                 sample_method: str = SAMPLE_METHOD) -> tuple[Any, Any, dict[str, Any]]:
-    """A single-frame figure of :func:`frame_size_px` pixels: (figure, map axes, :func:`draw_view`'s dict)."""
-    plt = _plt()
+def frame_figure(view: FrameView, grid: GridSpec, dpi: int = PNG_DPI, ego_size_m: tuple[float, float] = P.EGO_SIZE_M,
+                 sample_method: str = SAMPLE_METHOD, layers: Collection[str] = LAYERS,
+                 plans: Collection[str] | None = None) -> tuple[Any, Any, dict[str, Any]]:
+    """A single-frame figure of :func:`frame_size_px` pixels: (figure, map axes, :func:`draw_view`'s dict).
+
+    The map is a square on the left, titled with the frame's id (:attr:`FrameView.title`); the
+    M_ego colour bar (when drawn), the scene's legend and the plans' legend (hindsight costs)
+    are in the column on its right.
+    """
     w_in, h_in = FRAME_FIGSIZE_IN
-    fig = plt.figure(figsize=FRAME_FIGSIZE_IN, dpi=dpi)
+    fig = P.plt().figure(figsize=FRAME_FIGSIZE_IN, dpi=dpi)
     side = 0.86 * h_in  # the map is a square of this many inches
-    ax = fig.add_axes((0.07, 0.075, side / w_in, side / h_in))
-    info = draw_view(ax, view, grid, ego_size_m, sample_method)
-    ax.set_title(view.title + ("" if view.goal is not None else "\nno plans: the ego future is incomplete"),
-                 fontsize=9)
+    ax = fig.add_axes((0.07, 0.07, side / w_in, side / h_in))
+    no_plans = view.goal is None and "plans" in set(layers)
+    title = view.title + ("  (no plans: the ego future is incomplete)" if no_plans else "")
+    info = draw_view(ax, view, grid, ego_size_m, sample_method, layers=layers, plans=plans, title=title)
     x0 = 0.07 + side / w_in + 0.035
-    top = 0.935
+    top = 0.93
     if info["fused_image"] is not None:
-        _fused_colourbar(fig, fig.add_axes((x0, top - 0.24, 0.018, 0.24)))
-        top -= 0.31
-    fig.legend(handles=info["handles"], loc="upper left", bbox_to_anchor=(x0 - 0.01, top), fontsize=7,
-               frameon=False, borderaxespad=0.0, handlelength=2.6)
+        P.fused_colourbar(fig, fig.add_axes((x0, top - 0.22, 0.018, 0.22)))
+        top -= 0.29
+    kw = {"fontsize": P.FONT_PT["legend"], "frameon": False, "borderaxespad": 0.0, "handlelength": 2.4}
+    fig.legend(handles=info["handles"], loc="upper left", bbox_to_anchor=(x0 - 0.01, top), **kw)
     if info["plan_handles"]:
-        fig.legend(handles=info["plan_handles"], loc="lower left", bbox_to_anchor=(x0 - 0.01, 0.075), fontsize=7,
-                   frameon=False, borderaxespad=0.0, handlelength=2.6, title="chosen plans: hindsight cost",
-                   title_fontsize=7, alignment="left")
+        fig.legend(handles=info["plan_handles"], loc="lower left", bbox_to_anchor=(x0 - 0.01, 0.07),
+                   title="chosen plans: hindsight cost", title_fontsize=P.FONT_PT["legend"], alignment="left", **kw)
     return fig, ax, info
 
 
-def _atomic_save(path: Path, save) -> Path:
-    """Calls ``save(tmp)`` for a temporary sibling of ``path``, then renames it to ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        save(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+def write_frame_png(path: str | Path, view: FrameView, grid: GridSpec, dpi: int = PNG_DPI,
+                    ego_size_m: tuple[float, float] = P.EGO_SIZE_M, layers: Collection[str] = LAYERS,
+                    plans: Collection[str] | None = None) -> Path:
+    """One frame as a PNG of :func:`frame_size_px` pixels (written atomically); ``layers`` / ``plans`` as draw_view."""
+    fig, _, _ = frame_figure(view, grid, dpi, ego_size_m, layers=layers, plans=plans)
+    return P.save_figure(fig, path, dpi)
 
 
-def write_frame_png(path: str | Path, view: FrameView, grid: GridSpec, dpi: int = 100,
-                    ego_size_m: tuple[float, float] = (1.73, 4.084)) -> Path:
-    """One frame as a PNG of :func:`frame_size_px` pixels (written atomically)."""
-    plt = _plt()
-    fig, _, _ = frame_figure(view, grid, dpi, ego_size_m)
-    try:
-        return _atomic_save(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
-    finally:
-        plt.close(fig)
+def write_strip_png(path: str | Path, views: Sequence[FrameView], grid: GridSpec, dpi: int = PNG_DPI,
+                    ego_size_m: tuple[float, float] = P.EGO_SIZE_M, layers: Collection[str] = LAYERS,
+                    plans: Collection[str] | None = None) -> Path:
+    """Frames side by side (time left to right) with one legend, :func:`strip_size_px` pixels (atomic).
 
-
-def write_strip_png(path: str | Path, views: Sequence[FrameView], grid: GridSpec, dpi: int = 100,
-                    ego_size_m: tuple[float, float] = (1.73, 4.084)) -> Path:
-    """Frames side by side (time left to right) with one legend, :func:`strip_size_px` pixels (atomic)."""
+    Each panel's title is its frame id (:attr:`FrameView.short_title`) and the hindsight costs
+    of Oracle, Occlusion agnostic and BiVO.
+    """
     if not views:
         raise ValueError("a strip needs at least one frame")
-    plt = _plt()
     n = len(views)
     w_in = n * STRIP_PANEL_IN + STRIP_LEGEND_IN
-    fig = plt.figure(figsize=(w_in, STRIP_HEIGHT_IN), dpi=dpi)
+    fig = P.plt().figure(figsize=(w_in, STRIP_HEIGHT_IN), dpi=dpi)
     side = min(STRIP_PANEL_IN - 0.55, STRIP_HEIGHT_IN - 1.15)
     handles: dict[str, Any] = {}
     plan_handles: dict[str, Any] = {}
     fused = False
     for k, v in enumerate(views):
-        ax = fig.add_axes(((0.5 + k * STRIP_PANEL_IN) / w_in, 0.55 / STRIP_HEIGHT_IN, side / w_in,
+        ax = fig.add_axes(((0.5 + k * STRIP_PANEL_IN) / w_in, 0.5 / STRIP_HEIGHT_IN, side / w_in,
                            side / STRIP_HEIGHT_IN))
-        info = draw_view(ax, v, grid, ego_size_m, legend_costs=False)
-        costs = ", ".join(f"{m}: {c:.2f}" for m, c in v.hindsight.items() if m in ("Oracle", "Occlusion agnostic",
-                                                                                   SAMPLE_METHOD))
-        ax.set_title(f"frame {v.frame} ({v.time_s:.1f} s)\n" + (f"hindsight {costs}" if costs else "no plans"),
-                     fontsize=7)
+        info = draw_view(ax, v, grid, ego_size_m, legend_costs=False, layers=layers, plans=plans)
+        costs = ", ".join(f"{m} {c:.2f}" for m, c in v.hindsight.items()
+                          if m in ("Oracle", "Occlusion agnostic", SAMPLE_METHOD) and (plans is None or m in plans))
+        ax.set_title(v.short_title + "\n" + (f"hindsight: {costs}" if costs else "no plans"),
+                     fontsize=P.FONT_PT["tick"])
+        if k:
+            ax.set_ylabel("")
         for h in info["handles"]:
             handles.setdefault(h.get_label(), h)
         for h in info["plan_handles"]:
             plan_handles.setdefault(h.get_label(), h)
         fused |= info["fused_image"] is not None
-    fig.suptitle(f"{views[0].scene_name}: {n} keyframes", fontsize=10)
+    fig.suptitle(f"{views[0].scene_name}: {n} keyframes", fontsize=P.FONT_PT["title"])
     x0 = (0.5 + n * STRIP_PANEL_IN - 0.2) / w_in
-    top = 0.93
+    top = 0.9
     if fused:
-        _fused_colourbar(fig, fig.add_axes((x0 + 0.01, top - 0.2, 0.15 / w_in, 0.2)), "M_ego\nP(occupied)")
+        P.fused_colourbar(fig, fig.add_axes((x0 + 0.01, top - 0.2, 0.15 / w_in, 0.2)), "M_ego\nP(occupied)")
         top -= 0.25
-    road = [h for lab, h in handles.items() if lab in {v[1] for v in ROAD_STYLE.values()}]
-    rest = [h for lab, h in handles.items() if lab not in {v[1] for v in ROAD_STYLE.values()}]
-    fig.legend(handles=road + rest + list(plan_handles.values()), loc="upper left", bbox_to_anchor=(x0, top),
-               fontsize=6.5, frameon=False, borderaxespad=0.0)
-    try:
-        return _atomic_save(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
-    finally:
-        plt.close(fig)
+    road = {lab for _, lab in P.ROAD_STYLE.values()}
+    ordered = [h for lab, h in handles.items() if lab in road] + [h for lab, h in handles.items() if lab not in road]
+    fig.legend(handles=ordered + list(plan_handles.values()), loc="upper left", bbox_to_anchor=(x0, top),
+               fontsize=P.FONT_PT["legend"], frameon=False, borderaxespad=0.0)
+    return P.save_figure(fig, path, dpi)
 
 
-def write_gif(path: str | Path, views: Sequence[FrameView], grid: GridSpec, dpi: int = 60, fps: float = 2.0,
-              ego_size_m: tuple[float, float] = (1.73, 4.084)) -> Path:
+def gif_images(views: Sequence[FrameView], grid: GridSpec, dpi: int = GIF_DPI,
+               ego_size_m: tuple[float, float] = P.EGO_SIZE_M, layers: Collection[str] = LAYERS,
+               plans: Collection[str] | None = None) -> list[Any]:
+    """One palette image (Pillow, mode P) per view: its :func:`frame_figure` at ``dpi``."""
+    from PIL import Image
+
+    plt = P.plt()
+    images = []
+    for v in views:
+        fig, _, _ = frame_figure(v, grid, dpi, ego_size_m, layers=layers, plans=plans)
+        try:
+            fig.canvas.draw()
+            rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+            images.append(Image.fromarray(rgb).convert("P", palette=Image.Palette.ADAPTIVE, colors=255))
+        finally:
+            plt.close(fig)
+    return images
+
+
+def write_gif(path: str | Path, views: Sequence[FrameView], grid: GridSpec, dpi: int = GIF_DPI, fps: float = 2.0,
+              ego_size_m: tuple[float, float] = P.EGO_SIZE_M, layers: Collection[str] = LAYERS,
+              plans: Collection[str] | None = None) -> Path:
     """The frames as an animated GIF (one figure of :func:`frame_size_px` pixels per frame, looping; atomic).
 
     ``fps`` frames per second (2: the keyframe rate, real time). Frames are quantised to an
@@ -553,21 +392,10 @@ def write_gif(path: str | Path, views: Sequence[FrameView], grid: GridSpec, dpi:
     """
     if not views:
         raise ValueError("an animation needs at least one frame")
-    from PIL import Image
-
-    plt = _plt()
-    images = []
-    for v in views:
-        fig, _, _ = frame_figure(v, grid, dpi, ego_size_m)
-        try:
-            fig.canvas.draw()
-            rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
-            images.append(Image.fromarray(rgb).convert("P", palette=Image.Palette.ADAPTIVE, colors=255))
-        finally:
-            plt.close(fig)
+    images = gif_images(views, grid, dpi, ego_size_m, layers, plans)
 
     def save(tmp: Path) -> None:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps),
                        loop=0)
 
-    return _atomic_save(Path(path), save)
+    return P.atomic_save(path, save)

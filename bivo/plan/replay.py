@@ -579,6 +579,9 @@ def run_open_loop(
                 "agents_size": it["agents_size"],
                 "agents_visible": it["agents_visible"],
                 "goal": it["goal"],
+                "lanes": it["lanes"],
+                "lanes_mask": it["lanes_mask"],
+                "fused": it["fused"],
                 "plans": {m.name: per[m.name]["res"].traj[j].double().cpu().numpy() for m in methods},
                 "hindsight": {m.name: float(hs_all[mi, j]) for mi, m in enumerate(methods)},
                 "samples": {},
@@ -1021,9 +1024,8 @@ def evaluate(
     if config.figures:
         for s, data in sorted(ol.figure_frames.items()):
             path = path_under(out, "figures", safe_name(f"critical_{cache.scene_names[s]}") + ".png")
-            title = f"{cache.scene_names[s]}, frame {data['frame']} (hindsight cost in the legend)"
             ego_size = tuple(cache.attrs["config"].get("ego_size_m", (1.73, 4.084)))
-            report.plot_critical_frame(path, data, cache.ego_grid, title=title, ego_size_m=ego_size)
+            report.plot_critical_frame(path, data, cache, ego_size_m=ego_size)
             figures.append(str(path))
     results["figures"] = figures
     results = _json_safe(results)

@@ -1,11 +1,9 @@
 """Table II as text and CSV, the per-frame CSV, and a figure per critical scene.
 
-The figure (:func:`plot_critical_frame`) shows one frame in the ego frame at t: the drivable
-area (``road`` channel 0), occluded space (``obs_ogm == 2``) shaded, visible agents (blue) and
-hidden agents (red, their true futures dashed), the samples of sampled methods (thin lines in
-the method's colour, a dot at each start), each method's chosen plan (thick lines, legend with its hindsight cost),
-the ego (black box), the goal (star) and a 10 m scale bar. matplotlib is imported when a
-figure is drawn (Agg backend), not at import time.
+The figure (:func:`plot_critical_frame`) is `bivo render`'s single-frame figure
+(:func:`bivo.plan.render.frame_figure`) of the frame the replay picked, with the plans and
+samples the evaluation itself computed. matplotlib is imported when a figure is drawn (Agg
+backend), not at import time.
 """
 
 from __future__ import annotations
@@ -17,8 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from bivo.data.geometry import box_corners
-from bivo.data.grid import GridSpec
 from bivo.plan.cost import TERMS
 
 TABLE_COLUMNS = (
@@ -144,71 +140,37 @@ def write_frames_csv(path: str | Path, open_loop: Any, methods: list[str], scene
                 ])
 
 
-COLOURS = ("#000000", "#888888", "#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#66a61e", "#e6ab02", "#a6761d")
+def critical_frame_view(data: dict[str, Any], cache: Any) -> Any:
+    """The :class:`bivo.plan.render.FrameView` of one ``OpenLoopResult.figure_frames`` entry of ``cache``."""
+    from bivo.plan.render import FrameView
+
+    frame, scene = int(data["frame"]), int(data["scene"])
+    span = cache.scene_frames(scene)
+    ts = cache.frames["timestamp_us"]
+    lanes = data.get("lanes")
+    return FrameView(
+        frame=frame, scene=scene, scene_name=str(cache.scene_names[scene]), frame_in_scene=frame - span.start,
+        scene_frames=len(span), time_s=float((int(ts[frame]) - int(ts[span.start])) / 1e6),
+        road=np.asarray(data["road"]), road_channels=list(cache.attrs.get("road_channels", [])),
+        obs_ogm=np.asarray(data["obs_ogm"]), fused=None if data.get("fused") is None else np.asarray(data["fused"]),
+        agents_state=np.asarray(data["agents_state"]), agents_size=np.asarray(data["agents_size"]),
+        agents_visible=np.asarray(data["agents_visible"], bool), agents_xy=np.asarray(data["agents_xy"]),
+        agents_mask=np.asarray(data["agents_mask"], bool),
+        lanes=np.zeros((0, 2, 3)) if lanes is None else np.asarray(lanes),
+        lanes_mask=np.zeros((0, 2), bool) if lanes is None else np.asarray(data["lanes_mask"], bool),
+        goal=np.asarray(data["goal"]), plans={n: np.asarray(p) for n, p in data["plans"].items()},
+        hindsight=dict(data.get("hindsight", {})), samples=dict(data.get("samples", {})),
+        sample_token=str(cache.frames["sample_token"][frame]),
+    )
 
 
-def plot_critical_frame(path: str | Path, data: dict[str, Any], grid: GridSpec, title: str = "",
-                        ego_size_m: tuple[float, float] = (1.73, 4.084)) -> Path:
-    """Draw one frame (the data of ``OpenLoopResult.figure_frames``) to a PNG; see the module docstring."""
-    import matplotlib
+def plot_critical_frame(path: str | Path, data: dict[str, Any], cache: Any,
+                        ego_size_m: tuple[float, float] = (1.73, 4.084), dpi: int = 100) -> Path:
+    """Draw one frame (the data of ``OpenLoopResult.figure_frames``) of ``cache`` to a PNG, atomically.
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Polygon
+    The figure is :func:`bivo.plan.render.write_frame_png`'s: titled with the frame's id, the
+    legend with each plan's hindsight cost.
+    """
+    from bivo.plan.render import write_frame_png
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    extent = (grid.x_min, grid.x_max, grid.y_min, grid.y_max)
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
-    road = np.asarray(data["road"])[0] > 0
-    ax.imshow(np.where(road, 0.92, 1.0), cmap="gray", vmin=0, vmax=1, extent=extent, origin="upper",
-              interpolation="nearest")
-    occ = np.asarray(data["obs_ogm"]) == 2
-    shade = np.zeros((*occ.shape, 4))
-    shade[occ] = (0.35, 0.35, 0.45, 0.35)
-    ax.imshow(shade, extent=extent, origin="upper", interpolation="nearest")
-    st, size = np.asarray(data["agents_state"]), np.asarray(data["agents_size"])
-    vis = np.asarray(data["agents_visible"])
-    xy, mask = np.asarray(data["agents_xy"]), np.asarray(data["agents_mask"])
-    for a in range(len(st)):
-        corners = box_corners(st[a, :2], st[a, 2], size[a, 0], size[a, 1])
-        colour = "#1f5fbf" if vis[a] else "#c0282d"
-        ax.add_patch(Polygon(corners, closed=True, fc=colour, ec="none", alpha=0.8 if vis[a] else 0.6))
-        m = mask[a]
-        if m[1:].any():
-            ax.plot(xy[a, m, 0], xy[a, m, 1], color=colour, lw=0.8, ls="-" if vis[a] else "--", alpha=0.8)
-    ego = box_corners(np.zeros(2), 0.0, ego_size_m[0], ego_size_m[1])
-    ax.add_patch(Polygon(ego, closed=True, fc="k", ec="none"))
-    names = list(data["plans"])
-    colour_of = {n: COLOURS[i % len(COLOURS)] for i, n in enumerate(names)}
-    for n, (sx, sm) in data.get("samples", {}).items():
-        for k in range(len(sx)):
-            ok = np.asarray(sm[k])
-            if ok.any():
-                c = colour_of.get(n, "m")
-                ax.plot(sx[k, ok, 0], sx[k, ok, 1], color=c, lw=0.5, alpha=0.4)
-                ax.plot(sx[k, ok, 0][:1], sx[k, ok, 1][:1], color=c, marker=".", ms=3, alpha=0.6, ls="none")
-    for i, n in enumerate(names):
-        p = np.asarray(data["plans"][n])
-        hs = data.get("hindsight", {}).get(n)
-        label = f"{n} ({hs:.3f})" if hs is not None else n
-        ax.plot(p[:, 0], p[:, 1], color=colour_of[n], lw=2.2 - 0.15 * i, label=label, marker="o", ms=2.5)
-    goal = np.asarray(data["goal"])
-    ax.plot(goal[0], goal[1], marker="*", color="gold", mec="k", ms=14, ls="none", label="goal (true ego at t+T)")
-    ax.plot([], [], color="#1f5fbf", lw=4, label="visible agent (true future)")
-    ax.plot([], [], color="#c0282d", lw=4, ls="--", label="hidden agent (truth)")
-    # Scale bar: 10 m at the bottom left.
-    x0, y0 = grid.x_min + 3, grid.y_min + 3
-    ax.plot([x0, x0 + 10], [y0, y0], color="k", lw=3)
-    ax.text(x0 + 5, y0 + 1.2, "10 m", ha="center", va="bottom", fontsize=9)
-    ax.set_xlim(grid.x_min, grid.x_max)
-    ax.set_ylim(grid.y_min, grid.y_max)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m, ego frame)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(title or f"frame {data.get('frame')}", fontsize=10)
-    ax.legend(loc="upper right", fontsize=7, framealpha=0.85)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return write_frame_png(path, critical_frame_view(data, cache), cache.ego_grid, dpi, ego_size_m)
