@@ -1,6 +1,7 @@
 """The PNG figures of `bivo evaluate driver-sensor` (matplotlib, Agg backend).
 
-- `examples_figure`: example frames, observed OGM / fused M_ego / truth (ego frame, metres);
+- `examples_figure`: example frames, observed OGM / fused M_ego / truth, drawn with `bivo.plot`'s
+  layers (ego frame at t, metres; every panel titled with its frame's id);
 - `reliability_figure`: fraction truly occupied against mean fused P per bin, near drivers and
   per driver state, with the cells per bin;
 - `states_figure`: Brier score, log-loss, AUC and Brier skill over the base rate per region
@@ -27,9 +28,9 @@ def _plt():
 
 
 def _save(fig, path: Path) -> None:
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    tmp.replace(path)
+    from bivo.plot import save_figure
+
+    save_figure(fig, path, dpi=110, close=False)
 
 
 def reliability_figure(path: Path, reliability: dict[str, list[dict]], base_rates: dict[str, float]) -> None:
@@ -111,26 +112,55 @@ def _err(v: list[float], lo: list[float], hi: list[float]) -> np.ndarray:
     return np.nan_to_num(np.clip(e, 0, None))
 
 
-def examples_figure(path: Path, obs, fused, gt, near, grid, n: int) -> None:
-    """Observed OGM, fused M_ego and truth of the ``n`` frames where drivers add the most evidence."""
-    plt = _plt()
-    from matplotlib.colors import ListedColormap
-
+def example_frames(fused: np.ndarray, near: np.ndarray, n: int) -> np.ndarray:
+    """Indices of the ``n`` frames where the drivers add the most evidence (sum of |M_ego - 0.5| in
+    frames with cells near drivers), best first."""
     score = np.abs(fused - 0.5).sum(axis=(1, 2)) * (near.sum(axis=(1, 2)) > 0)
-    picks = np.argsort(-score, kind="stable")[:n]
-    ext = [grid.x_min, grid.x_max, grid.y_min, grid.y_max]
-    fig, axes = plt.subplots(len(picks), 3, figsize=(10.5, 3.5 * len(picks)), squeeze=False)
-    obs_cmap = ListedColormap(["white", "black", "#9e9e9e"])
-    for row, i in zip(axes, picks):
-        row[0].imshow(obs[i], cmap=obs_cmap, vmin=0, vmax=2, extent=ext, interpolation="nearest")
-        im = row[1].imshow(fused[i], cmap="magma_r", vmin=0, vmax=1, extent=ext, interpolation="nearest")
-        row[2].imshow(gt[i], cmap="gray_r", vmin=0, vmax=1, extent=ext, interpolation="nearest")
-        for ax, title in zip(row, ("observed (grey: occluded)", "fused M_ego, P(occupied)", "truth")):
-            ax.set_title(title, fontsize=9)
-            ax.plot(0, 0, marker=">", color="tab:green", ms=8)
-            ax.set_xlabel("x (m, ego frame)")
-            ax.set_ylabel("y (m)")
-        fig.colorbar(im, ax=row[1], fraction=0.046)
-    fig.tight_layout()
+    return np.argsort(-score, kind="stable")[:n]
+
+
+def examples_figure(path: Path, cache, frames: np.ndarray, obs, fused, gt, near, n: int) -> list[int]:
+    """Observed OGM, fused M_ego and truth of the `example_frames` (rows: frames; returns their cache rows).
+
+    ``frames`` are the cache frame rows of ``obs`` / ``fused`` / ``gt`` / ``near`` [F, H, W].
+    Every panel has the road layers, the ego and the scale bar of `bivo.plot`, and a title with
+    the frame's id; observed: occupied cells blue, hidden space shaded; M_ego: over the hidden
+    cells; truth: occupied cells blue in line of sight, red where hidden (the hidden agents' colour).
+    """
+    from bivo import plot as P
+
+    plt = P.plt()
+    picks = example_frames(fused, near, n)
+    grid = cache.ego_grid
+    channels = list(cache.attrs.get("road_channels", []))
+    rows = [int(frames[i]) for i in picks]
+    fig, axes = plt.subplots(len(picks), 3, figsize=(14.5, 4.9 * len(picks) + 0.6), squeeze=False)
+    fig.subplots_adjust(left=0.05, right=0.93, top=1 - 0.45 / fig.get_figheight(), bottom=0.75 / fig.get_figheight(),
+                        wspace=0.32, hspace=0.3)
+    handles: dict[str, object] = {}
+    for row, i, f in zip(axes, picks, rows, strict=True):
+        s = int(cache.frames["scene"][f])
+        span = cache.scene_frames(s)
+        ts = cache.frames["timestamp_us"]
+        ident = P.frame_title(cache.scene_names[s], f - span.start, len(span), f,
+                              (int(ts[f]) - int(ts[span.start])) / 1e6)
+        road = cache.frames["road"][f]
+        hidden = obs[i] == 2
+        for ax, what in zip(row, ("observed", "fused M_ego, P(occupied) on hidden cells", "truth"), strict=True):
+            info = P.draw_frame(ax, grid, road=road, road_channels=channels, obs_ogm=obs[i],
+                                fused=fused[i] if what.startswith("fused") else None,
+                                title=f"{ident}\n{what}", labels=True)
+            occ = obs[i] == 1 if what != "truth" else gt[i] > 0.5
+            info["handles"] += P.draw_occupied(ax, grid, occ, hidden)
+            for h in info["handles"]:
+                handles.setdefault(h.get_label(), h)
+            ax.title.set_fontsize(P.FONT_PT["label"])
+            if ax is not row[0]:
+                ax.set_ylabel("")
+            if what.startswith("fused"):
+                P.fused_colourbar(fig, ax.inset_axes((1.03, 0.0, 0.04, 1.0)), "P(occupied)")
+    fig.legend(handles=list(handles.values()), loc="lower center", ncol=min(6, len(handles)),
+               fontsize=P.FONT_PT["legend"], frameon=False)
     _save(fig, path)
     plt.close(fig)
+    return rows

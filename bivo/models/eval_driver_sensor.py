@@ -172,7 +172,7 @@ def evaluate_driver_sensor(cache_path: str | Path, out_dir: str | Path, split: s
     names = ("driver_sensor.json", "driver_sensor.csv", "driver_sensor.png", "driver_sensor_reliability.png",
              "driver_sensor_states.png")
     results["files"] = [str(out / n) for n in names]
-    examples_figure(out / names[2], obs, fused, gt, masks["near drivers"], c.ego_grid, n_examples)
+    examples_figure(out / names[2], c, frames, obs, fused, gt, masks["near drivers"], n_examples)
     reliability_figure(out / names[3], results["reliability"], base_rates)
     states_figure(out / names[4], results)
     _write_atomic(out / names[1], _csv(results))
