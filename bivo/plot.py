@@ -516,14 +516,19 @@ def draw_item(item: Mapping[str, Any], grid: GridSpec, road_channels: Sequence[s
 
 def item_figure(item: Mapping[str, Any], grid: GridSpec, road_channels: Sequence[str], dpi: int = 100,
                 **layers: Any) -> Any:
-    """A figure (8 x 6 in) of one dataset item with its legend on the right; the caller saves and closes it."""
-    fig = plt().figure(figsize=(8.0, 6.0), dpi=dpi)
-    ax = fig.add_axes((0.08, 0.08, 0.6, 0.84))
+    """A figure (9.6 x 6 in) of one dataset item, its legend on the right; the caller saves and closes it.
+
+    `layers` go to `draw_frame` through `draw_item` (samples, plans with their costs, a goal...).
+    """
+    w_in, h_in = 9.6, 6.0
+    fig = plt().figure(figsize=(w_in, h_in), dpi=dpi)
+    side = 0.84 * h_in  # the map is a square of this many inches
+    ax = fig.add_axes((0.07, 0.08, side / w_in, side / h_in))
     info = draw_item(item, grid, road_channels, ax=ax, **layers)
-    top = 0.92
+    x0, top = 0.07 + side / w_in + 0.05, 0.92
     if info["fused_image"] is not None:
-        fused_colourbar(fig, fig.add_axes((0.72, top - 0.2, 0.02, 0.2)), "M_ego P(occupied)")
+        fused_colourbar(fig, fig.add_axes((x0, top - 0.2, 0.02, 0.2)), "M_ego P(occupied)")
         top -= 0.27
-    fig.legend(handles=info["handles"] + info["plan_handles"], loc="upper left", bbox_to_anchor=(0.7, top),
-               fontsize=FONT_PT["legend"], frameon=False)
+    fig.legend(handles=info["handles"] + info["plan_handles"], loc="upper left", bbox_to_anchor=(x0 - 0.01, top),
+               fontsize=FONT_PT["legend"], frameon=False, borderaxespad=0.0)
     return fig
