@@ -217,11 +217,16 @@ def _run(args) -> int:
     from .render import render
 
     frame, why = pick_frame(ev / "plan" / "plan_frames.csv")
+    # The README's figure: one frame, few layers (no lane centrelines), three plans (docs/rendering.md).
+    layers = ("road", "hidden", "fused", "agents", "samples", "plans", "goal")
+    plans = ("Oracle", "Occlusion agnostic", "BiVO")
     fig = render(cache, out / "figures" / "render_frame.png", frame=frame, artifacts=arts / f"seed{s0}",
-                 samples=args.samples, seed=args.seed)
+                 samples=args.samples, seed=args.seed, layers=layers, plans=plans)
+    quoted = " ".join(f'"{p}"' if " " in p else p for p in plans)
     render_info = {"path": fig["path"], "frame": frame, "why": why,
                    "command": f"bivo render --cache {cache} --frame {frame} --artifacts {arts / f'seed{s0}'} "
-                              f"--samples {args.samples} --seed {args.seed} --out {fig['path']}"}
+                              f"--samples {args.samples} --seed {args.seed} --layers {' '.join(layers)} "
+                              f"--plans {quoted} --out {fig['path']}"}
     st.done(t, f"{fig['path']} (frame {frame}, {why})")
 
     print("\n" + "=" * 78)
