@@ -38,6 +38,8 @@ def add_parser(sub) -> None:
                    help="the motion level's map(s) in Table I (the first is every model's; BiVO gets a row per "
                    "further one; default: both, as issue 14 reports them)")
     p.add_argument("--samples", type=positive_int, default=200, help="generator samples per frame when planning")
+    p.add_argument("--workers", type=positive_int, default=2,
+                   help="processes for preprocessing and the Table I trainings (default 2: the two cores)")
     p.add_argument("--fresh", action="store_true", help="redo every stage instead of reusing finished ones")
     p.set_defaults(run=run)
 
@@ -153,7 +155,7 @@ def _run(args) -> int:
 
     t = st.start(f"preprocess (bivo preprocess) -> {cache}")
     if not (cache / "zarr.json").exists():
-        preprocess(dataroot, VERSION, cache, workers=2, overwrite=True)
+        preprocess(dataroot, VERSION, cache, workers=args.workers, overwrite=True)
     c = open_cache(cache)
     st.done(t, f"{c.n_frames} frames, {c.n_occluded} occluded trajectories, {c.n_drivers} driver samples")
 
@@ -173,8 +175,8 @@ def _run(args) -> int:
     from bivo.models.eval_elbo import evaluate_elbo
     from bivo.models.eval_elbo import format_table as format_elbo
 
-    elbo = evaluate_elbo(cache, ev, seeds=tuple(args.seeds), max_epochs=args.gen_epochs, progress=False,
-                         motion_maps=tuple(dict.fromkeys(args.motion_map)))
+    elbo = evaluate_elbo(cache, ev, seeds=tuple(args.seeds), max_epochs=args.gen_epochs, progress=True,
+                         motion_maps=tuple(dict.fromkeys(args.motion_map)), workers=args.workers)
     st.done(t)
 
     t = st.start(f"export the DriverSensor, and BiVO and the Trajectory CVAE of seeds {args.seeds} (bivo export)")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from .synth import positive_int
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("evaluate", help="evaluation tables and figures",
@@ -29,6 +31,10 @@ def add_parser(sub) -> None:
                     "full (the whole map, as the start does); default bivo.models.eval_elbo.DEFAULT_MOTION_MAP. "
                     "With two, every model uses the first and BiVO gets a row for the second too")
     el.add_argument("--split", default="test", choices=["val", "test"], help="split of the test column")
+    el.add_argument("--workers", type=positive_int, default=1,
+                    help="train the (model, seed) pairs in this many processes, one torch thread each "
+                    "(default 1: one process, the seeds of a model as one ensemble; 2 on a 2-core machine is "
+                    "faster, with numbers equal to the last digits, docs/models.md)")
     el.add_argument("--quiet", action="store_true")
     el.set_defaults(run=run_elbo)
     pl = ev.add_parser("plan", help="Table II: hindsight cost of the planners in open and closed loop")
@@ -68,7 +74,7 @@ def run_elbo(args) -> int:
     res = evaluate_elbo(args.cache, args.out, seeds=tuple(args.seeds), max_epochs=args.epochs,
                         progress=not args.quiet, eval_split=args.split,
                         lr=DEFAULT_LR if args.lr is None else args.lr, lr_schedule=args.lr_schedule,
-                        motion_maps=tuple(args.motion_map or (DEFAULT_MOTION_MAP,)))
+                        motion_maps=tuple(args.motion_map or (DEFAULT_MOTION_MAP,)), workers=args.workers)
     print(format_table(res))
     print("wrote " + ", ".join(res["files"]))
     return 0

@@ -432,3 +432,26 @@ def test_an_ensemble_member_equals_its_seed_trained_alone(cache_path):
             a, b = v.losses(batch), m.losses(batch)
         where = (a["per_sample_start"] + a["per_sample_class"]) - (b["per_sample_start"] + b["per_sample_class"])
         assert where.abs().max() < 0.1  # nats, of about 6.5
+
+
+def test_evaluate_elbo_workers_train_in_processes_as_one_thread_would(cache_path, tmp_path):
+    """--workers 2: the (model, seed) pairs train in two spawned processes, one torch thread each;
+    each checkpoint equals a training of that seed in this process on one thread, bit for bit."""
+    from bivo.models.eval_elbo import evaluate_elbo, train_or_load
+
+    res = evaluate_elbo(cache_path, tmp_path / "par", seeds=(0, 1), max_epochs=1, batch_size=64, progress=False,
+                        eval_split="val", models=("traj-cvae",), workers=2)
+    assert res["workers"] == 2 and sorted(res["training"]["traj-cvae"]["trained_seeds"]) == [0, 1]
+    assert res["training"]["traj-cvae"]["loaded_seeds"] == []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        solo, info = train_or_load("traj-cvae", str(cache_path), (0, 1), tmp_path / "solo", 1, 64, False)
+    finally:
+        torch.set_num_threads(threads)
+    assert info["trained_seeds"] == [0, 1]
+    for seed, model in zip((0, 1), solo):
+        par = TrajectoryCVAE.load_from_checkpoint(
+            str(tmp_path / "par" / "checkpoints" / f"traj-cvae-seed{seed}.ckpt"), map_location="cpu")
+        for (k, a), b in zip(model.state_dict().items(), par.state_dict().values()):
+            assert torch.equal(a, b), (seed, k)

@@ -125,6 +125,58 @@ def train_or_load(name: str, cache: str, seeds: tuple[int, ...], out: Path, max_
     return [models[s] for s in seeds], info
 
 
+def _train_one(name: str, cache: str, seed: int, out: Path, max_epochs: int, batch_size: int, lr: float,
+               lr_schedule: str, motion_map: str, threads: int) -> dict:
+    """Worker body of `pretrain`: trains (or finds) one (model, seed) with `threads` torch threads."""
+    torch.set_num_threads(threads)
+    _, info = train_or_load(name, cache, (seed,), out, max_epochs, batch_size, False, lr, lr_schedule, motion_map)
+    return info
+
+
+def pretrain(rows: list[tuple[str, str, str]], cache: str, seeds: tuple[int, ...], out: Path, max_epochs: int,
+             batch_size: int, lr: float, lr_schedule: str, workers: int, progress: bool) -> dict[str, dict]:
+    """Trains the missing (row, seed) checkpoints of Table I in `workers` processes, one torch
+    thread each, so that `train_or_load` then loads them all. Returns per row key what was
+    trained (seeds) and the summed training seconds.
+
+    One thread per process: on two cores two single-thread trainings do more steps per second
+    than one training with two threads (docs/models.md, "Training time"). A training's
+    arithmetic then runs on one thread, so its numbers can differ from a `workers=1` run in
+    the last digits (float reductions in another order); for a given `workers` they repeat.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm.auto import tqdm
+
+    jobs = []
+    for key, name, mm in rows:
+        cls = MODELS[name][0]
+        for seed in seeds:
+            record = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule, mm)
+            if _load_saved(checkpoint_path(out, name, seed, mm), record, cls) is None:
+                jobs.append((key, name, seed, mm))
+    done: dict[str, dict] = {}
+    if not jobs:
+        return done
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(_train_one, name, cache, seed, out, max_epochs, batch_size, lr, lr_schedule, mm, 1):
+                   (key, seed) for key, name, seed, mm in jobs}
+        bar = tqdm(total=len(jobs), desc=f"Table I trainings ({workers} processes)", unit="model",
+                   disable=not progress)
+        from concurrent.futures import as_completed
+
+        for fut in as_completed(futures):
+            key, seed = futures[fut]
+            info = fut.result()
+            rec = done.setdefault(key, {"trained_seeds": [], "wall_s": 0.0})
+            rec["trained_seeds"].append(seed)
+            rec["wall_s"] += info["wall_s"]
+            bar.update()
+        bar.close()
+    return done
+
+
 def table_rows(models: tuple[str, ...], motion_maps: tuple[str, ...]) -> list[tuple[str, str, str]]:
     """(key, model, motion map) of Table I's rows: each model with the first motion map, then BiVO
     with each other one (key `generator@<map>`; the baselines' motion level reads the same input
@@ -151,11 +203,12 @@ def _scenes_of(c, frames: np.ndarray) -> np.ndarray:
 def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...] = (0, 1, 2), max_epochs: int = 5,
                   batch_size: int = 128, models: tuple[str, ...] = tuple(MODELS), progress: bool = True,
                   eval_split: str = "test", lr: float = DEFAULT_LR, lr_schedule: str = "constant",
-                  motion_maps: tuple[str, ...] = (DEFAULT_MOTION_MAP,)) -> dict:
+                  motion_maps: tuple[str, ...] = (DEFAULT_MOTION_MAP,), workers: int = 1) -> dict:
     """Trains or loads each model per seed, computes Table I; returns the results dict.
 
     The "test" column is computed on `eval_split` (the DataModules' test split by default).
     `motion_maps`: the first is every model's; BiVO gets a row for each other one too.
+    `workers` > 1 trains the missing (model, seed) pairs in that many processes (`pretrain`).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -169,6 +222,8 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
     if not len(probe.split_rows[eval_split]):
         raise BivoError(f"{cache} has no occluded trajectories in its {eval_split} split (too few scenes?)")
     rows = table_rows(models, motion_maps)
+    parallel = pretrain(rows, str(cache), tuple(seeds), out, max_epochs, batch_size, lr, lr_schedule, workers,
+                        progress) if workers > 1 else {}
     per: dict[str, dict[str, list[float]]] = {}
     test_items: dict[str, list[np.ndarray]] = {}
     trained: dict[str, TrajectoryGenerator] = {}
@@ -177,6 +232,10 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
     for key, name, mm in rows:
         ms, training[key] = train_or_load(name, str(cache), tuple(seeds), out, max_epochs, batch_size, progress, lr,
                                           lr_schedule, mm)
+        if key in parallel:  # trained by pretrain's processes just now, loaded here
+            training[key]["trained_seeds"] = sorted(parallel[key]["trained_seeds"])
+            training[key]["loaded_seeds"] = [sd for sd in seeds if sd not in parallel[key]["trained_seeds"]]
+            training[key]["wall_s"] = parallel[key]["wall_s"]
         dm = GeneratorDataModule(str(cache), batch_size=256, conditioning=MODELS[name][1])
         dm.setup("fit")
         per[key] = {"train": [], "test": [], "test_start": [], "test_class": []}
@@ -197,7 +256,8 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
     results = {"cache": str(cache), "seeds": list(seeds), "max_epochs": max_epochs, "lr": lr,
                "gaps": paired_gaps(table, {k: np.stack(v) for k, v in test_items.items()}, scene),
                "lr_schedule": lr_schedule, "motion_maps": list(motion_maps), "batch_size": batch_size,
-               "unit": "nats per trajectory", "test_split": eval_split, "test_trajectories": int(len(scene)),
+               "unit": "nats per trajectory", "workers": workers, "test_split": eval_split,
+               "test_trajectories": int(len(scene)),
                "test_scenes": int(len(np.unique(scene))), "table": table,
                "rows": {key: {"model": name, "motion_map": mm, "label": row_label(key, motion_maps)}
                         for key, name, mm in rows},
