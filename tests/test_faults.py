@@ -387,9 +387,10 @@ def test_8_a_scene_name_cannot_write_outside_out(stand_in_fused_path, tmp_path):
     evil = "x/../../../../../escaped/NAME"  # from out/figures/critical_x: up to tmp_path, then escaped/
     names = zarr.open_array(str(c / "scenes" / "name"), mode="r+")
     values = names[:]
-    values[0] = evil
+    values[1] = evil  # scene 1 of the session cache is critical
     names[:] = values
-    res = evaluate(c, [Oracle(), OcclusionAgnostic()], out, split="all", max_scenes=1, closed_loop=False)
+    res = evaluate(c, [Oracle(), OcclusionAgnostic()], out, split="all", max_scenes=2, closed_loop=False,
+                   gap_by_class=False)
     assert res["critical_scene_names"] == [evil]  # the scene is critical, so its figure is drawn
     written = [p for p in tmp_path.rglob("*.png")]
     assert written and all(out in p.parents for p in written), written
@@ -435,7 +436,10 @@ def test_9_data_and_checkpoint_errors_are_one_line(cache_path, ds_checkpoint, tm
     assert f"--ckpt_path {truncated} is truncated" in line
 
     bare = tmp_path / "bare.zarr"  # a "cache" with root attributes and no groups
-    zarr.open_group(str(bare), mode="w", zarr_format=3, attributes={"schema_version": 1, "complete": True})
+    from bivo.data.cache.schema import SCHEMA_VERSION
+
+    zarr.open_group(str(bare), mode="w", zarr_format=3, attributes={"schema_version": SCHEMA_VERSION,
+                                                                    "complete": True})
     line = _error_line(_bivo_here(capsys, "cache", "info", bare))
     assert "not a whole bivo cache" in line and "scenes" in line
 

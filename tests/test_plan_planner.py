@@ -278,7 +278,9 @@ def test_plan_is_standalone_without_lightning_or_models():
         assert not loaded, loaded
         ours = sorted(k for k in sys.modules if k.startswith("bivo"))
         allowed = {{"bivo", "bivo.plan", "bivo.errors", "bivo.data", "bivo.data.grid", "bivo.data.geometry",
-                   "bivo.data.trajectories", "bivo.data.splits", "bivo.plot"}}
+                   "bivo.data.trajectories", "bivo.data.splits", "bivo.plot",
+                   # leaf modules of plain numpy/torch: the obs_ogm codes, their encoding, JSON cleaning
+                   "bivo.data.occlusion", "bivo.data.encoding", "bivo.data.jsonable"}}
         extra = [k for k in ours if k not in allowed and not k.startswith("bivo.plan.")]
         assert not extra, extra
         print("standalone", len(names), "modules")
