@@ -52,15 +52,21 @@ def curb_to_curb(site: Site, slot, ahead: float, gap_m: float = 3.2):
 
 
 def plan_crossing(W: World, a: np.ndarray, b: np.ndarray, t_go: float, rng, kind: str | None = None,
-                  speed: float | None = None) -> int:
-    """A pedestrian standing at `a` until t_go (s), walking to `b`, then along the far walkway."""
+                  speed: float | None = None, approach: np.ndarray | None = None) -> int:
+    """A pedestrian standing at `a` until t_go (s), walking to `b`, then along the far walkway; with
+    `approach` (a point on the near walkway), walking from there to `a` first, arriving at t_go."""
     kind = kind or pick(PED_MIX, rng)
     v = speed or float(rng.uniform(*KINDS[kind].speed))
     L = float(np.linalg.norm(b - a))
     along = np.array([-(b - a)[1], (b - a)[0]]) / max(L, 1e-6) * (1 if rng.random() < 0.5 else -1)
     heading = math.atan2((b - a)[1], (b - a)[0])
     t1 = t_go + L / v
-    return W.add_ped(kind, [t_go, t1, t1 + 15.0 / v], [a, b, b + 15.0 * along], heading)
+    way_t, way_xy = [t_go, t1, t1 + 15.0 / v], [a, b, b + 15.0 * along]
+    if approach is not None:
+        d = a - approach
+        heading = math.atan2(d[1], d[0])
+        way_t, way_xy = [t_go - float(np.linalg.norm(d)) / v] + way_t, [approach] + way_xy
+    return W.add_ped(kind, way_t, way_xy, heading)
 
 
 def add_parked(W: World, near_ego: NearEgo, rng) -> None:
