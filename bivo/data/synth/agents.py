@@ -82,8 +82,9 @@ KINDS = {
 }
 
 # Mixes by role: (kind, weight), near nuScenes trainval's category counts (trucks, pickups
-# included, ~18% of cars; adults 94% of pedestrians, construction workers 4%).
-PARKED_MIX = [("car", 0.64), ("van", 0.12), ("pickup", 0.09), ("truck", 0.08), ("trailer", 0.03), ("bus", 0.01),
+# included, ~18% of cars, median length over 6 m as in nuScenes; adults 94% of pedestrians,
+# construction workers 4%).
+PARKED_MIX = [("car", 0.62), ("van", 0.12), ("pickup", 0.06), ("truck", 0.11), ("trailer", 0.05), ("bus", 0.01),
               ("construction", 0.03)]
 MOVING_MIX = [("car", 0.72), ("van", 0.07), ("pickup", 0.07), ("truck", 0.07), ("bus", 0.035), ("motorcycle", 0.03),
               ("police", 0.005)]

@@ -97,7 +97,7 @@ def add_parked(W: World, near_ego: NearEgo, rng) -> None:
             else:
                 r_next = sl.r + float(rng.uniform(3.0, 12.0))
     for pose in site.carpark_slots:
-        if near_ego(pose, 80.0) and rng.random() < 0.6:
+        if near_ego(pose, 80.0) and rng.random() < cfg.carpark_occupancy:
             W.add_static("car", pose, "parked")
 
 
@@ -289,7 +289,7 @@ def add_roadworks(W: World, near_ego: NearEgo, rng) -> None:
         a, b = line[0], line[1]
         L = float(np.linalg.norm(b - a))
         u = (b - a) / max(L, 1e-6)
-        n = int(rng.integers(8, 30))
+        n = int(rng.integers(*cfg.roadworks_barriers))
         heading = math.atan2(u[1], u[0])
         for _ in range(8):  # a stretch near the ego's route
             start = float(rng.uniform(0.0, max(L - n * 2.6, 1.0)))
@@ -300,7 +300,7 @@ def add_roadworks(W: World, near_ego: NearEgo, rng) -> None:
         if near_ego(p0, 60.0):
             for j in range(n):
                 W.add_static("barrier", (*(p0 + j * 2.6 * u), heading + math.pi / 2), "object")
-            for j in range(n + 1):
+            for j in range(0, n + 1, cfg.roadworks_cone_every):
                 W.add_static("cone", (*(p0 + (j * 2.6 - 1.3) * u + 0.8 * inward), 0.0), "object")
     for _ in range(rng.poisson(cfg.street_objects_mean)):
         line = site.walk_lines[int(rng.integers(len(site.walk_lines)))]

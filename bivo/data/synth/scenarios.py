@@ -37,9 +37,10 @@ class ScenarioConfig:
     dropout_prob: float = 0.08
     hazard_fraction: float = 0.3  # scenes with a planted hazard for the ego (hazards.py)
     witness_share: float = 0.75  # planted hazards with a planted witness; the rest have none
-    cue_events_mean: float = 1.2  # planted pedestrians crossing ahead of another driver
+    hazard_tries: int = 5  # places tried for a planted hazard until one comes out as planned
+    cue_events_mean: float = 3.0  # planted pedestrians crossing ahead of another driver (cues.py)
     traffic_density: tuple[float, float] = (0.5, 1.3)  # multiplies vehicle inflow, per scene
-    parked_occupancy: tuple[float, float] = (0.2, 0.7)  # fraction of curb taken by parked vehicles
+    parked_occupancy: tuple[float, float] = (0.25, 0.75)  # fraction of curb taken by parked vehicles
     pedestrians_mean: float = 13.0  # walkway pedestrians near the ego's path
     crossers_mean: float = 2.0  # pedestrians using marked crossings
     jaywalkers_mean: float = 0.8  # unplanned crossings away from crossings
@@ -49,6 +50,9 @@ class ScenarioConfig:
     courtesy_prob: float = 0.5  # drivers who stop to let a car out of its parking place
     bus_stop_prob: float = 0.3  # a bus stopping in the curb lane for 8-15 s
     roadworks_prob: float = 0.8  # a curb strip closed by barriers and cones (road works)
+    roadworks_barriers: tuple[int, int] = (10, 36)  # barriers (2.6 m apart) in that strip: integers in [lo, hi)
+    roadworks_cone_every: int = 2  # a cone beside every n-th barrier (and one at the start)
+    carpark_occupancy: float = 0.9  # share of car-park places taken within 80 m of the ego's route
     street_objects_mean: float = 3.0  # bins and other pushable objects on the walkways
     ego_speed: tuple[float, float] = (8.0, 12.5)  # desired ego speed, m/s (29-45 km/h)
 
@@ -115,15 +119,16 @@ def simulate_scene(site: Site, cfg: ScenarioConfig, rng: np.random.Generator) ->
     return _sample_keyframes(W, ego_sim, hazard, cue_events)
 
 
-def _plant_checked(W: World, ego: Mover, ego_first: np.ndarray, rng, tries: int = 3) -> tuple[str, np.ndarray]:
+def _plant_checked(W: World, ego: Mover, ego_first: np.ndarray, rng) -> tuple[str, np.ndarray]:
     """Plants a hazard and simulates the scene with it; one that does not come out as planned
-    (:func:`~.hazards.hazard_holds`) is taken back and another place is tried, up to `tries` times.
+    (:func:`~.hazards.hazard_holds`) is taken back and another place is tried, up to
+    `ScenarioConfig.hazard_tries` times.
 
     Returns the hazard's kind ("" if none held) and the ego's track of the last pass.
     """
     ego_sim = ego_first
     witness = bool(rng.random() < W.cfg.witness_share)  # drawn once: the share holds among planted hazards
-    for _ in range(tries):
+    for _ in range(W.cfg.hazard_tries):
         snap = W.checkpoint()
         kind = plant_hazard(W, ego, ego_first, rng, witness)
         if not kind:
