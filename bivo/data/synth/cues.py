@@ -56,7 +56,8 @@ def plant_cue(W: World, ego_sim: np.ndarray, rng) -> bool:
 
 
 def _cue_plan(W: World, ego_sim: np.ndarray, m, k: int, rng):
-    """(start, end, start time, speed) of a crossing ahead of mover m seen at step k, or None."""
+    """A crossing ahead of mover m seen at step k: (curb start, far end, time it steps off the curb (s),
+    walking speed (m/s), where its walk along the walkway starts), or None where none qualifies."""
     t = W.t
     a = W.agents[m.agent]
     ahead = float(rng.uniform(14.0, 24.0))
