@@ -563,13 +563,13 @@ def test_closed_loop_mechanics(fused_cache, logged, open_loop):
 def test_evaluate_writes_table_json_csv_and_figures(fused_cache, tmp_path):
     out = tmp_path / "plan"
     res = evaluate(
-        fused_cache, _methods(fused_cache), out, split="all", closed_loop_keyframes=11, max_scenes=1,
+        fused_cache, _methods(fused_cache), out, split="all", closed_loop_keyframes=11, max_scenes=3,
         planner_config=CFG,
-    )
+    )  # three scenes: the synthetic test bed's first scene is not critical since issue 13's changes
     names = ["Oracle", "Occlusion agnostic", "DriverSensor heuristic", "Replay"]
     assert [r["method"] for r in res["table"]] == names
     js = json.loads((out / "plan_results.json").read_text())
-    assert js["counts"]["scenes"] == 1 and js["counts"]["critical_scenes"] == len(js["critical_scenes"])
+    assert js["counts"]["scenes"] == 3 and js["counts"]["critical_scenes"] == len(js["critical_scenes"])
     oracle = js["table"][0]
     assert oracle["open_loop_all_pct"] == 0.0 and oracle["collisions"] >= 0
     for r in js["table"]:
