@@ -52,15 +52,21 @@ def curb_to_curb(site: Site, slot, ahead: float, gap_m: float = 3.2):
 
 
 def plan_crossing(W: World, a: np.ndarray, b: np.ndarray, t_go: float, rng, kind: str | None = None,
-                  speed: float | None = None) -> int:
-    """A pedestrian standing at `a` until t_go (s), walking to `b`, then along the far walkway."""
+                  speed: float | None = None, approach: np.ndarray | None = None) -> int:
+    """A pedestrian standing at `a` until t_go (s), walking to `b`, then along the far walkway; with
+    `approach` (a point on the near walkway), walking from there to `a` first, arriving at t_go."""
     kind = kind or pick(PED_MIX, rng)
     v = speed or float(rng.uniform(*KINDS[kind].speed))
     L = float(np.linalg.norm(b - a))
     along = np.array([-(b - a)[1], (b - a)[0]]) / max(L, 1e-6) * (1 if rng.random() < 0.5 else -1)
     heading = math.atan2((b - a)[1], (b - a)[0])
     t1 = t_go + L / v
-    return W.add_ped(kind, [t_go, t1, t1 + 15.0 / v], [a, b, b + 15.0 * along], heading)
+    way_t, way_xy = [t_go, t1, t1 + 15.0 / v], [a, b, b + 15.0 * along]
+    if approach is not None:
+        d = a - approach
+        heading = math.atan2(d[1], d[0])
+        way_t, way_xy = [t_go - float(np.linalg.norm(d)) / v] + way_t, [approach] + way_xy
+    return W.add_ped(kind, way_t, way_xy, heading)
 
 
 def add_parked(W: World, near_ego: NearEgo, rng) -> None:
@@ -91,7 +97,7 @@ def add_parked(W: World, near_ego: NearEgo, rng) -> None:
             else:
                 r_next = sl.r + float(rng.uniform(3.0, 12.0))
     for pose in site.carpark_slots:
-        if near_ego(pose, 80.0) and rng.random() < 0.6:
+        if near_ego(pose, 80.0) and rng.random() < cfg.carpark_occupancy:
             W.add_static("car", pose, "parked")
 
 
@@ -283,7 +289,7 @@ def add_roadworks(W: World, near_ego: NearEgo, rng) -> None:
         a, b = line[0], line[1]
         L = float(np.linalg.norm(b - a))
         u = (b - a) / max(L, 1e-6)
-        n = int(rng.integers(8, 30))
+        n = int(rng.integers(*cfg.roadworks_barriers))
         heading = math.atan2(u[1], u[0])
         for _ in range(8):  # a stretch near the ego's route
             start = float(rng.uniform(0.0, max(L - n * 2.6, 1.0)))
@@ -294,7 +300,7 @@ def add_roadworks(W: World, near_ego: NearEgo, rng) -> None:
         if near_ego(p0, 60.0):
             for j in range(n):
                 W.add_static("barrier", (*(p0 + j * 2.6 * u), heading + math.pi / 2), "object")
-            for j in range(n + 1):
+            for j in range(0, n + 1, cfg.roadworks_cone_every):
                 W.add_static("cone", (*(p0 + (j * 2.6 - 1.3) * u + 0.8 * inward), 0.0), "object")
     for _ in range(rng.poisson(cfg.street_objects_mean)):
         line = site.walk_lines[int(rng.integers(len(site.walk_lines)))]
