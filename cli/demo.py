@@ -31,8 +31,10 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="runs/demo", help="folder for everything the demo makes (default runs/demo)")
     p.add_argument("--scenes", type=positive_int, default=40, help="synthetic scenes (default 40)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ds-epochs", type=positive_int, default=3, help="DriverSensor epochs (default 3)")
-    p.add_argument("--gen-epochs", type=positive_int, default=5, help="generator epochs per model and seed (5)")
+    # Epochs chosen by measurement for the 10-minute budget (docs/demo.md: 5 generator epochs
+    # and 3 DriverSensor epochs took 13.3 min from a fresh clone at load ~3).
+    p.add_argument("--ds-epochs", type=positive_int, default=2, help="DriverSensor epochs (default 2)")
+    p.add_argument("--gen-epochs", type=positive_int, default=3, help="generator epochs per model and seed (3)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="generator seeds for Table I")
     p.add_argument("--motion-map", nargs="+", default=["observed", "full"], choices=["observed", "full"],
                    help="the motion level's map(s) in Table I (the first is every model's; BiVO gets a row per "
