@@ -1,5 +1,5 @@
 # The DriverSensor as `bivo demo` trains it: on the demo's 40-scene synthetic cache (made by
-# `make demo`), 3 epochs of batches of 256 on the CPU, the People-as-Sensors hyperparameters
+# `make demo`), 2 epochs of batches of 256 on the CPU, the People-as-Sensors hyperparameters
 # (100 latent classes, Adam lr 1e-3; the model's defaults).
 #
 #   bivo fit --config configs/driver-sensor.demo.yaml [--data.cache OTHER.zarr] [--trainer.max_epochs N]
@@ -11,7 +11,7 @@ trainer:
   accelerator: cpu
   devices: 1
   log_every_n_steps: 5  # 18 batches per demo epoch: Lightning's 50 would log no training step, and warn
-  max_epochs: 3
+  max_epochs: 2
 model:
   class_path: bivo.models.driver_sensor.DriverSensor
   init_args:

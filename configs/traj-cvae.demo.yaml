@@ -1,6 +1,6 @@
 # The Trajectory CVAE baseline (conditioned on the road raster and the observed map M_obs),
 # as `bivo demo` trains it for Table I: on the demo's 40-scene synthetic cache (made by
-# `make demo`), 5 epochs of batches of 128 on the CPU, Adam lr 1e-3 (the demo's and
+# `make demo`), 3 epochs of batches of 128 on the CPU, Adam lr 1e-3 (the demo's and
 # `bivo evaluate elbo`'s rate, docs/models.md: it reaches in 3 epochs what 3e-4 reaches in 10).
 #
 #   bivo fit --config configs/traj-cvae.demo.yaml [--data.cache OTHER.zarr] [--seed_everything S]
@@ -12,7 +12,7 @@ trainer:
   accelerator: cpu
   devices: 1
   log_every_n_steps: 10  # 40 batches per demo epoch: Lightning's 50 would log no training step, and warn
-  max_epochs: 5
+  max_epochs: 3
 model:
   class_path: bivo.models.generator.TrajectoryCVAE
   init_args:
