@@ -49,6 +49,7 @@ from zarr.codecs import BloscCodec, Crc32cCodec
 import bivo
 from bivo.data.grid import GridSpec
 from bivo.data.jsonable import jsonable
+from bivo.data.paths import fsync_dir
 from bivo.errors import BivoError
 
 from .assemble import GLOBAL_ARRAYS, create_store, plan_tasks, run_tasks
@@ -119,19 +120,6 @@ def _stage_name(key: str) -> str:
     return f"{safe}-{hashlib.sha1(key.encode()).hexdigest()[:10]}.npz"
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass  # some file systems refuse fsync on directories; the rename is still atomic
-    finally:
-        os.close(fd)
-
-
 def _fsync_tree(path: Path) -> None:
     """fsync every file and folder under `path` (data first, so `complete` never precedes it)."""
     for dirpath, _dirs, files in os.walk(path):
@@ -141,7 +129,7 @@ def _fsync_tree(path: Path) -> None:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-        _fsync_dir(Path(dirpath))
+        fsync_dir(Path(dirpath))
 
 
 def _remove(path: Path) -> None:
@@ -520,7 +508,7 @@ def _publish(tmp: Path, out: Path, overwrite: bool) -> None:
             raise BivoError(f"{out} appeared during the build; not replacing it (use --overwrite)")
         os.replace(out, aside)
     os.replace(tmp, out)
-    _fsync_dir(out.parent)
+    fsync_dir(out.parent)
     if aside.exists() or aside.is_symlink():
         _remove(aside)
 
