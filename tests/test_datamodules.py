@@ -252,12 +252,13 @@ def test_workers_see_the_same_rows(cache_path):
 def test_messages_of_several_batches_keep_order_and_contents(cache_path, monkeypatch):
     import bivo.data.blocks as blocks
 
-    serial = DriverSensorDataModule(str(cache_path), **SMALL)
+    small = dict(SMALL, batch_size=32)  # enough batches for several messages per worker
+    serial = DriverSensorDataModule(str(cache_path), **small)
     ds = serial.dataset("predict")
     ds.pack_batches = True
-    monkeypatch.setattr(blocks, "PACK_BYTES", 3 * ds.source.row_nbytes() * SMALL["batch_size"])
+    monkeypatch.setattr(blocks, "PACK_BYTES", 3 * ds.source.row_nbytes() * small["batch_size"])
     assert ds.group_size() == 3  # workers (forked) see the same message size
-    workers = DriverSensorDataModule(str(cache_path), num_workers=2, **SMALL)
+    workers = DriverSensorDataModule(str(cache_path), num_workers=2, **small)
     got, want = list(workers.predict_dataloader()), list(serial.predict_dataloader())
     assert len(got) == len(want) == len(workers.predict_dataloader()) > 4 * 3  # several messages per worker
     for x, y in zip(got, want, strict=True):  # in row order, as without workers

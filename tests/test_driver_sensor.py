@@ -244,7 +244,8 @@ def test_evaluate_driver_sensor_writes_table_and_figure(cache_path, checkpoint, 
     assert m["occluded/base rate"]["mse"] == pytest.approx(rate * (1 - b) ** 2 + (1 - rate) * b ** 2, rel=1e-4)
     # Near drivers, the base rate is that region's own training rate (the fusion's cell prior).
     rate, b = res["occupancy_rate"]["near drivers"], res["base_rates"]["near drivers"]
-    assert b == pytest.approx(res["fusion"]["cell_rate"], rel=1e-9) and b > res["base_rate"]
+    # (not the occluded cells' overall rate: which is larger depends on the data)
+    assert b == pytest.approx(res["fusion"]["cell_rate"], rel=1e-9) and b != res["base_rate"]
     assert m["near drivers/base rate"]["mse"] == pytest.approx(rate * (1 - b) ** 2 + (1 - rate) * b ** 2, rel=1e-4)
     assert (tmp_path / "ev" / "driver_sensor.png").stat().st_size > 10_000
     assert (tmp_path / "ev" / "driver_sensor_reliability.png").stat().st_size > 10_000

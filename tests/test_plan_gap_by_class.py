@@ -27,7 +27,7 @@ def cache(cache_path):
 
 @pytest.fixture(scope="module")
 def batch(cache):
-    logged = LoggedScenes(cache, split_scene_rows(cache.scene_splits)["all"][:2], read_fused=False)
+    logged = LoggedScenes(cache, split_scene_rows(cache.scene_splits)["all"][3:5], read_fused=False)
     return collate([logged.frame_data(i) for i in range(len(logged.frame_rows))], torch.float64, "cpu")
 
 
@@ -66,7 +66,7 @@ def test_all_classes_together_are_the_oracle(cache):
     parts = [ClassReplayModel(class_codes(names, k), m) for k, m in CLASSES.values()]
     every = class_methods(names)[-1].model  # the union model's machinery, with all four parts
     every.parts = parts
-    logged = LoggedScenes(cache, split_scene_rows(cache.scene_splits)["all"][:2], read_fused=False)
+    logged = LoggedScenes(cache, split_scene_rows(cache.scene_splits)["all"][3:5], read_fused=False)
     methods = [Oracle(), OcclusionAgnostic(), SampledMethod("all classes", every, 1.0, start_filter=False)]
     with torch.no_grad():
         ol = run_open_loop(logged, methods, Planner(CFG), ReplayConfig())
@@ -90,7 +90,7 @@ def test_decompose_by_hand():
 
 def test_evaluate_writes_the_decomposition(cache, tmp_path):
     res = evaluate(cache, ordered_methods([]), tmp_path, split="all", closed_loop=False, figures=False,
-                   max_scenes=3, planner_config=CFG)
+                   skip_scenes=3, max_scenes=2, planner_config=CFG)  # scene 4 is critical under CFG
     js = json.loads((tmp_path / "plan_results.json").read_text())
     g = js["gap_by_class"]
     assert g["scenes"] == len(js["critical_scenes"]) > 0

@@ -76,7 +76,8 @@ def _methods(cache):
 
 @pytest.fixture(scope="module")
 def logged(fused_cache):
-    scenes = split_scene_rows(fused_cache.scene_splits)["all"][:2]  # 2 scenes (60 frames) keep the tests fast
+    # 2 scenes (60 frames) keep the tests fast; scene 4 of the session cache is critical under CFG
+    scenes = split_scene_rows(fused_cache.scene_splits)["all"][3:5]
     return LoggedScenes(fused_cache, scenes, read_fused=True)
 
 
@@ -570,9 +571,9 @@ def test_closed_loop_mechanics(fused_cache, logged, open_loop):
 def test_evaluate_writes_table_json_csv_and_figures(fused_cache, tmp_path):
     out = tmp_path / "plan"
     res = evaluate(
-        fused_cache, _methods(fused_cache), out, split="all", closed_loop_keyframes=11, max_scenes=2,
+        fused_cache, _methods(fused_cache), out, split="all", closed_loop_keyframes=11, skip_scenes=3, max_scenes=2,
         planner_config=CFG,
-    )  # scenes 0 and 1 of the session cache: scene 1 is critical (its figure is drawn)
+    )  # scenes 3 and 4 of the session cache: scene 4 is critical under CFG (its figure is drawn)
     names = ["Oracle", "Occlusion agnostic", "DriverSensor heuristic", "Replay"]
     assert [r["method"] for r in res["table"]] == names
     js = json.loads((out / "plan_results.json").read_text())

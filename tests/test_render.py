@@ -451,7 +451,8 @@ def test_evaluate_plan_figure_is_bivo_renders_figure(fused_cache, tmp_path, monk
 
     monkeypatch.setattr(report, "plot_critical_frame", spy)
     out = tmp_path / "plan"
-    res = evaluate(fused_cache, [], out, split="all", closed_loop_keyframes=11, max_scenes=1)
+    # Scene 1 of the session cache is critical under the default planner (a figure is drawn).
+    res = evaluate(fused_cache, [], out, split="all", closed_loop_keyframes=11, skip_scenes=1, max_scenes=1)
     assert frames and len(res["figures"]) == len(frames)
     c = open_cache(fused_cache)
     (view,) = R.frame_views(c, frames[:1])

@@ -119,6 +119,7 @@ class ReplayConfig:
     seed: int = 0
     split_policy: str = "official"
     max_scenes: int | None = None  # first this many scenes of the split (None: all)
+    skip_scenes: int = 0  # scenes of the split passed over before max_scenes are taken
     sample_radius_m: float = 2.0  # a sample "finds" a true occluded road user starting this close (sample_quality)
 
     @property
@@ -929,7 +930,7 @@ def evaluate(
     scenes = split_scene_rows(cache.scene_splits, config.split_policy)
     if split not in scenes:
         raise ValueError(f"unknown split {split!r} (choose {', '.join(scenes)})")
-    rows = scenes[split]
+    rows = scenes[split][config.skip_scenes:]
     if config.max_scenes is not None:
         rows = rows[: config.max_scenes]
     require_rows(rows, split, str(getattr(cache, "location", cache_path)))
