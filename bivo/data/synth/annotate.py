@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bivo.data.synth.sight import clip_to_slab
+
 LIDAR_OFFSET_M = (0.943713, 1.84023)  # forward offset from the ego pose, height (the calibrated_sensor record)
 POINT_AREA_SR = np.deg2rad(0.33) * np.deg2rad(1.33)  # solid angle per lidar point (HDL-32E at 20 Hz)
 _FOOT = np.array([[0.0, 0.0], [0.35, 0.35], [0.35, -0.35], [-0.35, 0.35], [-0.35, -0.35]])  # x/length, y/width
@@ -59,15 +61,7 @@ def _blocked(sensor: np.ndarray, pts: np.ndarray, boxes: np.ndarray, owner: np.n
     t0 = np.zeros(ax.shape)
     t1 = np.ones(ax.shape)
     for a, b, half in ((ax, bx, boxes[:, 4] / 2), (ay, by, boxes[:, 3] / 2)):
-        d = b - a
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lo, hi = (-half - a) / d, (half - a) / d
-        lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
-        par = np.abs(d) < 1e-12
-        inside = np.abs(a) <= half
-        lo = np.where(par, np.where(inside, -np.inf, np.inf), lo)
-        hi = np.where(par, np.where(inside, np.inf, -np.inf), hi)
-        t0, t1 = np.maximum(t0, lo), np.minimum(t1, hi)
+        t0, t1 = clip_to_slab(a, b, half, t0, t1)
     hit = t0 < t1
     z0 = sensor[2] + t0 * (pts[:, 2:3] - sensor[2])
     z1 = sensor[2] + t1 * (pts[:, 2:3] - sensor[2])
