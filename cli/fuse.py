@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 
-from bivo.models.fusion import FusionConfig
-
 
 def add_parser(sub) -> None:
     p = sub.add_parser("fuse", help="write fused/ego_ogm (M_ego) into a cache from a DriverSensor checkpoint",
@@ -13,8 +11,9 @@ def add_parser(sub) -> None:
                                    "fuse them per frame (Dempster-Shafer) into fused/ego_ogm.")
     p.add_argument("--cache", required=True, help="a local cache made by bivo preprocess")
     p.add_argument("--checkpoint", required=True, help="a DriverSensor checkpoint (.ckpt) from bivo fit")
-    p.add_argument("--evidence", type=float, default=FusionConfig().evidence,
-                   help="mass a driver's prediction carries (default 0.95; the rest is ignorance)")
+    p.add_argument("--evidence", type=float, default=None,
+                   help="mass a driver's prediction carries (default: FusionConfig.evidence, 0.95; the rest is "
+                        "ignorance)")
     p.add_argument("--driver-rate", type=float, default=None,
                    help="the DriverSensor's mean P(occupied) r (default: estimated on the training split; set it "
                         "to reuse another cache's fusion, e.g. the one the generators were trained on)")
@@ -29,7 +28,10 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from bivo.errors import BivoError
     from bivo.models.fused_cache import fuse_cache
+    from bivo.models.fusion import FusionConfig  # here: torch loads only for this command
 
+    if args.evidence is None:
+        args.evidence = FusionConfig().evidence
     if not 0.0 < args.evidence <= 1.0:
         raise BivoError(f"--evidence must be in (0, 1], got {args.evidence}")
     for flag, v in (("--driver-rate", args.driver_rate), ("--cell-rate", args.cell_rate)):

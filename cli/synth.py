@@ -6,8 +6,6 @@ import argparse
 import json
 import time
 
-from bivo.data.synth.dataset import SynthConfig, synthesize
-
 
 def positive_int(text: str) -> int:
     try:
@@ -36,6 +34,9 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    # Imported here: `bivo --help` and the other commands need no devkit.
+    from bivo.data.synth.dataset import SynthConfig, synthesize
+
     t0 = time.perf_counter()
     cfg = SynthConfig(scenes=args.scenes, seed=args.seed, version=args.version)
     summary = synthesize(args.out, cfg, overwrite=args.overwrite, workers=args.workers, progress=not args.quiet)

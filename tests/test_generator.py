@@ -383,7 +383,7 @@ def test_cosine_lr_schedule_follows_the_formula_per_step():
         SimpleCVAE(lr_schedule="step")
 
 
-def _train_alone(cls, seed, cache, cond, epochs, **kw):
+def _train_alone(cls, seed, cache, cond, epochs, batch_size=32, **kw):
     """What a training of one seed alone gives: Lightning's Trainer.fit, as `bivo fit` trains."""
     import lightning as L
 
@@ -394,7 +394,8 @@ def _train_alone(cls, seed, cache, cond, epochs, **kw):
     trainer = L.Trainer(max_epochs=epochs, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, deterministic=True,
                         num_sanity_val_steps=0, limit_val_batches=0)
-    trainer.fit(model, datamodule=GeneratorDataModule(str(cache), batch_size=32, conditioning=cond, seed=seed))
+    dm = GeneratorDataModule(str(cache), batch_size=batch_size, conditioning=cond, seed=seed)
+    trainer.fit(model, datamodule=dm)
     return model
 
 
@@ -410,16 +411,16 @@ def test_an_ensemble_member_equals_its_seed_trained_alone(cache_path):
     from bivo.models.ensemble import train_ensemble
 
     kw = dict(codes=8, code_dim=4, hidden=32, feat=32, lr=1e-3)
-    members, rec = train_ensemble(TrajectoryCVAE, [0, 1], str(cache_path), "obs", max_epochs=1, batch_size=32,
+    members, rec = train_ensemble(TrajectoryCVAE, [0, 1], str(cache_path), "obs", max_epochs=1, batch_size=64,
                                   progress=False, **kw)
     assert rec["steps"] > 4 and len(members) == 2
     for seed, member in zip((0, 1), members):
-        alone = _train_alone(TrajectoryCVAE, seed, cache_path, "obs", 1, **kw).eval()
+        alone = _train_alone(TrajectoryCVAE, seed, cache_path, "obs", 1, batch_size=64, **kw).eval()
         got, want = member.state_dict(), alone.state_dict()
         assert set(got) == set(want) and all(torch.equal(got[n], want[n]) for n in want)
     # The two members are different trainings (seeds: weights and batch order).
     assert not torch.allclose(members[0].net.decoder.local.weight, members[1].net.decoder.local.weight)
-    vec, _ = train_ensemble(TrajectoryCVAE, [0, 1], str(cache_path), "obs", max_epochs=1, batch_size=32,
+    vec, _ = train_ensemble(TrajectoryCVAE, [0, 1], str(cache_path), "obs", max_epochs=1, batch_size=64,
                             progress=False, vectorize=True, **kw)
     dm = GeneratorDataModule(str(cache_path), batch_size=256, conditioning="obs")
     dm.setup("fit")

@@ -97,10 +97,10 @@ def no_gc():
 
 def load_nuscenes(dataroot: str | Path, version: str):
     """`NuScenes(version, dataroot)` with one-line errors for bad input."""
+    root = Path(dataroot)
+    _check_dataroot(root, version)  # before the devkit import (2 s): bad input fails at once
     from nuscenes.nuscenes import NuScenes
 
-    root = Path(dataroot)
-    _check_dataroot(root, version)
     try:
         with contextlib.redirect_stdout(io.StringIO()), no_gc():
             return NuScenes(version=version, dataroot=str(root), verbose=False)

@@ -194,9 +194,6 @@ def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: st
     `announce`: a line on stderr before the devkit load (the slow part without a bar).
     """
     global _CFG, _CATEGORIES
-    from bivo.data.lanes import LaneGraph
-    from bivo.data.raster import MapRaster
-
     t0 = time.perf_counter()
     if announce:
         print(devkit_load_line(dataroot, version), file=sys.stderr, flush=True)
@@ -208,6 +205,9 @@ def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: st
     gc.collect()
     if timings is not None:
         timings["devkit_load_s"] = time.perf_counter() - t0
+    from bivo.data.lanes import LaneGraph  # after the devkit load: bad input fails before the map code loads
+    from bivo.data.raster import MapRaster
+
     t0 = time.perf_counter()
     _CFG = cfg
     _CATEGORIES = category_names()
