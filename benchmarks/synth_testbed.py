@@ -87,6 +87,7 @@ def replay_statistics(cache_path: Path, gap: bool = True) -> dict:
     methods = ordered_methods(class_methods(list(cache.attrs["category_names"])))
     with torch.no_grad():
         ol = run_open_loop(LoggedScenes(cache, crit, read_fused=False), methods, planner, cfg)
+    out["critical_breakdown"] = critical_breakdown(ol, methods[0].name, methods[1].name, cfg.critical_tol)
     out["gap_by_class"] = {}
     for name in ("all", "test"):
         keep = np.isin(ol.scenes, splits[name])
@@ -95,6 +96,44 @@ def replay_statistics(cache_path: Path, gap: bool = True) -> dict:
                                      **decompose(hs, methods[0].name, methods[1].name)} if keep.any() else {}
     out["replay_s"] = time.perf_counter() - t0
     return out
+
+
+def critical_breakdown(ol, oracle: str, agnostic: str, tol: float) -> dict:
+    """Per critical scene: how large its Agnostic-to-Oracle gap is and which hidden agents make it.
+
+    A scene's gap is the sum over its frames of (Agnostic - Oracle) hindsight cost, relative to the
+    Oracle's sum. Its *cause* is the smallest set of perfect samples that removes every critical
+    frame (each frame's plan then costs what the Oracle's does, within ``tol``): moving agents
+    alone ("agents that move"), hidden stationary vehicles alone, or only both together.
+    """
+    from bivo.plan.gap_by_class import MOVING_UNION
+
+    moving = ol.hindsight[f"perfect {MOVING_UNION}"]
+    still = ol.hindsight["perfect stationary vehicles"]
+    h_or, h_ag = ol.hindsight[oracle], ol.hindsight[agnostic]
+    causes = {"agents that move": 0, "stationary vehicles": 0, "both": 0}
+    rel = []
+    for s in np.unique(ol.scenes):
+        f = ol.scenes == s
+        rel.append(float((h_ag[f] - h_or[f]).sum() / max(h_or[f].sum(), 1e-9)))
+        crit = np.abs(h_ag[f] - h_or[f]) > tol
+        if not (np.abs(moving[f] - h_or[f])[crit] > tol).any():
+            causes["agents that move"] += 1
+        elif not (np.abs(still[f] - h_or[f])[crit] > tol).any():
+            causes["stationary vehicles"] += 1
+        else:
+            causes["both"] += 1
+    rel_a = np.asarray(rel)
+    return {
+        "definition": "per critical scene: gap = sum over frames of (Agnostic - Oracle) hindsight over the Oracle's "
+        "sum; cause = the perfect-sample set that alone removes every critical frame (benchmarks/synth_testbed.py)",
+        "scenes": int(len(rel_a)),
+        "cause": causes,
+        "relative_gap_quantiles": {q: float(np.quantile(rel_a, q)) for q in (0.1, 0.25, 0.5, 0.75, 0.9)} if len(rel_a)
+        else {},
+        "scenes_with_gap_below_1pct": int((rel_a < 0.01).sum()),
+        "scenes_with_gap_below_0.1pct": int((rel_a < 0.001).sum()),
+    }
 
 
 if __name__ == "__main__":
