@@ -17,8 +17,8 @@ import lightning as L
 import torch
 
 from bivo.data.datamodules import GeneratorDataModule
+from bivo.evaluation.elbo import DEFAULT_LR, MODELS
 from bivo.models.ensemble import train_ensemble
-from bivo.models.eval_elbo import DEFAULT_LR, MODELS
 
 
 def main() -> None:

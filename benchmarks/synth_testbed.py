@@ -7,7 +7,7 @@ Writes the dataset (`bivo synth`) and its cache (`bivo preprocess`) where they d
 then measures (1) `bivo.data.synth.statistics.dataset_statistics` on the tables and (2) on the
 cache, the open-loop replay of Oracle and Occlusion agnostic over ALL scenes (the critical
 share, overall and per split) and the Agnostic-to-Oracle gap in critical scenes by agent
-class (`bivo.plan.gap_by_class`), over all critical scenes and over the test split's. No
+class (`bivo.evaluation.gap_by_class`), over all critical scenes and over the test split's. No
 trained model is needed. Prints one JSON object (also written to --out).
 """
 
@@ -63,9 +63,9 @@ def replay_statistics(cache_path: Path, gap: bool = True) -> dict:
 
     from bivo.data.cache import open_cache
     from bivo.data.splits import split_scene_rows
-    from bivo.plan.gap_by_class import class_methods, decompose
+    from bivo.evaluation.gap_by_class import class_methods, decompose
+    from bivo.evaluation.replay import LoggedScenes, ReplayConfig, critical_scenes, ordered_methods, run_open_loop
     from bivo.plan.planner import Planner
-    from bivo.plan.replay import LoggedScenes, ReplayConfig, critical_scenes, ordered_methods, run_open_loop
 
     cache = open_cache(cache_path)
     cfg = ReplayConfig()

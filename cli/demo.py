@@ -174,15 +174,15 @@ def _run(args) -> int:
     st.done(t)
 
     t = st.start(f"fit BiVO's generator, the Trajectory CVAE and the Simple CVAE over seeds {args.seeds} (Table I)")
-    from bivo.models.eval_elbo import evaluate_elbo
-    from bivo.models.eval_elbo import format_table as format_elbo
+    from bivo.evaluation.elbo import evaluate_elbo
+    from bivo.evaluation.elbo import format_table as format_elbo
 
     elbo = evaluate_elbo(cache, ev, seeds=tuple(args.seeds), max_epochs=args.gen_epochs, progress=True,
                          motion_maps=tuple(dict.fromkeys(args.motion_map)), workers=args.workers)
     st.done(t)
 
     t = st.start(f"export the DriverSensor, and BiVO and the Trajectory CVAE of seeds {args.seeds} (bivo export)")
-    from bivo.models.eval_elbo import checkpoint_path
+    from bivo.evaluation.elbo import checkpoint_path
     from bivo.models.export import export_checkpoint
 
     arts = out / "artifacts"
@@ -195,17 +195,17 @@ def _run(args) -> int:
     st.done(t, str(arts))
 
     t = st.start("evaluate the DriverSensor on occluded cells (bivo evaluate driver-sensor)")
-    from bivo.models.eval_driver_sensor import evaluate_driver_sensor
-    from bivo.models.eval_driver_sensor import format_table as format_ds
+    from bivo.evaluation.driver_sensor import evaluate_driver_sensor
+    from bivo.evaluation.driver_sensor import format_table as format_ds
 
     ds = evaluate_driver_sensor(cache, ev)
     st.done(t)
 
     t = st.start(f"plan with every method in open and closed loop, {args.samples} samples per frame (Table II)")
     from bivo.data.jsonable import jsonable
-    from bivo.plan.protocol import format_seed_summary, seed_summary
-    from bivo.plan.replay import evaluate as evaluate_plan
-    from bivo.plan.report import format_table as format_plan
+    from bivo.evaluation.protocol import format_seed_summary, seed_summary
+    from bivo.evaluation.replay import evaluate as evaluate_plan
+    from bivo.evaluation.report import format_table as format_plan
 
     from .evaluate import plan_methods
 
@@ -216,7 +216,7 @@ def _run(args) -> int:
     st.done(t)
 
     t = st.start("render a critical frame with every method's plan (bivo render)")
-    from bivo.plan.render import pick_frame
+    from bivo.evaluation.render import pick_frame
 
     from .render import render
 

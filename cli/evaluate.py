@@ -22,13 +22,13 @@ def add_parser(sub) -> None:
                     help="independent trainings per model (default 0 1 2), trained together as one ensemble")
     el.add_argument("--epochs", type=int, default=5, help="training epochs per model and seed (paper: 5)")
     el.add_argument("--lr", type=float, default=None,
-                    help="Adam learning rate (default 1e-3, bivo.models.eval_elbo.DEFAULT_LR; the paper's 3e-4 "
+                    help="Adam learning rate (default 1e-3, bivo.evaluation.elbo.DEFAULT_LR; the paper's 3e-4 "
                     "needs about 3x the epochs)")
     el.add_argument("--lr-schedule", default="constant", choices=["constant", "cosine"],
                     help="constant (the paper's Adam) or cosine (annealed to 0 over the training, per step)")
     el.add_argument("--motion-map", nargs="+", default=None, choices=["observed", "full"],
                     help="what of the map the motion level reads: observed (the ego's own observation in it) or "
-                    "full (the whole map, as the start does); default bivo.models.eval_elbo.DEFAULT_MOTION_MAP. "
+                    "full (the whole map, as the start does); default bivo.evaluation.elbo.DEFAULT_MOTION_MAP. "
                     "With two, every model uses the first and BiVO gets a row for the second too")
     el.add_argument("--split", default="test", choices=["val", "test"], help="split of the test column")
     el.add_argument("--workers", type=positive_int, default=1,
@@ -50,7 +50,7 @@ def add_parser(sub) -> None:
                     help="how pi_e (the weight the samples share) is estimated on the training split: count "
                     "(expected occluded road users per frame), generator (the probability that a frame hides one: "
                     "the paper's existence prior) or any; the first is every sampled method's, each further one "
-                    "adds BiVO rows with it (default: bivo.plan.methods.DEFAULT_PI_E_DEFINITION)")
+                    "adds BiVO rows with it (default: bivo.evaluation.methods.DEFAULT_PI_E_DEFINITION)")
     pl.add_argument("--no-upper-bound", action="store_true",
                     help="leave out the extra row planning with the true occluded road users as samples")
     pl.add_argument("--no-gap-by-class", action="store_true",
@@ -60,7 +60,7 @@ def add_parser(sub) -> None:
 
 
 def run_driver_sensor(args) -> int:
-    from bivo.models.eval_driver_sensor import evaluate_driver_sensor, format_table
+    from bivo.evaluation.driver_sensor import evaluate_driver_sensor, format_table
 
     res = evaluate_driver_sensor(args.cache, args.out, split=args.split, split_policy=args.split_policy)
     print(format_table(res))
@@ -69,7 +69,7 @@ def run_driver_sensor(args) -> int:
 
 
 def run_elbo(args) -> int:
-    from bivo.models.eval_elbo import DEFAULT_LR, DEFAULT_MOTION_MAP, evaluate_elbo, format_table
+    from bivo.evaluation.elbo import DEFAULT_LR, DEFAULT_MOTION_MAP, evaluate_elbo, format_table
 
     res = evaluate_elbo(args.cache, args.out, seeds=tuple(args.seeds), max_epochs=args.epochs,
                         progress=not args.quiet, eval_split=args.split,
@@ -111,7 +111,7 @@ def plan_methods(cache_path, artifacts, samples: int, pi_e_definitions=None, upp
     """Table II's learned methods from an artifacts folder (`artifact_sets`), the heuristic, the bound.
 
     Every sampled method weights its K samples ``pi_e / K`` with ``pi_e`` estimated on the
-    training split (``bivo.plan.methods.estimate_pi_e``) by the first of ``pi_e_definitions``
+    training split (``bivo.evaluation.methods.estimate_pi_e``) by the first of ``pi_e_definitions``
     (None: its default); each further definition adds BiVO rows "BiVO (pi_e <definition>)".
     With several artifact sets, each seed's rows are named "<method> [seed S]". ``upper_bound``
     adds a row whose "samples" are the frame's true occluded road users
@@ -119,15 +119,15 @@ def plan_methods(cache_path, artifacts, samples: int, pi_e_definitions=None, upp
     filter, same ``pi_e / K``): what a perfect generator would score.
     """
     from bivo.data.cache import open_cache
-    from bivo.plan.generator_model import GeneratorOcclusionModel
-    from bivo.plan.methods import (
+    from bivo.evaluation.generator_model import GeneratorOcclusionModel
+    from bivo.evaluation.methods import (
         DEFAULT_PI_E_DEFINITION,
         DriverSensorHeuristic,
         ReplayOcclusionModel,
         SampledMethod,
         estimate_pi_e,
     )
-    from bivo.plan.protocol import seed_name
+    from bivo.evaluation.protocol import seed_name
 
     c = open_cache(cache_path)
     defs = list(pi_e_definitions or [DEFAULT_PI_E_DEFINITION])
@@ -158,9 +158,9 @@ def run_plan(args) -> int:
 
     from bivo.data.jsonable import jsonable
     from bivo.data.paths import write_text_atomic
-    from bivo.plan.protocol import format_seed_summary, seed_summary
-    from bivo.plan.replay import evaluate
-    from bivo.plan.report import format_table
+    from bivo.evaluation.protocol import format_seed_summary, seed_summary
+    from bivo.evaluation.replay import evaluate
+    from bivo.evaluation.report import format_table
 
     methods = plan_methods(args.cache, args.artifacts, args.samples, args.pi_e, not args.no_upper_bound)
     res = evaluate(args.cache, methods, args.out, split=args.split, progress=not args.quiet,

@@ -7,11 +7,11 @@
 
 `--frame N` is the global frame row of the cache (0 .. frames - 1, as in `frames/*` and
 `plan_frames.csv`); `--frame-in-scene K` is the K-th keyframe (0-based) of `--scene`. The
-layers are those of `bivo.plan.render`; the plans are Oracle, Occlusion agnostic and, with
+layers are those of `bivo.evaluation.render`; the plans are Oracle, Occlusion agnostic and, with
 `fused/ego_ogm` in the cache, the DriverSensor heuristic; `--artifacts` (a `bivo export`
 folder with `generator/`, and optionally `traj-cvae/`) adds BiVO (whose samples are drawn)
 and the Trajectory CVAE, as `bivo evaluate plan` builds them. `--layers` picks what is drawn
-(default all of `bivo.plan.render.LAYERS`), `--plans` whose plans (default all). Everything
+(default all of `bivo.evaluation.render.LAYERS`), `--plans` whose plans (default all). Everything
 is checked and computed before anything is written; the file is written to a temporary name
 and renamed.
 """
@@ -67,7 +67,7 @@ def render_methods(cache: Any, artifacts: str | Path | None, samples: int) -> li
     true hidden agents); the folder must hold ``generator/``. Without: the DriverSensor
     heuristic when the cache has M_ego, else none.
     """
-    from bivo.plan.methods import DriverSensorHeuristic, ReplayOcclusionModel, SampledMethod, estimate_pi_e
+    from bivo.evaluation.methods import DriverSensorHeuristic, ReplayOcclusionModel, SampledMethod, estimate_pi_e
 
     from .evaluate import plan_methods
 
@@ -93,7 +93,7 @@ def render_methods(cache: Any, artifacts: str | Path | None, samples: int) -> li
 def _frames(cache: Any, frame: int | None, scene: str | None, frame_in_scene: int | None, out: Path,
             panels: int, every: int) -> tuple[str, list[int]]:
     """(kind, frame rows): kind is 'frame', 'strip' or 'gif'."""
-    from bivo.plan.render import strip_frames
+    from bivo.evaluation.render import strip_frames
 
     n = cache.n_frames
     if frame is not None:
@@ -134,7 +134,7 @@ def render(cache_path: str | Path, out: str | Path, frame: int | None = None, sc
     """
     from bivo.data.cache import open_cache
     from bivo.data.paths import check_parent_writable
-    from bivo.plan import render as R
+    from bivo.evaluation import render as R
 
     t0 = time.perf_counter()
     out = Path(out)

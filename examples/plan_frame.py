@@ -17,9 +17,9 @@ import argparse
 import torch
 
 from bivo.data.datasets import FrameDataset
+from bivo.evaluation.generator_model import GeneratorOcclusionModel
+from bivo.evaluation.methods import estimate_pi_e, start_in_occluded
 from bivo.plan import Planner, agent_set
-from bivo.plan.generator_model import GeneratorOcclusionModel
-from bivo.plan.methods import estimate_pi_e, start_in_occluded
 from bivo.plot import item_figure, save_figure
 
 FIELDS = ["ego", "obs_ogm", "road", "lanes", "m_ego", "agents", "ids"]

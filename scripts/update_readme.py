@@ -54,8 +54,8 @@ def _git_commit() -> str:
 
 
 def _why(demo: Path, summary: dict, frame: int | None) -> str:
-    """Why the demo would pick ``frame`` (bivo.plan.render.pick_frame), if it would."""
-    from bivo.plan.render import pick_frame
+    """Why the demo would pick ``frame`` (bivo.evaluation.render.pick_frame), if it would."""
+    from bivo.evaluation.render import pick_frame
 
     csv_path = Path(summary.get("plan_results", demo / "evaluate" / "plan")) / "plan_frames.csv"
     if frame is not None and csv_path.is_file():
@@ -67,10 +67,10 @@ def _why(demo: Path, summary: dict, frame: int | None) -> str:
 
 def tables(demo: Path) -> tuple[str, str, str, dict, dict]:
     """(Table I, DriverSensor table, Table II) as the demo prints them, the demo JSON and Table II's JSON."""
-    from bivo.models.eval_driver_sensor import format_table as format_ds
-    from bivo.models.eval_elbo import format_table as format_elbo
-    from bivo.plan.protocol import format_seed_summary, seed_summary
-    from bivo.plan.report import format_table as format_plan
+    from bivo.evaluation.driver_sensor import format_table as format_ds
+    from bivo.evaluation.elbo import format_table as format_elbo
+    from bivo.evaluation.protocol import format_seed_summary, seed_summary
+    from bivo.evaluation.report import format_table as format_plan
 
     summary = _load(demo / "demo.json")
     for key in ("elbo", "driver_sensor"):

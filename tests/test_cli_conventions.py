@@ -20,7 +20,7 @@ from bivo.cli import demo as demo_cmd
 from bivo.cli.main import main
 from bivo.cli.train import MODELS
 
-from bivo.models.eval_elbo import DEFAULT_LR
+from bivo.evaluation.elbo import DEFAULT_LR
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 #: Small networks, few rows: the test is about the command, not the model.

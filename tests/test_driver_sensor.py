@@ -15,7 +15,7 @@ import torch
 import zarr
 
 from bivo.data.cache import open_cache
-from bivo.models import ogm_metrics as M
+from bivo.evaluation import ogm_metrics as M
 from bivo.models.driver_sensor import DriverSensor
 
 
@@ -225,7 +225,7 @@ def _check_rates(c, checkpoint, attrs) -> None:
 
 
 def test_evaluate_driver_sensor_writes_table_and_figure(cache_path, checkpoint, tmp_path):
-    from bivo.models.eval_driver_sensor import REGIONS
+    from bivo.evaluation.driver_sensor import REGIONS
     from bivo.models.fused_cache import fuse_cache
 
     work = tmp_path / "c.zarr"

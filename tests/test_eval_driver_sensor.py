@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from bivo.models import ogm_metrics as M
-from bivo.models.driver_state import STATES, DriverStateRule, classify, coverage_by_state, driver_states
+from bivo.evaluation import ogm_metrics as M
+from bivo.evaluation.driver_state import STATES, DriverStateRule, classify, coverage_by_state, driver_states
 
 
 def _auc_pairs(p, y, w=None):
@@ -163,7 +163,7 @@ def _bivo(*args):
 def test_evaluate_against_independent_recomputation(stand_in_fused_path, tmp_path):
     from bivo.data.cache import open_cache
     from bivo.data.splits import split_scenes
-    from bivo.models.eval_driver_sensor import REGIONS
+    from bivo.evaluation.driver_sensor import REGIONS
 
     out = tmp_path / "ev"
     r = _bivo("evaluate", "driver-sensor", "--cache", str(stand_in_fused_path), "--out", str(out), "--split", "val")
@@ -241,7 +241,7 @@ def test_evaluate_against_independent_recomputation(stand_in_fused_path, tmp_pat
 
 def test_scene_bootstrap_weights_equal_duplicated_scenes():
     """One resample's Brier skill and AUC equal those of the resampled scenes' cells, duplicated."""
-    from bivo.models.eval_driver_sensor import _bootstrap
+    from bivo.evaluation.driver_sensor import _bootstrap
 
     rng = np.random.default_rng(3)
     f, h, w = 8, 4, 5

@@ -31,13 +31,13 @@ def test_train_occupancy(cache_path, tmp_path):
 
 
 def test_plan_frame(stand_in_fused_path, generator_artifacts, tmp_path):
-    """The example's Occlusion agnostic hindsight cost is the replay's for the same frame (bivo.plan.render)."""
+    """The example's Occlusion agnostic hindsight cost is the replay's for the same frame (bivo.evaluation.render)."""
     import re
 
     from PIL import Image
 
     from bivo.data.cache import open_cache
-    from bivo.plan.render import frame_views
+    from bivo.evaluation.render import frame_views
 
     out = _run("plan_frame.py", str(stand_in_fused_path), str(generator_artifacts), "--split", "all", "--samples",
                "50", "--out", str(tmp_path / "plan.png"), cwd=tmp_path)

@@ -102,8 +102,8 @@ def ds_artifact(ds_checkpoint, tmp_path_factory) -> Path:
 
 def test_2_missing_chunks_are_refused_by_every_reader(cache_path, stand_in_fused_path, ds_checkpoint, tmp_path):
     from bivo.data.datamodules import DriverSensorDataModule
-    from bivo.plan.methods import Oracle
-    from bivo.plan.replay import evaluate
+    from bivo.evaluation.methods import Oracle
+    from bivo.evaluation.replay import evaluate
 
     drivers = _copy(cache_path, tmp_path / "drivers.zarr")
     (drivers / "drivers" / "gt_ogm" / "c" / "0" / "0" / "0").unlink()
@@ -274,7 +274,7 @@ def test_5_a_publish_killed_between_its_renames_is_finished_by_the_next_run(cach
 
 
 def test_6_a_crafted_checkpoint_never_runs_code(cache_path, ds_checkpoint, tmp_path, monkeypatch):
-    from bivo.models import eval_elbo
+    from bivo.evaluation import elbo as eval_elbo
     from bivo.models.export import export_checkpoint
     from bivo.models.fused_cache import load_driver_sensor
 
@@ -379,8 +379,8 @@ def test_7_a_crafted_artifact_never_runs_code(ds_artifact, tmp_path, craft):
 
 
 def test_8_a_scene_name_cannot_write_outside_out(stand_in_fused_path, tmp_path):
-    from bivo.plan.methods import OcclusionAgnostic, Oracle
-    from bivo.plan.replay import evaluate
+    from bivo.evaluation.methods import OcclusionAgnostic, Oracle
+    from bivo.evaluation.replay import evaluate
 
     c = _copy(stand_in_fused_path, tmp_path / "c.zarr")
     out = tmp_path / "deep" / "er" / "plan"
@@ -476,8 +476,8 @@ def test_9_a_bug_still_shows_its_traceback(monkeypatch, capsys):
 
 
 def test_10_an_empty_split_is_an_error_not_an_empty_table(cache_path, tmp_path):
-    from bivo.plan.methods import Oracle
-    from bivo.plan.replay import evaluate
+    from bivo.evaluation.methods import Oracle
+    from bivo.evaluation.replay import evaluate
 
     # The 6-scene session cache has one val scene of nuScenes, which the official policy gives to val: no test.
     with pytest.raises(BivoError, match="the test split has no scenes"):
@@ -489,7 +489,7 @@ def test_10_an_empty_split_is_an_error_not_an_empty_table(cache_path, tmp_path):
 
 
 def test_10_a_driver_sensor_artifact_in_the_generators_place_fails_when_loaded(cache_path, ds_artifact):
-    from bivo.plan.generator_model import GeneratorOcclusionModel
+    from bivo.evaluation.generator_model import GeneratorOcclusionModel
 
     with pytest.raises(BivoError, match="holds a 'driver-sensor' model, expected one of 'generator'"):
         GeneratorOcclusionModel(ds_artifact, open_cache(cache_path).ego_grid, n_samples=4)
@@ -527,8 +527,8 @@ def test_an_interrupted_result_write_keeps_the_previous_file(tmp_path, monkeypat
     # The result writers use it (a plain write_text there would truncate first).
     import inspect
 
-    import bivo.models.eval_elbo as eval_elbo
-    import bivo.plan.replay as replay
+    import bivo.evaluation.elbo as eval_elbo
+    import bivo.evaluation.replay as replay
     for mod in (eval_elbo, replay):
         src = inspect.getsource(mod)
         assert ".write_text(" not in src and 'open(out / "' not in src, mod.__name__

@@ -284,8 +284,8 @@ def test_fit_traj_cvae_then_export_matches(cache_path, tmp_path):
 def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
     import lightning as L
 
+    from bivo.evaluation.elbo import evaluate_elbo, format_table
     from bivo.models.driver_sensor import DriverSensor
-    from bivo.models.eval_elbo import evaluate_elbo, format_table
     from bivo.models.fused_cache import fuse_cache
 
     work = tmp_path / "c.zarr"
@@ -437,7 +437,7 @@ def test_an_ensemble_member_equals_its_seed_trained_alone(cache_path):
 def test_evaluate_elbo_workers_train_in_processes_as_one_thread_would(cache_path, tmp_path):
     """--workers 2: the (model, seed) pairs train in two spawned processes, one torch thread each;
     a checkpoint equals a training of that seed in this process on one thread, bit for bit."""
-    from bivo.models.eval_elbo import evaluate_elbo, train_or_load
+    from bivo.evaluation.elbo import evaluate_elbo, train_or_load
 
     res = evaluate_elbo(cache_path, tmp_path / "par", seeds=(0, 1), max_epochs=1, batch_size=64, progress=False,
                         eval_split="val", models=("traj-cvae",), workers=2)

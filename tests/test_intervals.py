@@ -1,4 +1,4 @@
-"""Paired intervals over seeds and scenes (bivo.plan.intervals), against hand-worked cases."""
+"""Paired intervals over seeds and scenes (bivo.evaluation.intervals), against hand-worked cases."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from bivo.plan.intervals import format_interval, paired_interval, scene_means
+from bivo.evaluation.intervals import format_interval, paired_interval, scene_means
 
 
 def test_two_seeds_three_scenes_by_hand():

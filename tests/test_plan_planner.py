@@ -242,10 +242,10 @@ def test_float32_and_device_agnostic():
         torch.testing.assert_close(res.cost.cpu().double(), ref.cost, rtol=1e-4, atol=1e-4)
 
 
-BLOCKED = ("lightning", "pytorch_lightning", "bivo.models")
+BLOCKED = ("lightning", "pytorch_lightning", "bivo.models", "bivo.evaluation", "bivo.data.cache", "zarr")
 
 
-def test_plan_is_standalone_without_lightning_or_models():
+def test_plan_is_standalone_without_lightning_models_or_the_cache():
     code = textwrap.dedent(
         f"""
         import importlib, importlib.abc, pkgutil, sys
@@ -277,10 +277,7 @@ def test_plan_is_standalone_without_lightning_or_models():
         loaded = [k for k in sys.modules if any(k == b or k.startswith(b + ".") for b in BLOCKED)]
         assert not loaded, loaded
         ours = sorted(k for k in sys.modules if k.startswith("bivo"))
-        allowed = {{"bivo", "bivo.plan", "bivo.errors", "bivo.data", "bivo.data.grid", "bivo.data.geometry",
-                   "bivo.data.trajectories", "bivo.data.splits", "bivo.plot",
-                   # leaf modules of plain numpy/torch: the obs_ogm codes, their encoding, JSON cleaning
-                   "bivo.data.occlusion", "bivo.data.encoding", "bivo.data.jsonable"}}
+        allowed = {{"bivo", "bivo.plan", "bivo.errors"}}
         extra = [k for k in ours if k not in allowed and not k.startswith("bivo.plan.")]
         assert not extra, extra
         print("standalone", len(names), "modules")

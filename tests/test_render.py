@@ -1,8 +1,8 @@
-"""`bivo render` and bivo.plan.render: file sizes, frame counts, errors, and where things are drawn.
+"""`bivo render` and bivo.evaluation.render: file sizes, frame counts, errors, and where things are drawn.
 
 Runs on the session's 6-scene synthetic cache (``cache_path`` in conftest); the M_ego layer
 and the BiVO artifact use a stand-in ``fused/ego_ogm`` (derived from ``gt_ogm``, as in
-``tests/test_plan_replay.py``) and an untrained, exported generator: the tests check the
+``tests/test_replay.py``) and an untrained, exported generator: the tests check the
 drawing and the command, not the models.
 """
 
@@ -17,7 +17,7 @@ from bivo.cli.main import main
 from PIL import Image
 
 from bivo.data.cache import open_cache
-from bivo.plan import render as R
+from bivo.evaluation import render as R
 
 
 @pytest.fixture(scope="module")
@@ -312,7 +312,7 @@ def test_evaluate_plan_over_seed_folders_and_pi_e_definitions(fused_cache, artif
     import json
     import shutil
 
-    from bivo.plan.methods import estimate_pi_e
+    from bivo.evaluation.methods import estimate_pi_e
 
     for s in (0, 1):
         shutil.copytree(artifacts / "generator", tmp_path / "arts" / f"seed{s}" / "generator")
@@ -439,8 +439,8 @@ def test_unknown_plan_name_is_one_line(cache_path, tmp_path, capsys):
 
 def test_evaluate_plan_figure_is_bivo_renders_figure(fused_cache, tmp_path, monkeypatch):
     """`bivo evaluate plan`'s critical-frame figure is pixel for pixel the `bivo render` figure of that frame."""
-    from bivo.plan import report
-    from bivo.plan.replay import evaluate
+    from bivo.evaluation import report
+    from bivo.evaluation.replay import evaluate
 
     frames = []
     draw = report.plot_critical_frame

@@ -9,7 +9,7 @@ from matplotlib.patches import Polygon
 from bivo import plot as P
 from bivo.data.cache import open_cache
 from bivo.data.geometry import box_corners
-from bivo.models import driver_sensor_figures as F
+from bivo.evaluation import driver_sensor_figures as F
 
 
 def test_examples_figure_panels(stand_in_fused_path, tmp_path, monkeypatch):

@@ -61,7 +61,7 @@ passing through the ego's box), so a planner's count is only meaningful next to 
 
 :func:`evaluate` runs all three and writes ``plan_results.json``, ``plan_results.csv``,
 ``plan_frames.csv`` (per frame and method) and a figure per critical scene
-(:mod:`bivo.plan.report`).
+(:mod:`bivo.evaluation.report`).
 """
 
 from __future__ import annotations
@@ -83,9 +83,7 @@ from bivo.data.grid import GridSpec
 from bivo.data.jsonable import jsonable
 from bivo.data.occlusion import FREE, OCCLUDED, OCCUPIED
 from bivo.data.splits import split_scene_rows
-from bivo.plan.config import PlannerConfig
-from bivo.plan.cost import TERMS
-from bivo.plan.methods import (
+from bivo.evaluation.methods import (
     DEFAULT_PI_E_DEFINITION,
     SAMPLE_QUALITY,
     FrameBatch,
@@ -97,8 +95,10 @@ from bivo.plan.methods import (
     pi_e_statistics,
     sample_quality,
 )
+from bivo.evaluation.protocol import per_scene_costs
+from bivo.plan.config import PlannerConfig
+from bivo.plan.cost import TERMS
 from bivo.plan.planner import Planner
-from bivo.plan.protocol import per_scene_costs
 
 ORACLE = "Oracle"
 AGNOSTIC = "Occlusion agnostic"
@@ -459,7 +459,7 @@ class OpenLoopResult:
     fallback: dict[str, np.ndarray]
     traj: dict[str, np.ndarray]  # [F, K, 7] chosen plans
     figure_frames: dict[int, dict] = field(default_factory=dict)  # scene -> data of its figure frame
-    # Sampled methods: per frame, bivo.plan.methods.sample_quality's statistics [F] by name.
+    # Sampled methods: per frame, bivo.evaluation.methods.sample_quality's statistics [F] by name.
     sample_quality: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
@@ -907,20 +907,20 @@ def evaluate(
     """Table II on ``split`` of a cache: open loop (all, critical scenes), closed loop; files in ``out_dir``.
 
     ``gap_by_class``: also decompose the Agnostic-to-Oracle gap in the critical scenes by agent
-    class (``results["gap_by_class"]``, :func:`bivo.plan.gap_by_class.gap_by_class`).
+    class (``results["gap_by_class"]``, :func:`bivo.evaluation.gap_by_class.gap_by_class`).
 
     ``methods``: :class:`Method` objects (Oracle and Occlusion agnostic are added when
     missing). ``split``: train / val / test / all (``bivo.data.datamodules``' official
     policy). ``overrides`` replace fields of ``config``. Writes ``plan_results.json`` (all
     numbers, settings, pi_e and speed statistics of the training split, per-scene cost sums
-    for :mod:`bivo.plan.protocol`), ``plan_results.csv``
+    for :mod:`bivo.evaluation.protocol`), ``plan_results.csv``
     (the table), ``plan_frames.csv`` (per frame and method), ``plan_text.txt`` (the printed
     table) and ``figures/critical_<scene>.png``. Returns the JSON dict (plus ``text``).
     """
     from bivo.data.cache import open_cache
     from bivo.data.paths import path_under, safe_name, write_text_atomic
     from bivo.data.splits import require_rows
-    from bivo.plan import report
+    from bivo.evaluation import report
 
     config = replace(config or ReplayConfig(), **overrides)
     cache = open_cache(cache_path) if not hasattr(cache_path, "frames") else cache_path
@@ -967,7 +967,7 @@ def evaluate(
     summary = summarize(ol, closed, names, config.critical_tol, cache.scene_names)
     summary["per_scene"] = per_scene_costs(ol, closed, np.asarray(summary["critical_scenes"], np.int64))
     if gap_by_class:
-        from bivo.plan.gap_by_class import gap_by_class as decompose_gap
+        from bivo.evaluation.gap_by_class import gap_by_class as decompose_gap
 
         summary["gap_by_class"] = decompose_gap(cache, summary["critical_scenes"], planner, config, progress)
     if logged_ego is not None:
@@ -1007,9 +1007,9 @@ def evaluate(
             "sample_quality": "sampled methods, mean over frames where defined: start_precision = share of sample "
             "weight starting within sample_radius_m of a true occluded road user (generator categories, full future, "
             "occluded start), start_recall = share of those agents with such a sample, min_ade_m = mean over them "
-            "of the smallest average displacement of any sample (bivo.plan.methods.sample_quality)",
+            "of the smallest average displacement of any sample (bivo.evaluation.methods.sample_quality)",
             "pi_e": "the weight K samples share (pi_k = pi_e / K); the value each method used and how it was "
-            "estimated are in methods[].pi_e / pi_e_definition; see bivo.plan.methods.estimate_pi_e",
+            "estimated are in methods[].pi_e / pi_e_definition; see bivo.evaluation.methods.estimate_pi_e",
             "closed_loop_logged_ego": "the logged ego motion replayed and costed the same way (a reference for the "
             "mechanics; its collisions are overlaps present in the log itself)",
         },

@@ -11,7 +11,7 @@ as occluded, three maps are compared with `gt_ogm`:
 Regions (cell sets): all ego-occluded cells (`occluded`); those inside at least one driver's
 grid (`near drivers`, where drivers can add evidence); and these split by the covering
 driver's state (`near braking drivers`, `near standing drivers`, `near cruising drivers`; the
-rule and its thresholds are `bivo.models.driver_state`). Metrics (`bivo.models.ogm_metrics`):
+rule and its thresholds are `bivo.evaluation.driver_state`). Metrics (`bivo.evaluation.ogm_metrics`):
 Brier score (People as Sensors' MSE), log-loss, ROC-AUC, accuracy and the image similarity psi
 (both versions). Per region, the fused map's Brier skill over the base rate
 (1 - Brier / Brier of the base rate) and its AUC come with 95 % intervals from a bootstrap over
@@ -34,9 +34,9 @@ from bivo.data.occlusion import OCCLUDED
 from bivo.data.paths import write_text_atomic
 from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
-from bivo.models import ogm_metrics as M
-from bivo.models.driver_sensor_figures import examples_figure, reliability_figure, states_figure
-from bivo.models.driver_state import DEFAULT_RULE, STATES, DriverStateRule, coverage_by_state
+from bivo.evaluation import ogm_metrics as M
+from bivo.evaluation.driver_sensor_figures import examples_figure, reliability_figure, states_figure
+from bivo.evaluation.driver_state import DEFAULT_RULE, STATES, DriverStateRule, coverage_by_state
 
 METHODS = ("fused", "base rate", "raw observation")
 REGIONS = ("occluded", "near drivers", *(f"near {s} drivers" for s in STATES))

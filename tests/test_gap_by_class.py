@@ -1,4 +1,4 @@
-"""Where Table II's gap comes from (bivo.plan.gap_by_class), on the session's 6-scene cache."""
+"""Where Table II's gap comes from (bivo.evaluation.gap_by_class), on the session's 6-scene cache."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from bivo.data.splits import split_scene_rows
+from bivo.evaluation.gap_by_class import CLASSES, MOVING_UNION, ClassReplayModel, class_codes, class_methods, decompose
+from bivo.evaluation.methods import OcclusionAgnostic, Oracle, SampledMethod
+from bivo.evaluation.replay import LoggedScenes, ReplayConfig, collate, evaluate, ordered_methods, run_open_loop
 from bivo.plan import Planner, PlannerConfig
-from bivo.plan.gap_by_class import CLASSES, MOVING_UNION, ClassReplayModel, class_codes, class_methods, decompose
-from bivo.plan.methods import OcclusionAgnostic, Oracle, SampledMethod
-from bivo.plan.replay import LoggedScenes, ReplayConfig, collate, evaluate, ordered_methods, run_open_loop
 
 CFG = PlannerConfig(accelerations=(-3.0, -1.0, 0.0, 1.0))  # a smaller candidate grid keeps it fast
 

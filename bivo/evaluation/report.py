@@ -1,7 +1,7 @@
 """Table II as text and CSV, the per-frame CSV, and a figure per critical scene.
 
 The figure (:func:`plot_critical_frame`) is `bivo render`'s single-frame figure
-(:func:`bivo.plan.render.frame_figure`) of the frame the replay picked, with the plans and
+(:func:`bivo.evaluation.render.frame_figure`) of the frame the replay picked, with the plans and
 samples the evaluation itself computed. matplotlib is imported when a figure is drawn (Agg
 backend), not at import time.
 """
@@ -141,8 +141,8 @@ def write_frames_csv(path: str | Path, open_loop: Any, methods: list[str], scene
 
 
 def critical_frame_view(data: dict[str, Any], cache: Any) -> Any:
-    """The :class:`bivo.plan.render.FrameView` of one ``OpenLoopResult.figure_frames`` entry of ``cache``."""
-    from bivo.plan.render import FrameView
+    """The :class:`bivo.evaluation.render.FrameView` of one ``OpenLoopResult.figure_frames`` entry of ``cache``."""
+    from bivo.evaluation.render import FrameView
 
     frame, scene = int(data["frame"]), int(data["scene"])
     span = cache.scene_frames(scene)
@@ -168,9 +168,9 @@ def plot_critical_frame(path: str | Path, data: dict[str, Any], cache: Any,
                         ego_size_m: tuple[float, float] = (1.73, 4.084), dpi: int = 100) -> Path:
     """Draw one frame (the data of ``OpenLoopResult.figure_frames``) of ``cache`` to a PNG, atomically.
 
-    The figure is :func:`bivo.plan.render.write_frame_png`'s: titled with the frame's id, the
+    The figure is :func:`bivo.evaluation.render.write_frame_png`'s: titled with the frame's id, the
     legend with each plan's hindsight cost.
     """
-    from bivo.plan.render import write_frame_png
+    from bivo.evaluation.render import write_frame_png
 
     return write_frame_png(path, critical_frame_view(data, cache), cache.ego_grid, dpi, ego_size_m)

@@ -8,7 +8,7 @@ M_ego over it, agents (truth: visible blue, hidden red dashed), the occlusion mo
 panel's title names its frame (scene, keyframe, frame row; a single frame adds the sample token).
 
 :func:`frame_views` reads the frames from a cache and plans them with the replay's methods
-(:mod:`bivo.plan.methods`, planned as :func:`bivo.plan.replay.run_open_loop` does: logged ego
+(:mod:`bivo.evaluation.methods`, planned as :func:`bivo.evaluation.replay.run_open_loop` does: logged ego
 state, goal = true ego state at t+T, hindsight cost with every agent's true future). Frames
 without a complete ego future (the last 5 s of a scene) have no goal and are drawn without
 plans. :func:`write_frame_png`, :func:`write_strip_png` and :func:`write_gif` draw them; each
@@ -34,10 +34,10 @@ import torch
 
 from bivo import plot as P
 from bivo.data.grid import GridSpec
+from bivo.evaluation.methods import Method, SampledMethod
+from bivo.evaluation.replay import LoggedScenes, collate, ordered_methods, subsample_samples
 from bivo.plan.config import PlannerConfig
-from bivo.plan.methods import Method, SampledMethod
 from bivo.plan.planner import Planner
-from bivo.plan.replay import LoggedScenes, collate, ordered_methods, subsample_samples
 
 #: The method whose samples are drawn (the first sampled method whose name starts with it).
 SAMPLE_METHOD = "BiVO"
@@ -123,7 +123,7 @@ def frame_views(
 ) -> list[FrameView]:
     """The :class:`FrameView` of each cache frame row in ``frames`` (in that order), planned by ``methods``.
 
-    Oracle and Occlusion agnostic are added when missing (:func:`bivo.plan.replay.ordered_methods`).
+    Oracle and Occlusion agnostic are added when missing (:func:`bivo.evaluation.replay.ordered_methods`).
     Frames with a complete ego future are planned in batches of ``batch_size`` frames (float64)
     after ``torch.manual_seed(seed)``; the others get no plans. Samples of sampled methods are
     kept for the figure (evenly spaced, at most ``max_plot_samples`` per frame and method).
@@ -202,7 +202,7 @@ def strip_frames(cache: Any, scene: int, panels: int) -> list[int]:
 
 
 def pick_frame(frames_csv: str | Path, tol: float = 1e-6) -> tuple[int, str]:
-    """A frame worth a figure from ``plan_frames.csv`` (:func:`bivo.plan.report.write_frames_csv`).
+    """A frame worth a figure from ``plan_frames.csv`` (:func:`bivo.evaluation.report.write_frames_csv`).
 
     The frame where the Occlusion agnostic plan's hindsight cost exceeds the Oracle's the most
     (a critical frame, difference > ``tol``); else the frame with the most hidden agents; else

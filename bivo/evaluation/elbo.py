@@ -26,10 +26,10 @@ from bivo.data.cache import open_cache
 from bivo.data.datamodules import GeneratorDataModule
 from bivo.data.paths import atomic_file, write_text_atomic
 from bivo.errors import BivoError
+from bivo.evaluation.intervals import format_interval, paired_interval, scene_means
 from bivo.models.checkpoints import load_module, read_checkpoint
 from bivo.models.ensemble import save_checkpoint, train_ensemble
 from bivo.models.generator import MOTION_MAPS, BiVOGenerator, SimpleCVAE, TrajectoryCVAE, TrajectoryGenerator
-from bivo.plan.intervals import format_interval, paired_interval, scene_means
 
 #: Adam learning rate of Table I's trainings. The paper's 3e-4 (the LightningModules' default)
 #: needs about 3x the epochs to reach the same bound; on a CPU budget 1e-3 converges in a few.
@@ -300,7 +300,7 @@ def paired_gaps(table: dict, items: dict[str, np.ndarray] | None = None, scene: 
     """Per pair of rows (`gap_pairs`): mean and standard error of the per-seed difference of the
     test bound (and of its start term), and, with the per-trajectory bounds `items` [S, N] and
     their scene labels `scene` [N], the 95 % interval over seeds and scenes
-    (`bivo.plan.intervals.paired_interval`). Every model is trained with the same seeds (same
+    (`bivo.evaluation.intervals.paired_interval`). Every model is trained with the same seeds (same
     initial weights where the shapes agree, same batches), so the difference is paired by seed,
     and by trajectory."""
     out = {}

@@ -18,8 +18,8 @@ from torch import Tensor
 
 from bivo.data.grid import GridSpec
 from bivo.data.trajectories import CLASS_LIMITS, ROAD_USER_CLASSES, DynamicLimits, sample
+from bivo.evaluation.methods import OcclusionModel, generator_grids
 from bivo.plan.artifacts import GENERATOR_KINDS, load_artifact
-from bivo.plan.methods import OcclusionModel, generator_grids
 
 
 class GeneratorOcclusionModel(OcclusionModel):

@@ -8,7 +8,7 @@ costs (recorded in ``plan_results.json`` as ``per_scene``). :func:`seed_summary`
 seeds of each method: per column the mean over seeds (each seed's column is the frame- or
 window-weighted mean, as in Table II) with its standard error, and the paired differences
 of :data:`PAIRS` (BiVO - Trajectory CVAE, BiVO - Occlusion agnostic, ...) with their 95 %
-intervals over seeds and scenes (:func:`bivo.plan.intervals.paired_interval`: paired by scene,
+intervals over seeds and scenes (:func:`bivo.evaluation.intervals.paired_interval`: paired by scene,
 scenes weighted by their frames or windows; a method without seeds counts as the same value
 for every seed).
 """
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from bivo.plan.intervals import format_interval, paired_interval
+from bivo.evaluation.intervals import format_interval, paired_interval
 
 SEED_NAME = re.compile(r"^(?P<base>.*) \[seed (?P<seed>-?\d+)\]$")
 #: Table II's columns with a per-scene decomposition: (column, per-scene key, scenes used).
@@ -121,7 +121,7 @@ def seed_summary(results: dict[str, Any], pairs: Sequence[tuple[str, str]] = PAI
                 entry[col] = paired_interval(d, w)
         diffs.append(entry)
     return {"seeds": seeds, "table": rows, "differences": diffs,
-            "interval": "95 % over seeds and scenes (bivo.plan.intervals.paired_interval), paired by scene"}
+            "interval": "95 % over seeds and scenes (bivo.evaluation.intervals.paired_interval), paired by scene"}
 
 
 def _paired(per_scene: dict[str, Any], key: str, which: str, a: dict[int | None, str], b: dict[int | None, str],

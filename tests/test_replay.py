@@ -1,4 +1,4 @@
-"""Replay evaluation: methods, open loop, critical scenes, closed loop, files (bivo.plan.replay/methods/report).
+"""Replay evaluation: methods, open loop, critical scenes, closed loop, files (bivo.evaluation.replay/methods/report).
 
 Runs on the session's 6-scene synthetic cache (``cache_path`` in conftest). The DriverSensor
 heuristic needs ``fused/ego_ogm``; the tests write a stand-in (derived from ``gt_ogm``) into a
@@ -17,8 +17,7 @@ import torch
 
 from bivo.data.grid import GridSpec
 from bivo.data.splits import split_scene_rows
-from bivo.plan import Planner, PlannerConfig
-from bivo.plan.methods import (
+from bivo.evaluation.methods import (
     DriverSensorHeuristic,
     FrameBatch,
     OcclusionAgnostic,
@@ -33,7 +32,7 @@ from bivo.plan.methods import (
     lift_threshold,
     pi_e_statistics,
 )
-from bivo.plan.replay import (
+from bivo.evaluation.replay import (
     LoggedScenes,
     ReplayConfig,
     boxes_overlap,
@@ -49,6 +48,7 @@ from bivo.plan.replay import (
     states_to_world,
     step_ego,
 )
+from bivo.plan import Planner, PlannerConfig
 
 TOL = 1e-9
 #: A smaller candidate grid (12 per lane instead of 24) keeps the tests fast; every property
@@ -311,7 +311,7 @@ def test_sample_quality_by_hand():
     sx = torch.stack([xy[0, 0] + torch.tensor([0.0, 1.0], dtype=torch.float64), xy[0, 0] + 10.0, xy[0, 0]])[None]
     sm = torch.ones(1, 3, 11, dtype=torch.bool)
     sw = torch.tensor([[0.3, 0.1, 0.0]], dtype=torch.float64)
-    from bivo.plan.methods import sample_quality
+    from bivo.evaluation.methods import sample_quality
 
     q = sample_quality(batch, sx, sm, sw, grid, category_codes=[0], radius_m=2.0)
     assert q["truth_agents"].tolist() == [1.0]  # only A: B starts in free space, C is not a subject, D is seen

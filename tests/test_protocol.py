@@ -1,4 +1,4 @@
-"""Table II over seeds (bivo.plan.protocol): grouping, means over seeds, paired intervals by hand."""
+"""Table II over seeds (bivo.evaluation.protocol): grouping, means over seeds, paired intervals by hand."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from bivo.plan.intervals import paired_interval
-from bivo.plan.protocol import format_seed_summary, groups, seed_name, seed_summary, split_seed_name
+from bivo.evaluation.intervals import paired_interval
+from bivo.evaluation.protocol import format_seed_summary, groups, seed_name, seed_summary, split_seed_name
 
 
 def _results():
