@@ -50,7 +50,7 @@ def add_parser(sub) -> None:
                     help="how pi_e (the weight the samples share) is estimated on the training split: count "
                     "(expected occluded road users per frame), generator (the probability that a frame hides one: "
                     "the paper's existence prior) or any; the first is every sampled method's, each further one "
-                    "adds BiVO rows with it (default: bivo.evaluation.methods.DEFAULT_PI_E_DEFINITION)")
+                    "adds BiVO rows with it (default: bivo.evaluation.estimators.DEFAULT_PI_E_DEFINITION)")
     pl.add_argument("--no-upper-bound", action="store_true",
                     help="leave out the extra row planning with the true occluded road users as samples")
     pl.add_argument("--no-gap-by-class", action="store_true",
@@ -111,7 +111,7 @@ def plan_methods(cache_path, artifacts, samples: int, pi_e_definitions=None, upp
     """Table II's learned methods from an artifacts folder (`artifact_sets`), the heuristic, the bound.
 
     Every sampled method weights its K samples ``pi_e / K`` with ``pi_e`` estimated on the
-    training split (``bivo.evaluation.methods.estimate_pi_e``) by the first of ``pi_e_definitions``
+    training split (``bivo.evaluation.estimators.estimate_pi_e``) by the first of ``pi_e_definitions``
     (None: its default); each further definition adds BiVO rows "BiVO (pi_e <definition>)".
     With several artifact sets, each seed's rows are named "<method> [seed S]". ``upper_bound``
     adds a row whose "samples" are the frame's true occluded road users
@@ -119,15 +119,12 @@ def plan_methods(cache_path, artifacts, samples: int, pi_e_definitions=None, upp
     filter, same ``pi_e / K``): what a perfect generator would score.
     """
     from bivo.data.cache import open_cache
+    from bivo.evaluation.driver_sensor_heuristic import DriverSensorHeuristic
+    from bivo.evaluation.estimators import DEFAULT_PI_E_DEFINITION, estimate_pi_e
     from bivo.evaluation.generator_model import GeneratorOcclusionModel
-    from bivo.evaluation.methods import (
-        DEFAULT_PI_E_DEFINITION,
-        DriverSensorHeuristic,
-        ReplayOcclusionModel,
-        SampledMethod,
-        estimate_pi_e,
-    )
+    from bivo.evaluation.methods import SampledMethod
     from bivo.evaluation.protocol import seed_name
+    from bivo.evaluation.truth_replay import ReplayOcclusionModel
 
     c = open_cache(cache_path)
     defs = list(pi_e_definitions or [DEFAULT_PI_E_DEFINITION])

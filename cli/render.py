@@ -67,7 +67,10 @@ def render_methods(cache: Any, artifacts: str | Path | None, samples: int) -> li
     true hidden agents); the folder must hold ``generator/``. Without: the DriverSensor
     heuristic when the cache has M_ego, else none.
     """
-    from bivo.evaluation.methods import DriverSensorHeuristic, ReplayOcclusionModel, SampledMethod, estimate_pi_e
+    from bivo.evaluation.driver_sensor_heuristic import DriverSensorHeuristic
+    from bivo.evaluation.estimators import estimate_pi_e
+    from bivo.evaluation.methods import SampledMethod
+    from bivo.evaluation.truth_replay import ReplayOcclusionModel
 
     from .evaluate import plan_methods
 

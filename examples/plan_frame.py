@@ -17,8 +17,9 @@ import argparse
 import torch
 
 from bivo.data.datasets import FrameDataset
+from bivo.evaluation.estimators import estimate_pi_e
 from bivo.evaluation.generator_model import GeneratorOcclusionModel
-from bivo.evaluation.methods import estimate_pi_e, start_in_occluded
+from bivo.evaluation.methods import start_in_occluded
 from bivo.plan import Planner, agent_set
 from bivo.plot import item_figure, save_figure
 

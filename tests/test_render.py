@@ -312,7 +312,7 @@ def test_evaluate_plan_over_seed_folders_and_pi_e_definitions(fused_cache, artif
     import json
     import shutil
 
-    from bivo.evaluation.methods import estimate_pi_e
+    from bivo.evaluation.estimators import estimate_pi_e
 
     for s in (0, 1):
         shutil.copytree(artifacts / "generator", tmp_path / "arts" / f"seed{s}" / "generator")

@@ -17,21 +17,17 @@ import torch
 
 from bivo.data.grid import GridSpec
 from bivo.data.splits import split_scene_rows
-from bivo.evaluation.methods import (
-    DriverSensorHeuristic,
-    FrameBatch,
-    OcclusionAgnostic,
-    OcclusionModel,
-    Oracle,
-    ReplayOcclusionModel,
-    SampledMethod,
+from bivo.evaluation.driver_sensor_heuristic import DriverSensorHeuristic
+from bivo.evaluation.estimators import (
     estimate_heuristic_threshold,
     estimate_pi_e,
     estimate_typical_speed,
-    generator_grids,
     lift_threshold,
     pi_e_statistics,
 )
+from bivo.evaluation.frames import FrameBatch
+from bivo.evaluation.generator_model import generator_grids
+from bivo.evaluation.methods import OcclusionAgnostic, OcclusionModel, Oracle, SampledMethod
 from bivo.evaluation.replay import (
     LoggedScenes,
     ReplayConfig,
@@ -48,6 +44,7 @@ from bivo.evaluation.replay import (
     states_to_world,
     step_ego,
 )
+from bivo.evaluation.truth_replay import ReplayOcclusionModel
 from bivo.plan import Planner, PlannerConfig
 
 TOL = 1e-9
@@ -311,7 +308,7 @@ def test_sample_quality_by_hand():
     sx = torch.stack([xy[0, 0] + torch.tensor([0.0, 1.0], dtype=torch.float64), xy[0, 0] + 10.0, xy[0, 0]])[None]
     sm = torch.ones(1, 3, 11, dtype=torch.bool)
     sw = torch.tensor([[0.3, 0.1, 0.0]], dtype=torch.float64)
-    from bivo.evaluation.methods import sample_quality
+    from bivo.evaluation.sample_quality import sample_quality
 
     q = sample_quality(batch, sx, sm, sw, grid, category_codes=[0], radius_m=2.0)
     assert q["truth_agents"].tolist() == [1.0]  # only A: B starts in free space, C is not a subject, D is seen

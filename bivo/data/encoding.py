@@ -1,6 +1,6 @@
 """Cache codes -> model inputs: the one encoding that training and planning both read through.
 
-`GeneratorDataModule` (training, Table I) and `bivo.evaluation.methods.generator_grids` (the planner's
+`GeneratorDataModule` (training, Table I) and `bivo.evaluation.generator_model.generator_grids` (the planner's
 exported generators, Table II) call these functions, so a model is planned with the inputs it
 was trained on. Grids are in the ego frame at t (cells, row 0 = y_max).
 

@@ -27,7 +27,8 @@ import torch
 from torch import Tensor
 
 from bivo.data.trajectories import ROAD_USER_CLASSES, road_user_class
-from bivo.evaluation.methods import ReplayOcclusionModel, SampledMethod
+from bivo.evaluation.methods import SampledMethod
+from bivo.evaluation.truth_replay import ReplayOcclusionModel
 
 #: The classes of the decomposition and what they hold (see the module docstring).
 CLASSES: dict[str, tuple[str, str]] = {

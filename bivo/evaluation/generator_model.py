@@ -16,10 +16,23 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from bivo.data.encoding import conditioning_grid, obs_probability, road_input
 from bivo.data.grid import GridSpec
 from bivo.data.trajectories import CLASS_LIMITS, ROAD_USER_CLASSES, DynamicLimits, sample
-from bivo.evaluation.methods import OcclusionModel, generator_grids
+from bivo.evaluation.methods import OcclusionModel
 from bivo.plan.artifacts import GENERATOR_KINDS, load_artifact
+
+
+def generator_grids(frames_batch: dict[str, Tensor], conditioning: str = "fused") -> dict[str, Tensor]:
+    """The grids as ``GeneratorDataModule`` batches hold them, for wrapping an exported generator.
+
+    ``road`` float32 [B, C, H, W] in {0, 1}; ``obs`` float32 [B, H, W] (0 free, 1 occupied, 0.5
+    occluded); ``cond`` float32 [B, 1, H, W]: M_ego (``"fused"``), ``obs`` (``"obs"``, the
+    Trajectory CVAE's input) or zeros (``"none"``).
+    """
+    obs = obs_probability(frames_batch["obs_ogm"])
+    cond = conditioning_grid(conditioning, obs, frames_batch.get("fused"))
+    return {"road": road_input(frames_batch["road"]), "obs": obs, "cond": cond}
 
 
 class GeneratorOcclusionModel(OcclusionModel):

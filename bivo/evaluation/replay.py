@@ -83,19 +83,11 @@ from bivo.data.grid import GridSpec
 from bivo.data.jsonable import jsonable
 from bivo.data.occlusion import FREE, OCCLUDED, OCCUPIED
 from bivo.data.splits import split_scene_rows
-from bivo.evaluation.methods import (
-    DEFAULT_PI_E_DEFINITION,
-    SAMPLE_QUALITY,
-    FrameBatch,
-    Method,
-    OcclusionAgnostic,
-    Oracle,
-    estimate_typical_speed,
-    generator_categories,
-    pi_e_statistics,
-    sample_quality,
-)
+from bivo.evaluation.estimators import DEFAULT_PI_E_DEFINITION, estimate_typical_speed, pi_e_statistics
+from bivo.evaluation.frames import FrameBatch
+from bivo.evaluation.methods import Method, OcclusionAgnostic, Oracle, generator_categories
 from bivo.evaluation.protocol import per_scene_costs
+from bivo.evaluation.sample_quality import SAMPLE_QUALITY, sample_quality
 from bivo.plan.config import PlannerConfig
 from bivo.plan.cost import TERMS
 from bivo.plan.planner import Planner
@@ -459,7 +451,7 @@ class OpenLoopResult:
     fallback: dict[str, np.ndarray]
     traj: dict[str, np.ndarray]  # [F, K, 7] chosen plans
     figure_frames: dict[int, dict] = field(default_factory=dict)  # scene -> data of its figure frame
-    # Sampled methods: per frame, bivo.evaluation.methods.sample_quality's statistics [F] by name.
+    # Sampled methods: per frame, bivo.evaluation.sample_quality.sample_quality's statistics [F] by name.
     sample_quality: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
@@ -1007,9 +999,9 @@ def evaluate(
             "sample_quality": "sampled methods, mean over frames where defined: start_precision = share of sample "
             "weight starting within sample_radius_m of a true occluded road user (generator categories, full future, "
             "occluded start), start_recall = share of those agents with such a sample, min_ade_m = mean over them "
-            "of the smallest average displacement of any sample (bivo.evaluation.methods.sample_quality)",
+            "of the smallest average displacement of any sample (bivo.evaluation.sample_quality.sample_quality)",
             "pi_e": "the weight K samples share (pi_k = pi_e / K); the value each method used and how it was "
-            "estimated are in methods[].pi_e / pi_e_definition; see bivo.evaluation.methods.estimate_pi_e",
+            "estimated are in methods[].pi_e / pi_e_definition; see bivo.evaluation.estimators.estimate_pi_e",
             "closed_loop_logged_ego": "the logged ego motion replayed and costed the same way (a reference for the "
             "mechanics; its collisions are overlaps present in the log itself)",
         },

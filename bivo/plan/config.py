@@ -67,7 +67,7 @@ class PlannerConfig:
 
     # Weight the K samples share, pi_e / K each (ours: the paper gives no value); used by
     # benchmarks/planner.py. The replay's methods (SampledMethod) carry their own, estimated on
-    # the training split (bivo.evaluation.methods.estimate_pi_e: expected occluded vehicles per frame).
+    # the training split (bivo.evaluation.estimators.estimate_pi_e: expected occluded vehicles per frame).
     pi_e: float = 1.0
 
     # Drop invalid candidates before costing (same argmin, less work).
