@@ -63,8 +63,10 @@ def replay_statistics(cache_path: Path, gap: bool = True) -> dict:
 
     from bivo.data.cache import open_cache
     from bivo.data.splits import split_scene_rows
+    from bivo.evaluation.config import ReplayConfig
     from bivo.evaluation.gap_by_class import class_methods, decompose
-    from bivo.evaluation.replay import LoggedScenes, ReplayConfig, critical_scenes, ordered_methods, run_open_loop
+    from bivo.evaluation.logged import LoggedScenes
+    from bivo.evaluation.open_loop import critical_scenes, ordered_methods, run_open_loop
     from bivo.plan.planner import Planner
 
     cache = open_cache(cache_path)

@@ -156,8 +156,8 @@ def run_plan(args) -> int:
     from bivo.data.jsonable import jsonable
     from bivo.data.paths import write_text_atomic
     from bivo.evaluation.protocol import format_seed_summary, seed_summary
-    from bivo.evaluation.replay import evaluate
     from bivo.evaluation.report import format_table
+    from bivo.evaluation.table2 import evaluate
 
     methods = plan_methods(args.cache, args.artifacts, args.samples, args.pi_e, not args.no_upper_bound)
     res = evaluate(args.cache, methods, args.out, split=args.split, progress=not args.quiet,

@@ -103,7 +103,7 @@ def ds_artifact(ds_checkpoint, tmp_path_factory) -> Path:
 def test_2_missing_chunks_are_refused_by_every_reader(cache_path, stand_in_fused_path, ds_checkpoint, tmp_path):
     from bivo.data.datamodules import DriverSensorDataModule
     from bivo.evaluation.methods import Oracle
-    from bivo.evaluation.replay import evaluate
+    from bivo.evaluation.table2 import evaluate
 
     drivers = _copy(cache_path, tmp_path / "drivers.zarr")
     (drivers / "drivers" / "gt_ogm" / "c" / "0" / "0" / "0").unlink()
@@ -380,7 +380,7 @@ def test_7_a_crafted_artifact_never_runs_code(ds_artifact, tmp_path, craft):
 
 def test_8_a_scene_name_cannot_write_outside_out(stand_in_fused_path, tmp_path):
     from bivo.evaluation.methods import OcclusionAgnostic, Oracle
-    from bivo.evaluation.replay import evaluate
+    from bivo.evaluation.table2 import evaluate
 
     c = _copy(stand_in_fused_path, tmp_path / "c.zarr")
     out = tmp_path / "deep" / "er" / "plan"
@@ -477,7 +477,7 @@ def test_9_a_bug_still_shows_its_traceback(monkeypatch, capsys):
 
 def test_10_an_empty_split_is_an_error_not_an_empty_table(cache_path, tmp_path):
     from bivo.evaluation.methods import Oracle
-    from bivo.evaluation.replay import evaluate
+    from bivo.evaluation.table2 import evaluate
 
     # The 6-scene session cache has one val scene of nuScenes, which the official policy gives to val: no test.
     with pytest.raises(BivoError, match="the test split has no scenes"):
@@ -528,7 +528,7 @@ def test_an_interrupted_result_write_keeps_the_previous_file(tmp_path, monkeypat
     import inspect
 
     import bivo.evaluation.elbo as eval_elbo
-    import bivo.evaluation.replay as replay
-    for mod in (eval_elbo, replay):
+    import bivo.evaluation.table2 as table2
+    for mod in (eval_elbo, table2):
         src = inspect.getsource(mod)
         assert ".write_text(" not in src and 'open(out / "' not in src, mod.__name__

@@ -10,9 +10,13 @@ import pytest
 import torch
 
 from bivo.data.splits import split_scene_rows
+from bivo.evaluation.config import ReplayConfig
+from bivo.evaluation.frames import collate
 from bivo.evaluation.gap_by_class import CLASSES, MOVING_UNION, ClassReplayModel, class_codes, class_methods, decompose
+from bivo.evaluation.logged import LoggedScenes
 from bivo.evaluation.methods import OcclusionAgnostic, Oracle, SampledMethod
-from bivo.evaluation.replay import LoggedScenes, ReplayConfig, collate, evaluate, ordered_methods, run_open_loop
+from bivo.evaluation.open_loop import ordered_methods, run_open_loop
+from bivo.evaluation.table2 import evaluate
 from bivo.plan import Planner, PlannerConfig
 
 CFG = PlannerConfig(accelerations=(-3.0, -1.0, 0.0, 1.0))  # a smaller candidate grid keeps it fast

@@ -440,7 +440,7 @@ def test_unknown_plan_name_is_one_line(cache_path, tmp_path, capsys):
 def test_evaluate_plan_figure_is_bivo_renders_figure(fused_cache, tmp_path, monkeypatch):
     """`bivo evaluate plan`'s critical-frame figure is pixel for pixel the `bivo render` figure of that frame."""
     from bivo.evaluation import report
-    from bivo.evaluation.replay import evaluate
+    from bivo.evaluation.table2 import evaluate
 
     frames = []
     draw = report.plot_critical_frame

@@ -1,4 +1,4 @@
-"""Replay evaluation: methods, open loop, critical scenes, closed loop, files (bivo.evaluation.replay/methods/report).
+"""Replay evaluation: methods, open loop, critical scenes, closed loop, files (bivo.evaluation).
 
 Runs on the session's 6-scene synthetic cache (``cache_path`` in conftest). The DriverSensor
 heuristic needs ``fused/ego_ogm``; the tests write a stand-in (derived from ``gt_ogm``) into a
@@ -17,6 +17,8 @@ import torch
 
 from bivo.data.grid import GridSpec
 from bivo.data.splits import split_scene_rows
+from bivo.evaluation.closed_loop import run_closed_loop, scene_keyframes
+from bivo.evaluation.config import ReplayConfig
 from bivo.evaluation.driver_sensor_heuristic import DriverSensorHeuristic
 from bivo.evaluation.estimators import (
     estimate_heuristic_threshold,
@@ -25,25 +27,20 @@ from bivo.evaluation.estimators import (
     lift_threshold,
     pi_e_statistics,
 )
-from bivo.evaluation.frames import FrameBatch
+from bivo.evaluation.frames import FrameBatch, collate
 from bivo.evaluation.generator_model import generator_grids
-from bivo.evaluation.methods import OcclusionAgnostic, OcclusionModel, Oracle, SampledMethod
-from bivo.evaluation.replay import (
-    LoggedScenes,
-    ReplayConfig,
+from bivo.evaluation.geometry import (
     boxes_overlap,
-    collate,
-    critical_scenes,
-    evaluate,
     fused_at_pose,
     relative_pose,
     resample_grid,
-    run_closed_loop,
-    run_open_loop,
-    scene_keyframes,
     states_to_world,
     step_ego,
 )
+from bivo.evaluation.logged import LoggedScenes
+from bivo.evaluation.methods import OcclusionAgnostic, OcclusionModel, Oracle, SampledMethod
+from bivo.evaluation.open_loop import critical_scenes, run_open_loop
+from bivo.evaluation.table2 import evaluate
 from bivo.evaluation.truth_replay import ReplayOcclusionModel
 from bivo.plan import Planner, PlannerConfig
 

@@ -1,10 +1,13 @@
-"""The replay's frames as the methods see them: :class:`FrameBatch` (B frames in the ego frame at t) and
-:class:`AgentSet` (the agents, with weights, of the planner's collision term)."""
+"""The replay's frames as the methods see them: :class:`FrameBatch` (B frames in the ego frame at t, padded;
+:func:`collate` builds it) and :class:`AgentSet` (the agents, with weights, of the planner's collision term)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+import torch
 from torch import Tensor
 
 
@@ -108,3 +111,59 @@ class AgentSet:
     weight: Tensor
     samples_xy: Tensor | None = None
     samples_mask: Tensor | None = None
+
+
+def collate(items: Sequence[dict], dtype: torch.dtype, device: str | torch.device) -> FrameBatch:
+    """Frame dicts of :meth:`LoggedScenes.frame_data` -> one padded :class:`FrameBatch`."""
+    b = len(items)
+    n = max((len(it["agents_state"]) for it in items), default=0)
+    k = items[0]["agents_xy"].shape[1] if n else 11
+    for it in items:
+        if len(it["agents_state"]):
+            k = it["agents_xy"].shape[1]
+            break
+    xy = np.zeros((b, n, k, 2))
+    mask = np.zeros((b, n, k), bool)
+    state = np.zeros((b, n, 7))
+    size = np.zeros((b, n, 2))
+    cat = np.zeros((b, n), np.int64)
+    vis = np.zeros((b, n), bool)
+    valid = np.zeros((b, n), bool)
+    inst = np.full((b, n), -1, np.int64)
+    for j, it in enumerate(items):
+        m = len(it["agents_state"])
+        xy[j, :m] = it["agents_xy"]
+        mask[j, :m] = it["agents_mask"]
+        state[j, :m] = it["agents_state"]
+        size[j, :m] = it["agents_size"]
+        cat[j, :m] = it["agents_category"]
+        vis[j, :m] = it["agents_visible"]
+        valid[j, :m] = True
+        inst[j, :m] = it["agents_instance"]
+
+    def f(x):
+        return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+    def t(x, dt=None):
+        return torch.as_tensor(np.asarray(x), dtype=dt, device=device)
+
+    has_fused = all(it["fused"] is not None for it in items)
+    return FrameBatch(
+        ego_state=f(np.stack([it["ego_state"] for it in items])),
+        goal=f(np.stack([it["goal"] for it in items])),
+        lanes=f(np.stack([it["lanes"] for it in items])),
+        lanes_mask=t(np.stack([it["lanes_mask"] for it in items]), torch.bool),
+        agents_xy=f(xy),
+        agents_mask=t(mask, torch.bool),
+        agents_state=f(state),
+        agents_size=f(size),
+        agents_category=t(cat, torch.long),
+        agents_visible=t(vis, torch.bool),
+        agents_valid=t(valid, torch.bool),
+        agents_instance=t(inst, torch.long),
+        obs_ogm=t(np.stack([it["obs_ogm"] for it in items]), torch.uint8),
+        road=t(np.stack([it["road"] for it in items]), torch.uint8),
+        fused=t(np.stack([it["fused"] for it in items]), torch.float32) if has_fused else None,
+        frame=t([it["frame"] for it in items], torch.long),
+        scene=t([it["scene"] for it in items], torch.long),
+    )

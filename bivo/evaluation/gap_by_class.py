@@ -27,7 +27,9 @@ import torch
 from torch import Tensor
 
 from bivo.data.trajectories import ROAD_USER_CLASSES, road_user_class
+from bivo.evaluation.logged import LoggedScenes
 from bivo.evaluation.methods import SampledMethod
+from bivo.evaluation.open_loop import ordered_methods, run_open_loop
 from bivo.evaluation.truth_replay import ReplayOcclusionModel
 
 #: The classes of the decomposition and what they hold (see the module docstring).
@@ -129,12 +131,10 @@ def decompose(hindsight: dict[str, np.ndarray], oracle: str, agnostic: str) -> d
 def gap_by_class(cache: Any, scenes: Sequence[int], planner: Any, config: Any, progress: bool = False) -> dict:
     """The decomposition over ``scenes`` (the critical scenes of a replay) of ``cache``.
 
-    Runs :func:`bivo.evaluation.replay.run_open_loop` with the Oracle, Occlusion agnostic and
+    Runs :func:`bivo.evaluation.open_loop.run_open_loop` with the Oracle, Occlusion agnostic and
     :func:`class_methods` on those scenes (``config``: its ``ReplayConfig``) and returns
     :func:`decompose`'s dict with the definitions and the scene count.
     """
-    from bivo.evaluation.replay import LoggedScenes, ordered_methods, run_open_loop
-
     out: dict[str, Any] = {
         "definition": "share of the Agnostic-to-Oracle hindsight-cost gap in critical scenes closed by adding the "
         "true futures (weight 1) of the hidden agents of one class only (bivo.evaluation.gap_by_class)",

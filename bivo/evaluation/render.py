@@ -8,7 +8,7 @@ M_ego over it, agents (truth: visible blue, hidden red dashed), the occlusion mo
 panel's title names its frame (scene, keyframe, frame row; a single frame adds the sample token).
 
 :func:`frame_views` reads the frames from a cache and plans them with the replay's methods
-(:mod:`bivo.evaluation.methods`, planned as :func:`bivo.evaluation.replay.run_open_loop` does: logged ego
+(:mod:`bivo.evaluation.methods`, planned as :func:`bivo.evaluation.open_loop.run_open_loop` does: logged ego
 state, goal = true ego state at t+T, hindsight cost with every agent's true future). Frames
 without a complete ego future (the last 5 s of a scene) have no goal and are drawn without
 plans. :func:`write_frame_png`, :func:`write_strip_png` and :func:`write_gif` draw them; each
@@ -34,8 +34,10 @@ import torch
 
 from bivo import plot as P
 from bivo.data.grid import GridSpec
+from bivo.evaluation.frames import collate
+from bivo.evaluation.logged import LoggedScenes
 from bivo.evaluation.methods import Method, SampledMethod
-from bivo.evaluation.replay import LoggedScenes, collate, ordered_methods, subsample_samples
+from bivo.evaluation.open_loop import ordered_methods, subsample_samples
 from bivo.plan.config import PlannerConfig
 from bivo.plan.planner import Planner
 
@@ -123,7 +125,7 @@ def frame_views(
 ) -> list[FrameView]:
     """The :class:`FrameView` of each cache frame row in ``frames`` (in that order), planned by ``methods``.
 
-    Oracle and Occlusion agnostic are added when missing (:func:`bivo.evaluation.replay.ordered_methods`).
+    Oracle and Occlusion agnostic are added when missing (:func:`bivo.evaluation.open_loop.ordered_methods`).
     Frames with a complete ego future are planned in batches of ``batch_size`` frames (float64)
     after ``torch.manual_seed(seed)``; the others get no plans. Samples of sampled methods are
     kept for the figure (evenly spaced, at most ``max_plot_samples`` per frame and method).

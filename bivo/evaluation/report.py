@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from bivo.evaluation.open_loop import OpenLoopResult
+from bivo.evaluation.render import FrameView, write_frame_png
 from bivo.plan.cost import TERMS
 
 TABLE_COLUMNS = (
@@ -119,7 +121,7 @@ def write_table_csv(path: str | Path, results: dict[str, Any]) -> None:
             w.writerow(["" if r.get(c) is None else r.get(c) for c in TABLE_COLUMNS])
 
 
-def write_frames_csv(path: str | Path, open_loop: Any, methods: list[str], scene_names: Any) -> None:
+def write_frames_csv(path: str | Path, open_loop: OpenLoopResult, methods: list[str], scene_names: Any) -> None:
     """``plan_frames.csv``: per open-loop frame and method, the hindsight cost and its terms, the plan."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -140,10 +142,8 @@ def write_frames_csv(path: str | Path, open_loop: Any, methods: list[str], scene
                 ])
 
 
-def critical_frame_view(data: dict[str, Any], cache: Any) -> Any:
+def critical_frame_view(data: dict[str, Any], cache: Any) -> FrameView:
     """The :class:`bivo.evaluation.render.FrameView` of one ``OpenLoopResult.figure_frames`` entry of ``cache``."""
-    from bivo.evaluation.render import FrameView
-
     frame, scene = int(data["frame"]), int(data["scene"])
     span = cache.scene_frames(scene)
     ts = cache.frames["timestamp_us"]
@@ -171,6 +171,4 @@ def plot_critical_frame(path: str | Path, data: dict[str, Any], cache: Any,
     The figure is :func:`bivo.evaluation.render.write_frame_png`'s: titled with the frame's id, the
     legend with each plan's hindsight cost.
     """
-    from bivo.evaluation.render import write_frame_png
-
     return write_frame_png(path, critical_frame_view(data, cache), cache.ego_grid, dpi, ego_size_m)
