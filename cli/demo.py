@@ -203,11 +203,10 @@ def _run(args) -> int:
 
     t = st.start(f"plan with every method in open and closed loop, {args.samples} samples per frame (Table II)")
     from bivo.data.jsonable import jsonable
+    from bivo.evaluation.method_set import plan_methods
     from bivo.evaluation.protocol import format_seed_summary, seed_summary
     from bivo.evaluation.report import format_table as format_plan
     from bivo.evaluation.table2 import evaluate as evaluate_plan
-
-    from .evaluate import plan_methods
 
     methods = plan_methods(cache, arts, args.samples, pi_e_definitions=["count", "generator"])
     plan = evaluate_plan(cache, methods, ev / "plan", split="test")

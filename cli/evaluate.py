@@ -80,81 +80,13 @@ def run_elbo(args) -> int:
     return 0
 
 
-#: Name of the extra Table II row whose samples are the true occluded road users (not a paper method).
-UPPER_BOUND = "Upper bound (true occluded road users)"
-
-
-def artifact_sets(artifacts) -> list:
-    """[(seed or None, folder)]: ``artifacts`` itself when it holds generator/ or traj-cvae/, else its
-    ``seed<S>/`` subfolders that do (ascending seeds)."""
-    import re
-    from pathlib import Path
-
-    from bivo.errors import BivoError
-
-    arts = Path(artifacts)
-
-    def has(d: Path) -> bool:
-        return any((d / sub / "model.json").is_file() for sub in ("generator", "traj-cvae"))
-
-    if has(arts):
-        return [(None, arts)]
-    sets = sorted((int(m[1]), d) for d in (arts.iterdir() if arts.is_dir() else [])
-                  if (m := re.fullmatch(r"seed(-?\d+)", d.name)) and has(d))
-    if not sets:
-        raise BivoError(f"no generator artifacts in {arts} (expected {arts}/generator and {arts}/traj-cvae from "
-                        "bivo export, or seed<S>/generator ... per training)")
-    return sets
-
-
-def plan_methods(cache_path, artifacts, samples: int, pi_e_definitions=None, upper_bound: bool = True) -> list:
-    """Table II's learned methods from an artifacts folder (`artifact_sets`), the heuristic, the bound.
-
-    Every sampled method weights its K samples ``pi_e / K`` with ``pi_e`` estimated on the
-    training split (``bivo.evaluation.estimators.estimate_pi_e``) by the first of ``pi_e_definitions``
-    (None: its default); each further definition adds BiVO rows "BiVO (pi_e <definition>)".
-    With several artifact sets, each seed's rows are named "<method> [seed S]". ``upper_bound``
-    adds a row whose "samples" are the frame's true occluded road users
-    (``ReplayOcclusionModel.generator_subject``: every road-user class, full futures, start
-    filter, same ``pi_e / K``): what a perfect generator would score.
-    """
-    from bivo.data.cache import open_cache
-    from bivo.evaluation.driver_sensor_heuristic import DriverSensorHeuristic
-    from bivo.evaluation.estimators import DEFAULT_PI_E_DEFINITION, estimate_pi_e
-    from bivo.evaluation.generator_model import GeneratorOcclusionModel
-    from bivo.evaluation.methods import SampledMethod
-    from bivo.evaluation.protocol import seed_name
-    from bivo.evaluation.truth_replay import ReplayOcclusionModel
-
-    c = open_cache(cache_path)
-    defs = list(pi_e_definitions or [DEFAULT_PI_E_DEFINITION])
-    grid, first = c.ego_grid, defs[0]
-    pi_e = {d: estimate_pi_e(c, definition=d) for d in defs}
-    methods = []
-    for seed, arts in artifact_sets(artifacts):
-        for sub, name in (("generator", "BiVO"), ("traj-cvae", "Trajectory CVAE")):
-            if not (arts / sub / "model.json").is_file():
-                continue
-            variants = defs if sub == "generator" else [first]
-            for d in variants:
-                label = name if d == first else f"{name} (pi_e {d})"
-                model = GeneratorOcclusionModel(arts / sub, grid, samples)
-                methods.append(SampledMethod(seed_name(label, seed), model, pi_e[d], grid=grid, pi_e_definition=d))
-    kw = {"grid": grid, "pi_e_definition": first}
-    if c.fused is not None:
-        methods.append(SampledMethod("DriverSensor", DriverSensorHeuristic.from_cache(c), pi_e[first], **kw))
-    if upper_bound:
-        bound = ReplayOcclusionModel.generator_subject(list(c.attrs["category_names"]))
-        methods.append(SampledMethod(UPPER_BOUND, bound, pi_e[first], **kw))
-    return methods
-
-
 def run_plan(args) -> int:
     import json
     from pathlib import Path
 
     from bivo.data.jsonable import jsonable
     from bivo.data.paths import write_text_atomic
+    from bivo.evaluation.method_set import plan_methods
     from bivo.evaluation.protocol import format_seed_summary, seed_summary
     from bivo.evaluation.report import format_table
     from bivo.evaluation.table2 import evaluate

@@ -7,13 +7,13 @@
 
 `--frame N` is the global frame row of the cache (0 .. frames - 1, as in `frames/*` and
 `plan_frames.csv`); `--frame-in-scene K` is the K-th keyframe (0-based) of `--scene`. The
-layers are those of `bivo.evaluation.render`; the plans are Oracle, Occlusion agnostic and, with
-`fused/ego_ogm` in the cache, the DriverSensor heuristic; `--artifacts` (a `bivo export`
+layers are those of `bivo.evaluation.render`; the plans are Oracle, Occlusion agnostic and,
+with `fused/ego_ogm` in the cache, the DriverSensor heuristic; `--artifacts` (a `bivo export`
 folder with `generator/`, and optionally `traj-cvae/`) adds BiVO (whose samples are drawn)
-and the Trajectory CVAE, as `bivo evaluate plan` builds them. `--layers` picks what is drawn
-(default all of `bivo.evaluation.render.LAYERS`), `--plans` whose plans (default all). Everything
-is checked and computed before anything is written; the file is written to a temporary name
-and renamed.
+and the Trajectory CVAE, as `bivo evaluate plan` builds them
+(`bivo.evaluation.method_set.render_methods`). `--layers` picks what is drawn (default all of
+`bivo.evaluation.render.LAYERS`), `--plans` whose plans (default all). Everything is checked
+and computed before anything is written; the file is written to a temporary name and renamed.
 """
 
 from __future__ import annotations
@@ -57,40 +57,6 @@ def add_parser(sub) -> None:
     p.add_argument("--plans", nargs="+", metavar="METHOD",
                    help="draw only these methods' plans, e.g. Oracle 'Occlusion agnostic' BiVO (default all)")
     p.set_defaults(run=run)
-
-
-def render_methods(cache: Any, artifacts: str | Path | None, samples: int) -> list:
-    """The methods a figure plans with (Oracle and Occlusion agnostic are added by the renderer).
-
-    With ``artifacts``: :func:`cli.evaluate.plan_methods` (BiVO, the Trajectory CVAE when
-    present, the DriverSensor heuristic when the cache has M_ego; not its rows that sample the
-    true hidden agents); the folder must hold ``generator/``. Without: the DriverSensor
-    heuristic when the cache has M_ego, else none.
-    """
-    from bivo.evaluation.driver_sensor_heuristic import DriverSensorHeuristic
-    from bivo.evaluation.estimators import estimate_pi_e
-    from bivo.evaluation.methods import SampledMethod
-    from bivo.evaluation.truth_replay import ReplayOcclusionModel
-
-    from .evaluate import plan_methods
-
-    if artifacts is None:
-        if cache.fused is None:
-            return []
-        return [SampledMethod("DriverSensor", DriverSensorHeuristic.from_cache(cache), estimate_pi_e(cache),
-                              grid=cache.ego_grid)]
-    arts = Path(artifacts)
-    if not arts.is_dir():
-        raise BivoError(f"--artifacts {arts}: no such folder")
-    if not (arts / "generator" / "model.json").is_file():
-        raise BivoError(f"--artifacts {arts}: no BiVO model (expected {arts / 'generator'} from bivo export)")
-    if cache.fused is None:
-        raise BivoError(f"{cache.location}: BiVO is conditioned on fused/ego_ogm (M_ego), which this cache lacks; "
-                        "run bivo fuse first, or render without --artifacts")
-    # Rows that sample the truth (the "upper bound" of bivo evaluate plan) are left out: the figure
-    # shows where the models put the hidden agents, next to where they really were.
-    return [m for m in plan_methods(cache.location, arts, samples)
-            if not isinstance(getattr(m, "model", None), ReplayOcclusionModel)]
 
 
 def _frames(cache: Any, frame: int | None, scene: str | None, frame_in_scene: int | None, out: Path,
@@ -138,6 +104,7 @@ def render(cache_path: str | Path, out: str | Path, frame: int | None = None, sc
     from bivo.data.cache import open_cache
     from bivo.data.paths import check_parent_writable
     from bivo.evaluation import render as R
+    from bivo.evaluation.method_set import render_methods
 
     t0 = time.perf_counter()
     out = Path(out)

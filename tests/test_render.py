@@ -270,7 +270,7 @@ def test_shaded_cells_are_the_occluded_cells_and_m_ego_only_colours_them(fused_c
 
 def test_bivo_samples_start_in_hidden_space(fused_cache, artifacts):
     """The samples drawn are the planner's (after its start filter): each starts in an obs_ogm == 2 cell."""
-    from bivo.cli.render import render_methods
+    from bivo.evaluation.method_set import render_methods
 
     c = open_cache(fused_cache)
     frame, _ = _occluded_frame(c)
