@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import uuid
+import warnings
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,9 @@ import zarr
 from bivo.data.cache import SCHEMA_VERSION, build_cache, open_cache, verify_cache
 from bivo.data.cache.schema import (
     ARRAYS,
+    BUILT_ARRAYS,
+    CSR_BOUNDS,
+    INDEX_ARRAYS,
     STATE_FIELDS,
     coords_table,
     dims_table,
@@ -211,7 +215,7 @@ def test_offsets_and_content(ref: Path) -> None:
         a.chunks[0] for _, a in cache.frames.arrays() if a.metadata.dimension_names[0] == "frame"
     )
 
-    full = {s.path: cache.root[s.path][:] for s in ARRAYS}
+    full = {s.path: cache.root[s.path][:] for s in BUILT_ARRAYS}
     off = {"scenes": 0, "frames": 0, "instances": 0, "agents": 0, "occluded": 0, "drivers": 0}
     for s_idx, key in enumerate(KEYS):
         local = scenes[key]
@@ -224,7 +228,7 @@ def test_offsets_and_content(ref: Path) -> None:
             "drivers": len(local["drivers/agent"]),
         }
         assert cache.scene_frames(key) == range(off["frames"], off["frames"] + n["frames"])
-        for spec in ARRAYS:
+        for spec in BUILT_ARRAYS:
             got = full[spec.path][off[spec.group] : off[spec.group] + n[spec.group]]
             if spec.path == "frames/scene":
                 want = np.full(n["frames"], s_idx)
@@ -429,6 +433,39 @@ def test_verify_detects_index_faults(ref: Path, tmp_path: Path) -> None:
     assert "agents/frame: disagrees with frames/agent_start..agent_stop at agents 0" in faults
     assert "frames/obs_ogm rows 0.." in faults and "codes 7 not in [0, 1, 2]" in faults
     assert "drivers/gt_ogm: 1 of 1 chunks missing" in faults
+
+
+def _add_fused(path: Path, dtype: str = "float32", name: str = "ego_ogm") -> None:
+    """A stand-in fused/ group as bivo fuse lays it out (values 0.5), consolidated."""
+    root = zarr.open_group(path, mode="r+")
+    n, h, w = root["frames/obs_ogm"].shape
+    g = root.create_group("fused", attributes={"complete": True})
+    arr = g.create_array(name, shape=(n, h, w), chunks=(64, h, w), dtype=dtype, dimension_names=("frame", "row", "col"),
+                         fill_value=0.5, config={"write_empty_chunks": True})
+    arr[:] = 0.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # consolidated metadata is not in the v3 spec yet
+        zarr.consolidate_metadata(str(path))
+
+
+def test_fused_is_in_the_schema_and_checked_against_it(ref: Path, tmp_path: Path) -> None:
+    assert "fused/ego_ogm" in {s.path for s in ARRAYS} and "fused/ego_ogm" not in {s.path for s in BUILT_ARRAYS}
+    # The reader's and verify's index lists come from the schema.
+    assert set(open_cache(ref)._index) == set(CSR_BOUNDS) and set(CSR_BOUNDS) <= set(INDEX_ARRAYS)
+    good = tmp_path / "good.zarr"
+    shutil.copytree(ref, good)
+    _add_fused(good)
+    assert verify_cache(good).faults == [] and open_cache(good).fused is not None
+    wrong = tmp_path / "wrong.zarr"
+    shutil.copytree(ref, wrong)
+    _add_fused(wrong, dtype="float64")
+    assert "fused/ego_ogm: dtype float64, expected float32" in verify_cache(wrong).faults
+    other = tmp_path / "other.zarr"
+    shutil.copytree(ref, other)
+    _add_fused(other, name="something_else")
+    assert "fused/ego_ogm: missing" in verify_cache(other).faults
+    with pytest.raises(BivoError, match="has no ego_ogm array"):
+        _ = open_cache(other).fused
 
 
 def test_plain_zarr_and_xarray(ref: Path) -> None:

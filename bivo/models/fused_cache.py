@@ -48,13 +48,16 @@ from tqdm import tqdm
 from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
 from bivo.data.cache import open_cache
+from bivo.data.cache.schema import CHUNK_POLICIES, SPECS
 from bivo.data.occlusion import OCCLUDED
 from bivo.data.paths import exclusive_lock, publish_dir
 from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
 from bivo.models.fusion import FusionConfig, driver_coverage, fuse
 
-BLOCK_FRAMES = 64
+#: The schema's array (dims, dtype) and its rows per chunk: the blocks `bivo fuse` writes whole.
+EGO_OGM = SPECS["fused/ego_ogm"]
+BLOCK_FRAMES = CHUNK_POLICIES[EGO_OGM.chunks].max_rows
 
 
 def file_sha256(path: str | Path) -> str:
@@ -136,8 +139,8 @@ def _same_request(attrs: dict, want: dict) -> bool:
 
 def _create(root: zarr.Group, name: str, n: int, shape: tuple[int, int], attrs: dict) -> zarr.Group:
     g = root.create_group(name, overwrite=True, attributes=attrs)
-    g.create_array("ego_ogm", shape=(n, *shape), chunks=(BLOCK_FRAMES, *shape), dtype="float32",
-                   dimension_names=("frame", "row", "col"), fill_value=0.5,
+    g.create_array(EGO_OGM.name, shape=(n, *shape), chunks=(BLOCK_FRAMES, *shape), dtype=EGO_OGM.dtype,
+                   dimension_names=EGO_OGM.dims, fill_value=0.5,
                    compressors=[BloscCodec(cname="zstd", clevel=5, shuffle=BloscShuffle.shuffle), Crc32cCodec()],
                    config={"write_empty_chunks": True})
     n_blocks = -(-n // BLOCK_FRAMES)

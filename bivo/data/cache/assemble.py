@@ -24,7 +24,7 @@ from zarr.codecs import BloscCodec, Crc32cCodec
 from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
 
-from .schema import ARRAYS, COORD_SPECS, COORDS, GROUP_DIMS, ArraySpec, coordinate_values
+from .schema import BUILT_ARRAYS, COORD_SPECS, COORDS, GROUP_DIMS, ArraySpec, coordinate_values
 
 #: Arrays the builder computes over all scenes (never staged per scene).
 GLOBAL_ARRAYS = ("scenes/bivo_split",)
@@ -80,7 +80,7 @@ def create_store(tmp: Path, totals: Mapping[str, int], sizes: Mapping[str, int],
     root = zarr.open_group(str(tmp), mode="w-", zarr_format=3)
     for g in GROUP_DIMS:
         root.create_group(g)
-    for spec in ARRAYS:
+    for spec in BUILT_ARRAYS:
         shape = (totals[spec.group], *(sizes[d] for d in spec.dims[1:]))
         root[spec.group].create_array(
             spec.name,
@@ -116,7 +116,7 @@ def plan_tasks(totals: Mapping[str, int], sizes: Mapping[str, int], stages: Sequ
     """Chunk-aligned write tasks for every staged array, largest arrays first."""
     starts = {g: np.concatenate([[0], np.cumsum([int(c[g]) for c in counts])]).astype(np.int64) for g in GROUP_DIMS}
     tasks: list[Task] = []
-    for spec in sorted(ARRAYS, key=lambda s: -s.row_bytes(sizes) * totals[s.group]):
+    for spec in sorted(BUILT_ARRAYS, key=lambda s: -s.row_bytes(sizes) * totals[s.group]):
         if spec.path in GLOBAL_ARRAYS:
             continue
         n = totals[spec.group]
@@ -146,7 +146,7 @@ def _read(stage: str, name: str, cache: dict[str, Any]) -> np.ndarray:
 
 def write_task(tmp: str, task: Task) -> int:
     """Worker body: read the task's rows from the staged scenes and write its chunks. Returns rows."""
-    spec = next(s for s in ARRAYS if s.path == task.path)
+    spec = next(s for s in BUILT_ARRAYS if s.path == task.path)
     opened: dict[str, Any] = {}
     parts = []
     try:

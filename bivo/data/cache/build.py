@@ -44,7 +44,6 @@ from typing import Any, Protocol
 import numpy as np
 import zarr
 from tqdm import tqdm
-from zarr.codecs import BloscCodec, Crc32cCodec
 
 import bivo
 from bivo.data.grid import GridSpec
@@ -54,14 +53,13 @@ from bivo.errors import BivoError
 
 from .assemble import GLOBAL_ARRAYS, create_store, plan_tasks, run_tasks
 from .schema import (
-    ARRAYS,
     BUILDER_ATTRS,
+    BUILT_ARRAYS,
     CALLER_ATTRS,
     COUNT_ATTRS,
     DIMS,
     GROUP_DIMS,
     SCHEMA_VERSION,
-    SPECS,
     STATE_FIELDS,
     ArraySpec,
     sizes_from_attrs,
@@ -251,20 +249,20 @@ def normalize_scene(
         raise BivoError(
             f"scene {key!r}: process_fn returned {type(arrays).__name__}, expected a dict of arrays"
         )
-    unknown = sorted(set(arrays) - set(SPECS))
+    unknown = sorted(set(arrays) - {s.path for s in BUILT_ARRAYS})
     if unknown:
         raise BivoError(f"scene {key!r}: arrays not in schema {SCHEMA_VERSION}: {', '.join(unknown)}")
     unknown += sorted(p for p in _GLOBAL if p in arrays)
     if unknown:
         raise BivoError(f"scene {key!r}: arrays the builder writes itself: {', '.join(unknown)}")
-    missing = sorted(s.path for s in ARRAYS if not s.builder_fills and s.path not in arrays)
+    missing = sorted(s.path for s in BUILT_ARRAYS if not s.builder_fills and s.path not in arrays)
     if missing:
         raise BivoError(f"scene {key!r}: missing arrays {', '.join(missing)}")
 
     out: dict[str, np.ndarray] = {}
     counts: dict[str, int] = {}
     sizes: dict[str, int] = dict(expect["sizes"])
-    for spec in ARRAYS:
+    for spec in BUILT_ARRAYS:
         if spec.path not in arrays:
             continue
         where = f"scene {key!r}: {spec.path}"
@@ -298,7 +296,7 @@ def normalize_scene(
             raise BivoError(f"scene {key!r}: {path} must be local ({value.tolist()[:3]}...) or left out")
         out[path] = value
     faults = index_faults(out, expect["n_categories"])
-    for spec in ARRAYS:
+    for spec in BUILT_ARRAYS:
         if spec.allowed is not None:
             faults += value_faults(spec, out[spec.path])
     if faults:
@@ -445,7 +443,7 @@ def _plan(jobs: Sequence[Any], metas: Sequence[dict], expect: dict) -> tuple[dic
     for job, meta in zip(jobs, metas, strict=True):
         for g in GROUP_DIMS:
             totals[g] += int(meta["counts"][g])
-        for spec in ARRAYS:
+        for spec in BUILT_ARRAYS:
             if spec.path in _GLOBAL:
                 continue
             shape = meta["shapes"][spec.path]
@@ -459,7 +457,7 @@ def _plan(jobs: Sequence[Any], metas: Sequence[dict], expect: dict) -> tuple[dic
                         f"scene {job.key!r}: {spec.path} dim {d} has size {size}, but "
                         f"{owner.get(d, 'the attrs')!r} has {ref}; all scenes must agree"
                     )
-    for spec in ARRAYS:  # dims seen in no scene at all (every such array empty)
+    for spec in BUILT_ARRAYS:  # dims seen in no scene at all (every such array empty)
         if spec.path in _GLOBAL:
             continue
         for d in spec.dims[1:]:
@@ -544,7 +542,7 @@ def build_cache(
     """Build the cache at `out` from `process_fn(job)` for every job, in the order of `jobs`.
 
     `process_fn` is a module-level (picklable) function returning one scene's arrays keyed
-    "group/array" with scene-local indices (see `schema.ARRAYS`). `attrs` holds the root
+    "group/array" with scene-local indices (see `schema.BUILT_ARRAYS`). `attrs` holds the root
     attributes listed in `schema.CALLER_ATTRS` (plus any extra JSON); `config` is the full
     preprocessing config, stored with its hash. `workers <= 1` runs in this process.
     Workers start with `start_method` ("spawn": safe with threads and torch) and run

@@ -33,7 +33,20 @@ from .integrity import (
     store_name,
     stored_keys,
 )
-from .schema import COUNT_ATTRS, GROUP_DIMS, SCHEMA_HISTORY, SCHEMA_VERSION, SPECS
+from .schema import (
+    BUILT_ARRAYS,
+    COUNT_ATTRS,
+    CSR_BOUNDS,
+    FUSED_ARRAYS,
+    GROUP_DIMS,
+    ROW_DIMS,
+    SCHEMA_HISTORY,
+    SCHEMA_VERSION,
+    SPECS,
+)
+
+#: The arrays every cache has (`bivo preprocess`'s); `fused/` is checked when it is used.
+_BUILT_PATHS = tuple(s.path for s in BUILT_ARRAYS)
 
 #: What `open_cache` reads: a folder, a `.zip` file, an fsspec URL, or a zarr store object.
 CacheSource = str | Path | Store | StorePath
@@ -109,13 +122,13 @@ def open_cache(path_or_url: CacheSource, storage_options: dict | None = None, ch
         )
     if root.attrs.get("complete") is not True:
         raise BivoError(f"{loc}: incomplete cache (its build did not finish); rerun bivo preprocess")
-    missing = [g for g in GROUP_DIMS if g not in root] or [p for p in SPECS if p not in root]
+    missing = [g for g in GROUP_DIMS if g not in root] or [p for p in _BUILT_PATHS if p not in root]
     if missing:
         raise BivoError(f"{loc}: not a whole bivo cache (no {', '.join(missing[:5])}"
                         f"{', ...' if len(missing) > 5 else ''}); run bivo cache verify {loc}")
     keys = stored_keys(root) if check_chunks else None
     if keys is not None:
-        faults = missing_chunk_faults(root, SPECS, keys)
+        faults = missing_chunk_faults(root, _BUILT_PATHS, keys)
         if faults:
             more = f" (and {len(faults) - 1} more arrays)" if len(faults) > 1 else ""
             raise BivoError(f"{loc}: {faults[0]}{more}; run bivo cache verify {loc}")
@@ -138,22 +151,24 @@ def _open_fused(root: zarr.Group, source: CacheSource, storage_options: dict | N
             return root, None, (f"{loc}: fused/ (M_ego) is listed in the cache's metadata but missing on disk (a bivo "
                                 "fuse interrupted while publishing?); run bivo fuse again to write it")
         return root, None, None
-    own_arr = read_json(root, "fused/ego_ogm/zarr.json")
+    paths = [s.path for s in FUSED_ARRAYS]
     stale = ("fused" not in listed or comparable_metadata(listed["fused"]) != comparable_metadata(own)
-             or own_arr != listed.get("fused/ego_ogm"))
+             or any(read_json(root, f"{p}/zarr.json") != listed.get(p) for p in paths))
     if stale:
         root = open_root(source, storage_options, use_consolidated=False)
     fused = root["fused"]
     where = f"{loc}: fused/ (M_ego)"
     if fused.attrs.get("complete") is not True:
         return root, None, f"{where} is incomplete (its complete flag is not true); run bivo fuse again to finish it"
-    if "ego_ogm" not in fused:
-        return root, None, f"{where} has no ego_ogm array; run bivo fuse again"
     n = int(root.attrs["n_frames"])
-    if fused["ego_ogm"].shape[0] != n:
-        return root, None, f"{where}: ego_ogm has {fused['ego_ogm'].shape[0]} rows for {n} frames; run bivo fuse again"
+    for spec in FUSED_ARRAYS:
+        if spec.name not in fused:
+            return root, None, f"{where} has no {spec.name} array; run bivo fuse again"
+        rows = fused[spec.name].shape[0]
+        if rows != n:
+            return root, None, f"{where}: {spec.name} has {rows} rows for {n} frames; run bivo fuse again"
     if keys is not None:
-        faults = missing_chunk_faults(root, ["fused/ego_ogm"], keys)
+        faults = missing_chunk_faults(root, paths, keys)
         if faults:
             return root, None, f"{loc}: {faults[0]}; run bivo cache verify {loc}, then bivo fuse --overwrite"
     return root, fused, None
@@ -164,7 +179,7 @@ FrameSelection = int | range | slice | Iterable[int] | np.ndarray | None
 
 def _row_arrays(group: zarr.Group, name: str) -> list[tuple[str, zarr.Array]]:
     """The arrays of a group that have one row per group row (not its coordinate arrays)."""
-    dim = GROUP_DIMS.get(name, "frame")  # `fused` rows are frames
+    dim = ROW_DIMS[name]
     return [(n, a) for n, a in group.arrays() if (a.metadata.dimension_names or (None,))[0] == dim]
 
 
@@ -257,17 +272,7 @@ class Cache:
     # small index arrays, loaded once (a few MB for the full nuScenes trainval)
     @cached_property
     def _index(self) -> dict[str, np.ndarray]:
-        paths = [
-            "scenes/frame_start",
-            "scenes/frame_stop",
-            "frames/agent_start",
-            "frames/agent_stop",
-            "frames/occluded_start",
-            "frames/occluded_stop",
-            "frames/driver_start",
-            "frames/driver_stop",
-        ]
-        return {p: self.root[p][:] for p in paths}
+        return {p: self.root[p][:] for p in CSR_BOUNDS}
 
     @cached_property
     def scene_names(self) -> np.ndarray:

@@ -1,11 +1,12 @@
 """The cache schema (version 2): every array declared once.
 
-Writer (`build.py`), reader (`reader.py`), checker (`verify.py`) and the public page
-`docs/cache-format.md` all derive from the table `ARRAYS` below, so the format has one
-definition. Each group is one index space (a "table"): its arrays all lead with that
-group's dimension (`scenes` -> `scene`, `frames` -> `frame`, ...). Arrays whose values are
-row numbers of another group say so in `points_into`; that column also decides the offset
-the builder adds when it concatenates scenes.
+Writer (`build.py`), `bivo fuse` (`fused/`), reader (`reader.py`), checker (`verify.py`) and the
+public page `docs/cache-format.md` all derive from the table `ARRAYS` below, so the format has
+one definition. Each group is one index space (a "table"): its arrays all lead with that
+group's dimension (`scenes` -> `scene`, `frames` -> `frame`, ...; `fused`, added later by
+`bivo fuse`, has one row per frame). Arrays whose values are row numbers of another group say
+so in `points_into`; that column also decides the offset the builder adds when it
+concatenates scenes.
 
 Conventions used in the descriptions:
 - "ego frame at t": metres, x forward along the ego heading, y to the left, origin at the
@@ -39,7 +40,7 @@ STATE_FIELDS: tuple[str, ...] = ("x", "y", "yaw", "vx", "vy", "ax", "ay")
 #: Units of the state fields, in the same order.
 STATE_UNITS = "m, m, rad, m/s, m/s, m/s^2, m/s^2"
 
-#: Group name -> the dimension its rows index (its "index space").
+#: Group name -> the dimension its rows index (its "index space"): the groups `bivo preprocess` writes.
 GROUP_DIMS: dict[str, str] = {
     "scenes": "scene",
     "frames": "frame",
@@ -48,6 +49,13 @@ GROUP_DIMS: dict[str, str] = {
     "occluded": "occluded",
     "drivers": "driver",
 }
+
+#: Groups another command adds to a finished cache (optional: a cache without them is whole) -> the
+#: dimension their rows index.
+LATER_GROUPS: dict[str, str] = {"fused": "frame"}  # bivo fuse: M_ego
+
+#: Every group of the schema -> the dimension its rows index.
+ROW_DIMS: dict[str, str] = {**GROUP_DIMS, **LATER_GROUPS}
 
 #: Root attrs that hold the row count of each group.
 COUNT_ATTRS: dict[str, str] = {
@@ -145,6 +153,14 @@ CHUNK_POLICIES: dict[str, ChunkPolicy] = {
         "flat tables and per-frame scalars: 1k-64k rows (~1 MiB raw); the rows of a block of "
         "frames are contiguous, so a block reads one or two chunks; driver grids get ~1k rows",
     ),
+    "fuse_block": ChunkPolicy(
+        "fuse_block",
+        MIB,
+        64,
+        64,
+        "`fused/`: blocks of 64 frames, the unit `bivo fuse` computes, writes whole and resumes from "
+        "(every chunk is 64 rows, the last one padded)",
+    ),
 }
 
 #: Raw bytes assumed per string element when sizing chunks (tokens are 32 hex characters).
@@ -159,7 +175,8 @@ class ArraySpec:
     variable-length UTF-8). `points_into` names the group whose rows the values index
     (values are row numbers, or CSR bounds when the name ends in `_start`/`_stop`).
     `allowed` lists the only legal values of a code array. `builder_fills` marks arrays the
-    builder computes itself; a per-scene function may leave them out.
+    builder computes itself; a per-scene function may leave them out. `index` marks the arrays
+    besides those with `points_into` that `bivo cache verify` reads whole for its index checks.
     """
 
     group: str
@@ -174,6 +191,7 @@ class ArraySpec:
     codes: str = ""
     allowed: tuple[int, ...] | None = None
     builder_fills: bool = False
+    index: bool = False
     coordinates: str = ""  # names of this group's coordinate arrays along its grid dims (xarray/CF)
 
     @property
@@ -192,6 +210,11 @@ class ArraySpec:
     @property
     def is_csr_bound(self) -> bool:
         return self.points_into is not None and self.name.endswith(("_start", "_stop"))
+
+    @property
+    def in_index_checks(self) -> bool:
+        """Read whole by `bivo cache verify`'s index checks: row numbers of another group, or marked `index`."""
+        return self.points_into is not None or self.index
 
     def row_bytes(self, sizes: Mapping[str, int]) -> int:
         """Raw bytes of one leading-dimension row, given the sizes of the other dims."""
@@ -285,6 +308,7 @@ ARRAYS: tuple[ArraySpec, ...] = (
         "table",
         "sample timestamp, Unix epoch (nuScenes clock)",
         units="us",
+        index=True,
     ),
     _a(
         "frames",
@@ -419,7 +443,7 @@ ARRAYS: tuple[ArraySpec, ...] = (
         points_into="drivers",
     ),
     # instances
-    _a("instances", "token", ("instance",), "str", "table", "nuScenes instance token"),
+    _a("instances", "token", ("instance",), "str", "table", "nuScenes instance token", index=True),
     _a(
         "instances",
         "category_name",
@@ -431,7 +455,8 @@ ARRAYS: tuple[ArraySpec, ...] = (
     # agents
     _a("agents", "frame", _A, "int64", "table", "frame row of the agent", points_into="frames"),
     _a("agents", "instance", _A, "int64", "table", "instance row of the agent", points_into="instances"),
-    _a("agents", "category", _A, "uint8", "table", "category code", codes="index into attrs category_names"),
+    _a("agents", "category", _A, "uint8", "table", "category code", codes="index into attrs category_names",
+       index=True),
     _a("agents", "size", ("agent", "extent"), "float32", "table", "footprint width, length", units="m"),
     _a(
         "agents",
@@ -466,7 +491,7 @@ ARRAYS: tuple[ArraySpec, ...] = (
     ),
     _a("agents", "future_mask", ("agent", "future_step"), "bool", "table", "true where future is valid"),
     _a("agents", "visible", _A, "bool", "table", "agent seen from the ego (line of sight)"),
-    _a("agents", "occluded", _A, "bool", "table", "agent hidden from the ego (line of sight)"),
+    _a("agents", "occluded", _A, "bool", "table", "agent hidden from the ego (line of sight)", index=True),
     _a(
         "agents",
         "parked",
@@ -521,9 +546,36 @@ ARRAYS: tuple[ArraySpec, ...] = (
         allowed=(0, 1),
         coordinates="y x",
     ),
+    # fused (bivo fuse)
+    _a(
+        "fused",
+        "ego_ogm",
+        ("frame", "row", "col"),
+        "float32",
+        "fuse_block",
+        "M_ego: P(occupied) of each ego-grid cell, the DriverSensor outputs fused with Dempster-Shafer "
+        "(0.5: no evidence); the group's attrs name the checkpoint and the fusion settings",
+        frame="ego grid",
+    ),
 )
 
 SPECS: dict[str, ArraySpec] = {s.path: s for s in ARRAYS}
+#: The arrays `bivo preprocess` builds (the groups of `GROUP_DIMS`), in schema order.
+BUILT_ARRAYS: tuple[ArraySpec, ...] = tuple(s for s in ARRAYS if s.group in GROUP_DIMS)
+#: The arrays of the `fused` group (`bivo fuse`).
+FUSED_ARRAYS: tuple[ArraySpec, ...] = tuple(s for s in ARRAYS if s.group == "fused")
+#: The CSR bounds (`_start` / `_stop` arrays), which the reader loads once for its row helpers.
+CSR_BOUNDS: tuple[str, ...] = tuple(s.path for s in ARRAYS if s.is_csr_bound)
+#: The arrays `bivo cache verify` reads whole for its index checks (`verify.index_faults`).
+INDEX_ARRAYS: tuple[str, ...] = tuple(s.path for s in ARRAYS if s.in_index_checks)
+
+
+def count_attr(group: str) -> str:
+    """The root attr that holds the row count of `group` (a later group's rows are those of its dimension's group)."""
+    if group in COUNT_ATTRS:
+        return COUNT_ATTRS[group]
+    dim = ROW_DIMS[group]
+    return COUNT_ATTRS[next(g for g, d in GROUP_DIMS.items() if d == dim)]
 
 
 @dataclass(frozen=True)
@@ -674,9 +726,10 @@ def policies_table() -> str:
     """The chunk policies as a Markdown table."""
     lines = ["| policy | rows per chunk | used for, and why |", "|---|---|---|"]
     for p in CHUNK_POLICIES.values():
-        lines.append(
-            f"| `{p.name}` | {p.min_rows}-{p.max_rows} (~{p.target_bytes // MIB} MiB raw) | {p.why} |"
-        )
+        rows = f"{p.min_rows}-{p.max_rows} (~{p.target_bytes // MIB} MiB raw)"
+        if p.min_rows == p.max_rows:
+            rows = str(p.min_rows)
+        lines.append(f"| `{p.name}` | {rows} | {p.why} |")
     return "\n".join(lines)
 
 

@@ -23,7 +23,17 @@ from tqdm import tqdm
 from bivo.errors import BivoError
 
 from .integrity import metadata_faults, missing_chunks, stored_keys
-from .schema import ARRAYS, COUNT_ATTRS, SCHEMA_VERSION, SPECS, ArraySpec, sizes_from_attrs
+from .schema import (
+    ARRAYS,
+    COUNT_ATTRS,
+    INDEX_ARRAYS,
+    LATER_GROUPS,
+    SCHEMA_VERSION,
+    SPECS,
+    ArraySpec,
+    count_attr,
+    sizes_from_attrs,
+)
 
 # Chunks along dim 0 decoded per read call: one call lets zarr fetch and decode them
 # concurrently; on an error the span is re-read chunk by chunk to name the bad one.
@@ -269,31 +279,11 @@ def _read_all(
     return np.concatenate(parts) if parts else np.zeros((0, *arr.shape[1:]), arr.dtype)
 
 
-def _index_arrays() -> set[str]:
-    return {
-        "scenes/frame_start",
-        "scenes/frame_stop",
-        "frames/scene",
-        "frames/timestamp_us",
-        "frames/agent_start",
-        "frames/agent_stop",
-        "frames/occluded_start",
-        "frames/occluded_stop",
-        "frames/driver_start",
-        "frames/driver_stop",
-        "instances/token",
-        "agents/frame",
-        "agents/instance",
-        "agents/category",
-        "agents/occluded",
-        "occluded/agent",
-        "drivers/agent",
-        "drivers/frame",
-    }
-
-
 def _structure_faults(root: zarr.Group, attrs: Mapping) -> list[str]:
-    """Schema-level faults: missing arrays, dims, dtypes, lengths, size dims vs attrs."""
+    """Schema-level faults: missing arrays, dims, dtypes, lengths, size dims vs attrs.
+
+    A later group (`fused`) is optional: its arrays are checked when the group is there.
+    """
     faults: list[str] = []
     try:
         expected = sizes_from_attrs(attrs)
@@ -302,6 +292,8 @@ def _structure_faults(root: zarr.Group, attrs: Mapping) -> list[str]:
         expected = {}
     seen: dict[str, int] = {}
     for spec in ARRAYS:
+        if spec.group in LATER_GROUPS and spec.group not in root:
+            continue
         if spec.path not in root:
             faults.append(f"{spec.path}: missing")
             continue
@@ -315,9 +307,9 @@ def _structure_faults(root: zarr.Group, attrs: Mapping) -> list[str]:
             faults.append(f"{spec.path}: data_type {dtype}, expected string")
         elif not spec.is_str and arr.dtype != spec.np_dtype:
             faults.append(f"{spec.path}: dtype {arr.dtype}, expected {spec.np_dtype}")
-        count = attrs.get(COUNT_ATTRS[spec.group])
+        count = attrs.get(count_attr(spec.group))
         if arr.shape[0] != count:
-            faults.append(f"{spec.path}: {arr.shape[0]} rows, attrs {COUNT_ATTRS[spec.group]} is {count}")
+            faults.append(f"{spec.path}: {arr.shape[0]} rows, attrs {count_attr(spec.group)} is {count}")
         for d, size in zip(spec.dims[1:], arr.shape[1:], strict=True):
             ref = expected.get(d, seen.get(d))
             if ref is not None and ref != size:
@@ -359,7 +351,7 @@ def verify_cache(path: str | Path, storage_options: dict | None = None, progress
     report.faults += metadata_faults(root, keys)
     report.faults += _structure_faults(root, attrs)
 
-    keep = _index_arrays()
+    keep = set(INDEX_ARRAYS)
     index: dict[str, np.ndarray] = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -391,13 +383,16 @@ def verify_cache(path: str | Path, storage_options: dict | None = None, progress
 
 
 def _check_fused(root: zarr.Group, attrs: Mapping, report: VerifyReport) -> None:
-    """The optional `fused` group (written by `bivo fuse`) must be complete, with one row per frame."""
+    """The optional `fused` group (written by `bivo fuse`) must be complete, with one row per frame.
+
+    Its schema arrays are checked with the others (`_structure_faults`); this checks the rows of any other.
+    """
     if "fused" not in root:
         return
     if root["fused"].attrs.get("complete") is not True:
         report.faults.append("fused: complete is not true (an unfinished bivo fuse); run bivo fuse again")
     for name, arr in root["fused"].arrays():
-        if arr.ndim and arr.shape[0] != attrs.get("n_frames"):
+        if f"fused/{name}" not in SPECS and arr.ndim and arr.shape[0] != attrs.get("n_frames"):
             report.faults.append(
                 f"fused/{name}: {arr.shape[0]} rows, attrs n_frames is {attrs.get('n_frames')}"
             )
