@@ -1,4 +1,4 @@
-"""Plan one cache frame with an exported BiVO generator, then draw it (bivo.data, bivo.plan, bivo.plot; no Lightning).
+"""Plan one cache frame with an exported BiVO generator and draw it (bivo.data, evaluation, plan, plot; no Lightning).
 
 The frame comes from the public dataset (`FrameDataset`), the generator from `bivo export`
 (torch alone loads it), the plans from bivo's planner: once seeing only the visible agents
