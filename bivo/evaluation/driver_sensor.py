@@ -1,24 +1,6 @@
-"""`bivo evaluate driver-sensor`: M_ego against the truth on ego-occluded cells, with baselines.
-
-On the frames of the test split (the DataModules' split policy), only on cells the ego sees
-as occluded, three maps are compared with `gt_ogm`:
-
-- **fused**: `fused/ego_ogm` from `bivo fuse` (DriverSensor + Dempster-Shafer fusion);
-- **base rate**: a constant map per region, the occupancy rate of that region's cells in the
-  training frames (`base_rates`);
-- **raw observation**: 0.5 everywhere occluded (what the ego knows without drivers).
-
-Regions (cell sets): all ego-occluded cells (`occluded`); those inside at least one driver's
-grid (`near drivers`, where drivers can add evidence); and these split by the covering
-driver's state (`near braking drivers`, `near standing drivers`, `near cruising drivers`; the
-rule and its thresholds are `bivo.evaluation.driver_state`). Metrics (`bivo.evaluation.ogm_metrics`):
-Brier score (People as Sensors' MSE), log-loss, ROC-AUC, accuracy and the image similarity psi
-(both versions). Per region, the fused map's Brier skill over the base rate
-(1 - Brier / Brier of the base rate) and its AUC come with 95 % intervals from a bootstrap over
-the split's scenes (cells of one scene are not independent). Results go to
-`driver_sensor.json`, `driver_sensor.csv` and the figures `driver_sensor.png` (example frames),
-`driver_sensor_reliability.png` and `driver_sensor_states.png` (the metrics per region).
-"""
+"""`bivo evaluate driver-sensor`: M_ego against the truth on ego-occluded cells, beside the base rate and
+the raw observation, per region (all occluded cells, near drivers, by driver state), with intervals over
+scenes and figures (docs/models.md, "Evaluating the DriverSensor")."""
 
 from __future__ import annotations
 
@@ -29,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from bivo.data.cache import open_cache
+from bivo.data.cache import Cache, open_cache
 from bivo.data.occlusion import OCCLUDED
 from bivo.data.paths import write_text_atomic
 from bivo.data.splits import split_scenes
@@ -44,7 +26,7 @@ REGIONS = ("occluded", "near drivers", *(f"near {s} drivers" for s in STATES))
 BOOTSTRAP, BOOTSTRAP_SEED = 500, 0
 
 
-def _frames_of(cache, scenes: np.ndarray) -> np.ndarray:
+def _frames_of(cache: Cache, scenes: np.ndarray) -> np.ndarray:
     fs, fe = cache.scenes["frame_start"][:], cache.scenes["frame_stop"][:]
     return np.concatenate([np.arange(fs[s], fe[s]) for s in scenes]) if len(scenes) else np.zeros(0, int)
 
@@ -58,7 +40,7 @@ def _region_masks(obs: np.ndarray, covered: np.ndarray, state: np.ndarray) -> di
     return out
 
 
-def _region_rates(cache, frames: np.ndarray, rule: DriverStateRule, block: int = 256) -> dict[str, float]:
+def _region_rates(cache: Cache, frames: np.ndarray, rule: DriverStateRule, block: int = 256) -> dict[str, float]:
     """Occupancy rate of each region's cells over `frames` (the training frames), in blocks."""
     n = dict.fromkeys(REGIONS, 0)
     occ = dict.fromkeys(REGIONS, 0)
@@ -195,7 +177,7 @@ def _csv(results: dict) -> str:
     return buf.getvalue()
 
 
-def _fmt(v, spec: str) -> str:
+def _fmt(v: float | None, spec: str) -> str:
     return "n/a" if v is None or not np.isfinite(v) else format(v, spec)
 
 

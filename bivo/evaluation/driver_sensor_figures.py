@@ -1,24 +1,21 @@
-"""The PNG figures of `bivo evaluate driver-sensor` (matplotlib, Agg backend).
-
-- `examples_figure`: example frames, observed OGM / fused M_ego / truth, drawn with `bivo.plot`'s
-  layers (ego frame at t, metres; every panel titled with its frame's id);
-- `reliability_figure`: fraction truly occupied against mean fused P per bin, near drivers and
-  per driver state, with the cells per bin;
-- `states_figure`: Brier score, log-loss, AUC and Brier skill over the base rate per region
-  (near drivers, and split by the covering driver's state), with the bootstrap intervals.
-"""
+"""The PNG figures of `bivo evaluate driver-sensor` (matplotlib, Agg backend): example frames in `bivo.plot`'s
+layers, the reliability of the fused map, and the metrics per driver state with their intervals."""
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from bivo.data.cache import Cache
 
 COLORS = {"fused": "tab:blue", "base rate": "tab:green", "raw observation": "0.55"}
 
 
-def _plt():
+def _plt() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,7 +24,7 @@ def _plt():
     return plt
 
 
-def _save(fig, path: Path) -> None:
+def _save(fig: Any, path: Path) -> None:
     from bivo.plot import save_figure
 
     save_figure(fig, path, dpi=110, close=False)
@@ -65,7 +62,8 @@ def reliability_figure(path: Path, reliability: dict[str, list[dict]], base_rate
 
 
 def states_figure(path: Path, results: dict) -> None:
-    """Brier, log-loss, AUC and Brier skill per near-driver region (see the module docstring)."""
+    """Brier, log-loss, AUC and Brier skill over the base rate per near-driver region (near drivers, and by the
+    covering driver's state), with the bootstrap intervals."""
     plt = _plt()
     regions = list(results["fused_vs_base_rate"])
     met = results["metrics"]
@@ -119,7 +117,8 @@ def example_frames(fused: np.ndarray, near: np.ndarray, n: int) -> np.ndarray:
     return np.argsort(-score, kind="stable")[:n]
 
 
-def examples_figure(path: Path, cache, frames: np.ndarray, obs, fused, gt, near, n: int) -> list[int]:
+def examples_figure(path: Path, cache: Cache, frames: np.ndarray, obs: np.ndarray, fused: np.ndarray,
+                    gt: np.ndarray, near: np.ndarray, n: int) -> list[int]:
     """Observed OGM, fused M_ego and truth of the `example_frames` (rows: frames; returns their cache rows).
 
     ``frames`` are the cache frame rows of ``obs`` / ``fused`` / ``gt`` / ``near`` [F, H, W].

@@ -116,7 +116,7 @@ class DriverSensorHeuristic(OcclusionModel):
         yaw = proj.yaw.gather(1, row[:, None]).squeeze(1)
         return row, s0, dist, yaw
 
-    def sample(self, frames_batch: dict[str, Tensor]):
+    def sample(self, frames_batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         if "fused" not in frames_batch:
             raise ValueError("the DriverSensor heuristic needs fused/ego_ogm (run bivo fuse on the cache)")
         cfg = self.config

@@ -1,19 +1,5 @@
-"""What a driver is doing at the frame's time t: braking, standing or cruising (one rule).
-
-A driver's state is read from its agent row (``drivers/agent`` -> ``agents/state``, the
-``[x, y, yaw, vx, vy, ax, ay]`` at t in the ego frame), which does not depend on how the
-DriverSensor's past window is laid out. With speed ``v = |(vx, vy)|`` (m/s) and longitudinal
-acceleration ``a = ax cos(yaw) + ay sin(yaw)`` (m/s^2, the cache's backward finite difference):
-
-- **standing**: ``v < standing_speed_mps`` (0.5 m/s);
-- **braking**: moving and ``a <= braking_accel_mps2`` (-1 m/s^2, the threshold of the synthetic
-  data's cue statistic, docs/synthetic-data.md);
-- **cruising**: every other moving driver (steady, speeding up, or slowing gently).
-
-An ego cell covered by several drivers' grids takes the first state in ``STATES`` order among
-them (braking, then standing, then cruising): the cells near braking drivers are all the cells
-where some covering driver brakes, the cue the DriverSensor is meant to read.
-"""
+"""What a driver is doing at the frame's time t: braking, standing or cruising (:class:`DriverStateRule`, the
+one rule), and the state covering each ego cell."""
 
 from __future__ import annotations
 
@@ -22,6 +8,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from bivo.data.cache import Cache
 from bivo.models.fusion import driver_coverage
 
 #: State names, in priority order for cells covered by drivers in different states.
@@ -30,7 +17,17 @@ STATES: tuple[str, ...] = ("braking", "standing", "cruising")
 
 @dataclass(frozen=True)
 class DriverStateRule:
-    """Thresholds of the driver states (module docstring). Units: m/s, m/s^2."""
+    """Thresholds of the driver states. Units: m/s, m/s^2.
+
+    A driver's state is read from its agent row (``drivers/agent`` -> ``agents/state``, the
+    ``[x, y, yaw, vx, vy, ax, ay]`` at t in the ego frame), which does not depend on how the
+    DriverSensor's past window is laid out. With speed ``v = |(vx, vy)|`` and longitudinal
+    acceleration ``a = ax cos(yaw) + ay sin(yaw)`` (the cache's backward finite difference):
+    **standing** if ``v < standing_speed_mps``; **braking** if moving and
+    ``a <= braking_accel_mps2`` (the threshold of the synthetic data's cue statistic,
+    docs/synthetic-data.md); **cruising** otherwise. An ego cell covered by several drivers'
+    grids takes the first state in ``STATES`` order among them (braking, standing, cruising).
+    """
 
     standing_speed_mps: float = 0.5
     braking_accel_mps2: float = -1.0
@@ -54,7 +51,7 @@ def classify(states: np.ndarray, rule: DriverStateRule = DEFAULT_RULE) -> np.nda
     return code
 
 
-def driver_states(cache, rows: np.ndarray, rule: DriverStateRule = DEFAULT_RULE) -> np.ndarray:
+def driver_states(cache: Cache, rows: np.ndarray, rule: DriverStateRule = DEFAULT_RULE) -> np.ndarray:
     """State codes [D] of the drivers rows ``rows`` (ascending) of ``cache``."""
     if len(rows) == 0:
         return np.zeros(0, np.int8)
@@ -65,13 +62,13 @@ def driver_states(cache, rows: np.ndarray, rule: DriverStateRule = DEFAULT_RULE)
     return classify(st, rule)
 
 
-def coverage_by_state(cache, frames: np.ndarray, rule: DriverStateRule = DEFAULT_RULE,
+def coverage_by_state(cache: Cache, frames: np.ndarray, rule: DriverStateRule = DEFAULT_RULE,
                       block: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """For the frame rows ``frames`` (ascending): (covered bool [F, H, W], state int8 [F, H, W]).
 
     ``covered``: ego cells inside at least one driver grid of the frame (`fusion.driver_coverage`,
     the cells fusion lets drivers inform); ``state``: the code (index into ``STATES``) of the
-    covering drivers' state by the priority rule of the module docstring, -1 where uncovered.
+    covering drivers' state by the priority rule of :class:`DriverStateRule`, -1 where uncovered.
     """
     shape = (len(frames), *cache.ego_grid.shape)
     covered = np.zeros(shape, bool)

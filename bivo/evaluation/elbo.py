@@ -1,28 +1,20 @@
-"""`bivo evaluate elbo`: the paper's Table I — train and test -ELBO of the three generators.
-
-For each model (BiVO `generator`, `traj-cvae`, `simple-cvae`) and each seed, the model is
-trained with Lightning on the cache's train split (or loaded from
-`OUT/checkpoints/<model>-seed<S>.ckpt` when that exists), then -ELBO (nats per trajectory,
-`TrajectoryGenerator.neg_elbo`, the same bound for all three) is averaged over every
-occluded trajectory of the train and test splits; the test bound's start term ("where":
--log p(start cell) + log cell area) is reported beside it, since that is where the
-occupancy maps enter. The table reports mean and standard
-error over seeds; `elbo.json`, `elbo.csv` and `elbo.png` (sampled trajectories on test
-frames: occluded area shaded, visible agents, the hidden agents' true paths, each model's
-samples) go to OUT.
-"""
+"""`bivo evaluate elbo`: the paper's Table I, the train and test -ELBO (nats per trajectory) of BiVO, the
+Trajectory CVAE and the Simple CVAE over seeds, their gaps with paired intervals, and a figure of samples;
+each (model, seed) is trained once and kept as `OUT/checkpoints/<model>-seed<S>.ckpt` (docs/models.md)."""
 
 from __future__ import annotations
 
 import csv
 import json
 import sys
+from collections.abc import Collection, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from bivo.data.cache import open_cache
+from bivo.data.cache import Cache, open_cache
 from bivo.data.datamodules import GeneratorDataModule
 from bivo.data.paths import atomic_file, write_text_atomic
 from bivo.errors import BivoError
@@ -48,7 +40,7 @@ MODELS: dict[str, tuple[type[TrajectoryGenerator], str, str]] = {
 }
 
 
-def _per_sample(model: TrajectoryGenerator, loader) -> dict[str, np.ndarray]:
+def _per_sample(model: TrajectoryGenerator, loader: Iterable[dict[str, Any]]) -> dict[str, np.ndarray]:
     """Per trajectory of a loader: -ELBO, its start ("where") and class terms (nats), and the frame row."""
     parts: dict[str, list[np.ndarray]] = {"neg_elbo": [], "start": [], "class": [], "frame": []}
     model.eval()
@@ -196,7 +188,7 @@ def row_label(key: str, motion_maps: tuple[str, ...] = (DEFAULT_MOTION_MAP,)) ->
     return label
 
 
-def _scenes_of(c, frames: np.ndarray) -> np.ndarray:
+def _scenes_of(c: Cache, frames: np.ndarray) -> np.ndarray:
     return np.searchsorted(c.scenes["frame_start"][:], frames, side="right") - 1
 
 
@@ -288,7 +280,7 @@ def _mean_se(v: list[float]) -> dict:
 GAPS = (("generator", "traj-cvae"), ("traj-cvae", "simple-cvae"))
 
 
-def gap_pairs(keys) -> list[tuple[str, str]]:
+def gap_pairs(keys: Collection[str]) -> list[tuple[str, str]]:
     pairs = [(a, b) for a, b in GAPS if a in keys and b in keys]
     for k in keys:
         if k.startswith("generator@"):
@@ -342,7 +334,7 @@ def format_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def _figure(path: Path, c, cache: str, models: dict[str, TrajectoryGenerator], split: str, n_frames: int = 3,
+def _figure(path: Path, c: Cache, cache: str, models: dict[str, TrajectoryGenerator], split: str, n_frames: int = 3,
             n_samples: int = 60) -> None:
     import matplotlib
 

@@ -4,7 +4,7 @@ the DriverSensor heuristic's speed and M_ego threshold."""
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -13,8 +13,11 @@ from bivo.data.splits import split_frame_rows
 from bivo.data.trajectories import ROAD_USER_CLASSES, class_codes, road_user_categories
 from bivo.evaluation.methods import generator_categories
 
+if TYPE_CHECKING:
+    from bivo.data.cache import Cache
 
-def _cache(cache_or_path: Any):
+
+def _cache(cache_or_path: Any) -> Cache:
     if isinstance(cache_or_path, (str, bytes)) or hasattr(cache_or_path, "__fspath__"):
         from bivo.data.cache import open_cache
 

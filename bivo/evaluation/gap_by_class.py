@@ -1,20 +1,5 @@
-"""Where Table II's Agnostic-to-Oracle gap comes from: perfect samples of one agent class at a time.
-
-In the critical scenes of an open-loop replay, the Occlusion agnostic planner costs
-``H_agn`` (mean hindsight cost over the scenes' frames), the Oracle ``H_oracle``. A method
-that adds the true futures of the hidden agents of one class only, weight 1 each
-(:class:`ClassReplayModel`, the perfect samples of docs/planner.md's "Diagnosis"), costs
-``H_c``; the class's share of the gap is ``(H_agn - H_c) / (H_agn - H_oracle)``. The classes
-partition the road users by ``bivo.data.trajectories.road_user_class`` (the generator's classes):
-
-- ``pedestrians`` (``human.pedestrian.*``), ``cyclists`` (``vehicle.bicycle``, ``vehicle.motorcycle``);
-- ``moving vehicles`` (other ``vehicle.*``, moving at t or during the known future) and
-  ``stationary vehicles`` (the rest: parked, or standing for the whole horizon).
-
-"Moving" is speed at t >= ``moving_mps`` or a displacement of >= ``moving_m`` over the known
-future. Shares need not add up to 1 (hidden agents of two classes can matter together), so the
-union of the three moving classes is measured as one more method (``agents that move``).
-"""
+"""Where Table II's Agnostic-to-Oracle gap comes from: perfect samples of one agent class at a time
+(docs/planner.md, "The gap by agent class")."""
 
 from __future__ import annotations
 
@@ -32,7 +17,7 @@ from bivo.evaluation.methods import SampledMethod
 from bivo.evaluation.open_loop import ordered_methods, run_open_loop
 from bivo.evaluation.truth_replay import ReplayOcclusionModel
 
-#: The classes of the decomposition and what they hold (see the module docstring).
+#: The classes of the decomposition: (road-user class, motion) each (docs/planner.md).
 CLASSES: dict[str, tuple[str, str]] = {
     "pedestrians": ("pedestrian", "any"),
     "cyclists": ("cyclist", "any"),
@@ -55,8 +40,9 @@ def class_codes(category_names: Sequence[str], kind: str) -> list[int]:
 class ClassReplayModel(ReplayOcclusionModel):
     """The hidden agents' true futures (weight 1 each) limited to categories and, optionally, motion.
 
-    ``motion``: ``"any"``, ``"moving"`` or ``"stationary"`` (module docstring; speeds m/s from
-    ``visible_state``, which holds every agent's state at t, displacements m over ``truth_xy``).
+    ``motion``: ``"any"``, ``"moving"`` (speed at t >= ``moving_mps`` or a displacement >=
+    ``moving_m`` over the known future) or ``"stationary"`` (the rest); speeds m/s from
+    ``visible_state``, which holds every agent's state at t, displacements m over ``truth_xy``.
     """
 
     def __init__(self, categories: Sequence[int], motion: str = "any", moving_mps: float = 0.5,
@@ -68,7 +54,7 @@ class ClassReplayModel(ReplayOcclusionModel):
         self.moving_mps = float(moving_mps)
         self.moving_m = float(moving_m)
 
-    def sample(self, frames_batch: dict[str, Tensor]):
+    def sample(self, frames_batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
         xy, mask, mass = super().sample(frames_batch)
         if self.motion == "any":
             return xy, mask, mass
@@ -102,7 +88,7 @@ class _UnionModel(ClassReplayModel):
         super().__init__(categories=[], motion="any")
         self.parts = list(parts)
 
-    def sample(self, frames_batch: dict[str, Tensor]):
+    def sample(self, frames_batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
         outs = [p.sample(frames_batch) for p in self.parts]
         xy = outs[0][0]
         mass = torch.stack([o[2] for o in outs]).amax(0)

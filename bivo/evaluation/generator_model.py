@@ -1,12 +1,5 @@
-"""An exported generator (BiVO or Trajectory CVAE artifact) as the replay's occlusion model.
-
-Loads `bivo export`'s artifact with torch alone, feeds it the frame's road raster and its
-conditioning map (M_ego for BiVO, M_obs for the Trajectory CVAE, as recorded in the
-artifact's `model.json`), draws `n_samples` samples (road-user class and trajectory) per
-frame and drops those that start outside occluded space or break their class's limits
-(`class_limits` in `model.json`; `bivo.data.trajectories.sample`). The planner then weighs
-each accepted sample pi_e / K, whatever its class.
-"""
+"""An exported generator (BiVO or Trajectory CVAE artifact, loaded with torch alone) as the replay's occlusion
+model, and the grids it is fed (:func:`generator_grids`, the layout of `GeneratorDataModule` batches)."""
 
 from __future__ import annotations
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from bivo.data.geometry import poses_to_local, transform_points, transform_states, wrap_angle
 from bivo.data.grid import GridSpec
@@ -54,7 +55,8 @@ def step_ego(plan_state: np.ndarray, pose_world: np.ndarray) -> tuple[np.ndarray
     return new_pose, local
 
 
-def boxes_overlap(center_a, yaw_a, size_a, centers_b, yaws_b, sizes_b) -> np.ndarray:
+def boxes_overlap(center_a: ArrayLike, yaw_a: float, size_a: ArrayLike, centers_b: ArrayLike, yaws_b: ArrayLike,
+                  sizes_b: ArrayLike) -> np.ndarray:
     """Whether the oriented box A overlaps each box B (closed boxes; separating-axis test): bool [N].
 
     ``size`` = (width, length), length along the yaw. A at ``center_a`` [2], ``yaw_a``,

@@ -1,27 +1,5 @@
-"""Paired differences over seeds and scenes: their mean, standard error and 95 % interval.
-
-Tables I and II compare two methods on the same items (trajectories or frames), grouped in
-scenes, for several independent trainings (seeds). With d[s, j] the mean paired difference
-(A - B) over scene j's items for seed s, and w[j] the scene's share of the items, the
-estimate is the item-weighted mean over scenes, averaged over seeds:
-
-    D = mean_s D_s,   D_s = sum_j w_j d[s, j]   (the per-seed gap of the table).
-
-Seeds and scenes are crossed random factors (every seed is evaluated on every scene), so
-the estimate varies with both: the training's randomness (a seed shifts every scene alike)
-and which scenes the split holds. Its variance is estimated as the sum of
-
-    V_seed  = var_s(D_s) / S                                  (S - 1 degrees of freedom)
-    V_scene = J / (J - 1) * sum_j w_j^2 (e_j - D)^2,  e_j = mean_s d[s, j]   (J - 1)
-
-the first the spread of the per-seed gaps, the second the cluster-robust (scene-clustered)
-variance of a weighted mean of the seed-averaged scene gaps. Each also carries a share of
-the seed-by-scene noise, so the sum over-estimates the variance by about one such share
-(the two-way "pigeonhole" bootstrap of Owen (2007) does the same): a conservative interval.
-The 95 % interval is D +- t(0.975, df) sqrt(V_seed + V_scene), df by Satterthwaite. A
-t-interval on the per-scene differences alone would leave out V_seed: with 3 seeds the
-seed-to-seed spread of a gap is often the larger part (docs/models.md).
-"""
+"""Paired differences over seeds and scenes (Tables I and II): their mean, standard error and 95 % interval,
+seeds and scenes as crossed random factors (docs/models.md, "Intervals over seeds and scenes")."""
 
 from __future__ import annotations
 
@@ -37,8 +15,11 @@ def paired_interval(d: np.ndarray, weights: np.ndarray | None = None, level: flo
 
     d [S, J]: mean paired difference of scene j for seed s (NaN: the scene has no items);
     weights [J]: each scene's item count or share (default equal). Returns `mean`, `se`,
-    `df`, `lo`, `hi`, the components `var_seed` and `var_scene`, `seeds` and `scenes` (the
-    module docstring says how).
+    `df`, `lo`, `hi`, the components `var_seed` and `var_scene`, `seeds` and `scenes`.
+
+    D = mean_s D_s with D_s = sum_j w_j d[s, j]; variance V_seed + V_scene, V_seed = var_s(D_s) / S,
+    V_scene = J / (J - 1) sum_j w_j^2 (e_j - D)^2 with e_j = mean_s d[s, j]; the interval is
+    D +- t(level, df) sqrt(V), df by Satterthwaite (docs/models.md says why).
     """
     d = np.atleast_2d(np.asarray(d, np.float64))
     w = np.ones(d.shape[1]) if weights is None else np.asarray(weights, np.float64).copy()

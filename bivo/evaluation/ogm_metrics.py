@@ -1,19 +1,7 @@
-"""Occupancy-map metrics on a mask of cells (numpy), for `bivo evaluate driver-sensor`.
+"""Occupancy-map metrics on a mask of cells (numpy), for `bivo evaluate driver-sensor`: Brier, log-loss,
+ROC-AUC, People as Sensors' accuracy, reliability bins and the image similarity psi (docs/models.md).
 
-Probabilities ``p`` are P(occupied) per cell, ``truth`` 0/1, ``mask`` the cells evaluated.
-
-- brier (People as Sensors' "MSE"): mean squared error of P against the 0/1 truth;
-- log_loss: mean negative log-likelihood (nats) of the truth under P, P clipped to
-  [LOG_EPS, 1 - LOG_EPS];
-- roc_auc: probability that a truly occupied cell gets a higher P than a truly free one, ties
-  counted one half (the Mann-Whitney U statistic over all pairs); 0.5 for a constant map;
-  optional weights per cell (for a bootstrap over scenes);
-- accuracy (People as Sensors): a cell counts as occupied when P >= 0.6 and free when
-  P <= 0.4; the fraction of cells whose decision equals the truth (undecided = wrong);
-- reliability: per bin of P, the cells, their mean P and the fraction truly occupied;
-- image similarity psi (Birk and Carpin 2006, as People as Sensors compute it): see
-  `image_similarity` and `image_similarity_at_rate`.
-"""
+Probabilities ``p`` are P(occupied) per cell, ``truth`` 0/1, ``mask`` the cells evaluated."""
 
 from __future__ import annotations
 
@@ -84,7 +72,11 @@ def roc_auc_grouped(group: np.ndarray, n_groups: int, labels: np.ndarray,
 
 
 def roc_auc(p: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float:
-    """ROC-AUC of P for the truth on the masked cells (module docstring); NaN without both classes."""
+    """ROC-AUC of P for the truth on the masked cells; NaN without both classes.
+
+    The probability that a truly occupied cell gets a higher P than a truly free one, ties
+    counted one half (the Mann-Whitney U statistic over all pairs): 0.5 for a constant map.
+    """
     m = mask.astype(bool)
     group, n = auc_groups(p[m])
     return roc_auc_grouped(group, n, truth[m] > 0.5)

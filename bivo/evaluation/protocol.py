@@ -1,17 +1,5 @@
-"""Table II over several trainings: per-method means over seeds and paired intervals.
-
-`bivo evaluate plan` with one artifact set per seed plans every frame once per seed's
-methods, named ``"<method> [seed S]"`` (:func:`seed_name`); Oracle, Occlusion agnostic and
-the methods without a training run once. :func:`per_scene_costs` keeps, per method and
-scene, the sum and count of the open-loop hindsight costs and of the closed-loop window
-costs (recorded in ``plan_results.json`` as ``per_scene``). :func:`seed_summary` groups the
-seeds of each method: per column the mean over seeds (each seed's column is the frame- or
-window-weighted mean, as in Table II) with its standard error, and the paired differences
-of :data:`PAIRS` (BiVO - Trajectory CVAE, BiVO - Occlusion agnostic, ...) with their 95 %
-intervals over seeds and scenes (:func:`bivo.evaluation.intervals.paired_interval`: paired by scene,
-scenes weighted by their frames or windows; a method without seeds counts as the same value
-for every seed).
-"""
+"""Table II over several trainings: per-scene cost sums of a replay, per-method means over seeds, and
+paired differences with intervals over seeds and scenes (docs/planner.md, "Several trainings")."""
 
 from __future__ import annotations
 
@@ -90,7 +78,14 @@ def groups(names: Sequence[str]) -> dict[str, dict[int | None, str]]:
 
 
 def seed_summary(results: dict[str, Any], pairs: Sequence[tuple[str, str]] = PAIRS) -> dict[str, Any]:
-    """Table II over seeds from ``plan_results.json``'s ``table`` and ``per_scene`` (module docstring)."""
+    """Table II over seeds from ``plan_results.json``'s ``table`` and ``per_scene``.
+
+    Seeds are grouped by method name (``"<method> [seed S]"``, :func:`seed_name`): per column the
+    mean over seeds (each seed's column is the frame- or window-weighted mean, as in Table II)
+    with its standard error, and the paired differences of ``pairs`` (those present) with their
+    intervals (:func:`bivo.evaluation.intervals.paired_interval`: paired by scene, scenes weighted
+    by their frames or windows; a method without seeds counts as the same value for every seed).
+    """
     table = {r["method"]: r for r in results["table"]}
     per_scene = results.get("per_scene") or {}
     g = groups([r["method"] for r in results["table"]])

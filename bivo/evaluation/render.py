@@ -1,24 +1,6 @@
-"""Figures of cache frames, planned: the data layers, hidden agents, samples and each method's plan.
-
-A figure shows one keyframe in the **ego frame at t** (metres; +x along the ego heading, +y to
-the left; the ego grid's extent, 80 m x 80 m by default), drawn with the layers and style of
-:mod:`bivo.plot` (road layers in the devkit's map colours, lane centrelines, hidden space,
-M_ego over it, agents (truth: visible blue, hidden red dashed), the occlusion model's samples
-(BiVO's when present), each method's chosen plan, the goal, the ego, a 10 m scale bar); every
-panel's title names its frame (scene, keyframe, frame row; a single frame adds the sample token).
-
-:func:`frame_views` reads the frames from a cache and plans them with the replay's methods
-(:mod:`bivo.evaluation.methods`, planned as :func:`bivo.evaluation.open_loop.run_open_loop` does: logged ego
-state, goal = true ego state at t+T, hindsight cost with every agent's true future). Frames
-without a complete ego future (the last 5 s of a scene) have no goal and are drawn without
-plans. :func:`write_frame_png`, :func:`write_strip_png` and :func:`write_gif` draw them; each
-writes a temporary file next to its output and renames it into place, so a failed call
-leaves no partial figure. Figures have a fixed size in pixels (inches x ``dpi``; no tight
-bounding box), so :func:`frame_size_px` and :func:`strip_size_px` say what a file will be.
-
-matplotlib is imported when a figure is drawn (Agg backend), not at import time; this module
-imports neither Lightning nor ``bivo.models``.
-"""
+"""Figures of cache frames, planned: :func:`frame_views` reads and plans frames (:class:`FrameView`),
+:func:`draw_view` draws one with `bivo.plot`'s layers (the one frame-drawing function of every planned figure),
+and :func:`write_frame_png`, :func:`write_strip_png`, :func:`write_gif` write files atomically (docs/rendering.md)."""
 
 from __future__ import annotations
 

@@ -1,10 +1,5 @@
-"""Table II as text and CSV, the per-frame CSV, and a figure per critical scene.
-
-The figure (:func:`plot_critical_frame`) is `bivo render`'s single-frame figure
-(:func:`bivo.evaluation.render.frame_figure`) of the frame the replay picked, with the plans and
-samples the evaluation itself computed. matplotlib is imported when a figure is drawn (Agg
-backend), not at import time.
-"""
+"""Table II as text (:func:`format_table`) and CSV, the per-frame CSV, and a figure per critical scene (`bivo
+render`'s single-frame figure of the frame the replay picked, with the plans and samples it computed)."""
 
 from __future__ import annotations
 

@@ -45,7 +45,7 @@ class ReplayOcclusionModel(OcclusionModel):
         codes = [names.index(n) for n in generator_categories(names)]
         return cls(mass=mass, categories=codes, full_future=True)
 
-    def sample(self, frames_batch: dict[str, Tensor]):
+    def sample(self, frames_batch: dict[str, Tensor]) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
         hidden = frames_batch["truth_valid"] & ~frames_batch["truth_visible"]
         xy = frames_batch["truth_xy"]
         if self.categories is not None:
