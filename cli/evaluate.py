@@ -22,13 +22,13 @@ def add_parser(sub) -> None:
                     help="independent trainings per model (default 0 1 2), trained together as one ensemble")
     el.add_argument("--epochs", type=int, default=5, help="training epochs per model and seed (paper: 5)")
     el.add_argument("--lr", type=float, default=None,
-                    help="Adam learning rate (default 1e-3, bivo.models.eval_elbo.DEFAULT_LR; the paper's 3e-4 "
+                    help="Adam learning rate (default 1e-3, bivo.evaluation.elbo.DEFAULT_LR; the paper's 3e-4 "
                     "needs about 3x the epochs)")
     el.add_argument("--lr-schedule", default="constant", choices=["constant", "cosine"],
                     help="constant (the paper's Adam) or cosine (annealed to 0 over the training, per step)")
     el.add_argument("--motion-map", nargs="+", default=None, choices=["observed", "full"],
                     help="what of the map the motion level reads: observed (the ego's own observation in it) or "
-                    "full (the whole map, as the start does); default bivo.models.eval_elbo.DEFAULT_MOTION_MAP. "
+                    "full (the whole map, as the start does); default bivo.evaluation.elbo.DEFAULT_MOTION_MAP. "
                     "With two, every model uses the first and BiVO gets a row for the second too")
     el.add_argument("--split", default="test", choices=["val", "test"], help="split of the test column")
     el.add_argument("--workers", type=positive_int, default=1,
@@ -50,7 +50,7 @@ def add_parser(sub) -> None:
                     help="how pi_e (the weight the samples share) is estimated on the training split: count "
                     "(expected occluded road users per frame), generator (the probability that a frame hides one: "
                     "the paper's existence prior) or any; the first is every sampled method's, each further one "
-                    "adds BiVO rows with it (default: bivo.plan.methods.DEFAULT_PI_E_DEFINITION)")
+                    "adds BiVO rows with it (default: bivo.evaluation.estimators.DEFAULT_PI_E_DEFINITION)")
     pl.add_argument("--no-upper-bound", action="store_true",
                     help="leave out the extra row planning with the true occluded road users as samples")
     pl.add_argument("--no-gap-by-class", action="store_true",
@@ -60,7 +60,7 @@ def add_parser(sub) -> None:
 
 
 def run_driver_sensor(args) -> int:
-    from bivo.models.eval_driver_sensor import evaluate_driver_sensor, format_table
+    from bivo.evaluation.driver_sensor import evaluate_driver_sensor, format_table
 
     res = evaluate_driver_sensor(args.cache, args.out, split=args.split, split_policy=args.split_policy)
     print(format_table(res))
@@ -69,7 +69,7 @@ def run_driver_sensor(args) -> int:
 
 
 def run_elbo(args) -> int:
-    from bivo.models.eval_elbo import DEFAULT_LR, DEFAULT_MOTION_MAP, evaluate_elbo, format_table
+    from bivo.evaluation.elbo import DEFAULT_LR, DEFAULT_MOTION_MAP, evaluate_elbo, format_table
 
     res = evaluate_elbo(args.cache, args.out, seeds=tuple(args.seeds), max_epochs=args.epochs,
                         progress=not args.quiet, eval_split=args.split,
@@ -80,87 +80,16 @@ def run_elbo(args) -> int:
     return 0
 
 
-#: Name of the extra Table II row whose samples are the true occluded road users (not a paper method).
-UPPER_BOUND = "Upper bound (true occluded road users)"
-
-
-def artifact_sets(artifacts) -> list:
-    """[(seed or None, folder)]: ``artifacts`` itself when it holds generator/ or traj-cvae/, else its
-    ``seed<S>/`` subfolders that do (ascending seeds)."""
-    import re
-    from pathlib import Path
-
-    from bivo.errors import BivoError
-
-    arts = Path(artifacts)
-
-    def has(d: Path) -> bool:
-        return any((d / sub / "model.json").is_file() for sub in ("generator", "traj-cvae"))
-
-    if has(arts):
-        return [(None, arts)]
-    sets = sorted((int(m[1]), d) for d in (arts.iterdir() if arts.is_dir() else [])
-                  if (m := re.fullmatch(r"seed(-?\d+)", d.name)) and has(d))
-    if not sets:
-        raise BivoError(f"no generator artifacts in {arts} (expected {arts}/generator and {arts}/traj-cvae from "
-                        "bivo export, or seed<S>/generator ... per training)")
-    return sets
-
-
-def plan_methods(cache_path, artifacts, samples: int, pi_e_definitions=None, upper_bound: bool = True) -> list:
-    """Table II's learned methods from an artifacts folder (`artifact_sets`), the heuristic, the bound.
-
-    Every sampled method weights its K samples ``pi_e / K`` with ``pi_e`` estimated on the
-    training split (``bivo.plan.methods.estimate_pi_e``) by the first of ``pi_e_definitions``
-    (None: its default); each further definition adds BiVO rows "BiVO (pi_e <definition>)".
-    With several artifact sets, each seed's rows are named "<method> [seed S]". ``upper_bound``
-    adds a row whose "samples" are the frame's true occluded road users
-    (``ReplayOcclusionModel.generator_subject``: every road-user class, full futures, start
-    filter, same ``pi_e / K``): what a perfect generator would score.
-    """
-    from bivo.data.cache import open_cache
-    from bivo.plan.generator_model import GeneratorOcclusionModel
-    from bivo.plan.methods import (
-        DEFAULT_PI_E_DEFINITION,
-        DriverSensorHeuristic,
-        ReplayOcclusionModel,
-        SampledMethod,
-        estimate_pi_e,
-    )
-    from bivo.plan.protocol import seed_name
-
-    c = open_cache(cache_path)
-    defs = list(pi_e_definitions or [DEFAULT_PI_E_DEFINITION])
-    grid, first = c.ego_grid, defs[0]
-    pi_e = {d: estimate_pi_e(c, definition=d) for d in defs}
-    methods = []
-    for seed, arts in artifact_sets(artifacts):
-        for sub, name in (("generator", "BiVO"), ("traj-cvae", "Trajectory CVAE")):
-            if not (arts / sub / "model.json").is_file():
-                continue
-            variants = defs if sub == "generator" else [first]
-            for d in variants:
-                label = name if d == first else f"{name} (pi_e {d})"
-                model = GeneratorOcclusionModel(arts / sub, grid, samples)
-                methods.append(SampledMethod(seed_name(label, seed), model, pi_e[d], grid=grid, pi_e_definition=d))
-    kw = {"grid": grid, "pi_e_definition": first}
-    if c.fused is not None:
-        methods.append(SampledMethod("DriverSensor", DriverSensorHeuristic.from_cache(c), pi_e[first], **kw))
-    if upper_bound:
-        bound = ReplayOcclusionModel.generator_subject(list(c.attrs["category_names"]))
-        methods.append(SampledMethod(UPPER_BOUND, bound, pi_e[first], **kw))
-    return methods
-
-
 def run_plan(args) -> int:
     import json
     from pathlib import Path
 
     from bivo.data.jsonable import jsonable
     from bivo.data.paths import write_text_atomic
-    from bivo.plan.protocol import format_seed_summary, seed_summary
-    from bivo.plan.replay import evaluate
-    from bivo.plan.report import format_table
+    from bivo.evaluation.method_set import plan_methods
+    from bivo.evaluation.protocol import format_seed_summary, seed_summary
+    from bivo.evaluation.report import format_table
+    from bivo.evaluation.table2 import evaluate
 
     methods = plan_methods(args.cache, args.artifacts, args.samples, args.pi_e, not args.no_upper_bound)
     res = evaluate(args.cache, methods, args.out, split=args.split, progress=not args.quiet,

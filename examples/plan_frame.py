@@ -1,4 +1,4 @@
-"""Plan one cache frame with an exported BiVO generator, then draw it (bivo.data, bivo.plan, bivo.plot; no Lightning).
+"""Plan one cache frame with an exported BiVO generator and draw it (bivo.data, evaluation, plan, plot; no Lightning).
 
 The frame comes from the public dataset (`FrameDataset`), the generator from `bivo export`
 (torch alone loads it), the plans from bivo's planner: once seeing only the visible agents
@@ -17,9 +17,10 @@ import argparse
 import torch
 
 from bivo.data.datasets import FrameDataset
+from bivo.evaluation.estimators import estimate_pi_e
+from bivo.evaluation.generator_model import GeneratorOcclusionModel
+from bivo.evaluation.methods import start_in_occluded
 from bivo.plan import Planner, agent_set
-from bivo.plan.generator_model import GeneratorOcclusionModel
-from bivo.plan.methods import estimate_pi_e, start_in_occluded
 from bivo.plot import item_figure, save_figure
 
 FIELDS = ["ego", "obs_ogm", "road", "lanes", "m_ego", "agents", "ids"]

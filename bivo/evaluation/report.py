@@ -1,10 +1,5 @@
-"""Table II as text and CSV, the per-frame CSV, and a figure per critical scene.
-
-The figure (:func:`plot_critical_frame`) is `bivo render`'s single-frame figure
-(:func:`bivo.plan.render.frame_figure`) of the frame the replay picked, with the plans and
-samples the evaluation itself computed. matplotlib is imported when a figure is drawn (Agg
-backend), not at import time.
-"""
+"""Table II as text (:func:`format_table`) and CSV, the per-frame CSV, and a figure per critical scene (`bivo
+render`'s single-frame figure of the frame the replay picked, with the plans and samples it computed)."""
 
 from __future__ import annotations
 
@@ -15,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from bivo.evaluation.open_loop import OpenLoopResult
+from bivo.evaluation.render import FrameView, write_frame_png
 from bivo.plan.cost import TERMS
 
 TABLE_COLUMNS = (
@@ -119,7 +116,7 @@ def write_table_csv(path: str | Path, results: dict[str, Any]) -> None:
             w.writerow(["" if r.get(c) is None else r.get(c) for c in TABLE_COLUMNS])
 
 
-def write_frames_csv(path: str | Path, open_loop: Any, methods: list[str], scene_names: Any) -> None:
+def write_frames_csv(path: str | Path, open_loop: OpenLoopResult, methods: list[str], scene_names: Any) -> None:
     """``plan_frames.csv``: per open-loop frame and method, the hindsight cost and its terms, the plan."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -140,10 +137,8 @@ def write_frames_csv(path: str | Path, open_loop: Any, methods: list[str], scene
                 ])
 
 
-def critical_frame_view(data: dict[str, Any], cache: Any) -> Any:
-    """The :class:`bivo.plan.render.FrameView` of one ``OpenLoopResult.figure_frames`` entry of ``cache``."""
-    from bivo.plan.render import FrameView
-
+def critical_frame_view(data: dict[str, Any], cache: Any) -> FrameView:
+    """The :class:`bivo.evaluation.render.FrameView` of one ``OpenLoopResult.figure_frames`` entry of ``cache``."""
     frame, scene = int(data["frame"]), int(data["scene"])
     span = cache.scene_frames(scene)
     ts = cache.frames["timestamp_us"]
@@ -168,9 +163,7 @@ def plot_critical_frame(path: str | Path, data: dict[str, Any], cache: Any,
                         ego_size_m: tuple[float, float] = (1.73, 4.084), dpi: int = 100) -> Path:
     """Draw one frame (the data of ``OpenLoopResult.figure_frames``) of ``cache`` to a PNG, atomically.
 
-    The figure is :func:`bivo.plan.render.write_frame_png`'s: titled with the frame's id, the
+    The figure is :func:`bivo.evaluation.render.write_frame_png`'s: titled with the frame's id, the
     legend with each plan's hindsight cost.
     """
-    from bivo.plan.render import write_frame_png
-
     return write_frame_png(path, critical_frame_view(data, cache), cache.ego_grid, dpi, ego_size_m)

@@ -1,24 +1,6 @@
-"""Figures of cache frames, planned: the data layers, hidden agents, samples and each method's plan.
-
-A figure shows one keyframe in the **ego frame at t** (metres; +x along the ego heading, +y to
-the left; the ego grid's extent, 80 m x 80 m by default), drawn with the layers and style of
-:mod:`bivo.plot` (road layers in the devkit's map colours, lane centrelines, hidden space,
-M_ego over it, agents (truth: visible blue, hidden red dashed), the occlusion model's samples
-(BiVO's when present), each method's chosen plan, the goal, the ego, a 10 m scale bar); every
-panel's title names its frame (scene, keyframe, frame row; a single frame adds the sample token).
-
-:func:`frame_views` reads the frames from a cache and plans them with the replay's methods
-(:mod:`bivo.plan.methods`, planned as :func:`bivo.plan.replay.run_open_loop` does: logged ego
-state, goal = true ego state at t+T, hindsight cost with every agent's true future). Frames
-without a complete ego future (the last 5 s of a scene) have no goal and are drawn without
-plans. :func:`write_frame_png`, :func:`write_strip_png` and :func:`write_gif` draw them; each
-writes a temporary file next to its output and renames it into place, so a failed call
-leaves no partial figure. Figures have a fixed size in pixels (inches x ``dpi``; no tight
-bounding box), so :func:`frame_size_px` and :func:`strip_size_px` say what a file will be.
-
-matplotlib is imported when a figure is drawn (Agg backend), not at import time; this module
-imports neither Lightning nor ``bivo.models``.
-"""
+"""Figures of cache frames, planned: :func:`frame_views` reads and plans frames (:class:`FrameView`),
+:func:`draw_view` draws one with `bivo.plot`'s layers (the one frame-drawing function of every planned figure),
+and :func:`write_frame_png`, :func:`write_strip_png`, :func:`write_gif` write files atomically (docs/rendering.md)."""
 
 from __future__ import annotations
 
@@ -34,10 +16,12 @@ import torch
 
 from bivo import plot as P
 from bivo.data.grid import GridSpec
+from bivo.evaluation.frames import collate
+from bivo.evaluation.logged import LoggedScenes
+from bivo.evaluation.methods import Method, SampledMethod
+from bivo.evaluation.open_loop import ordered_methods, subsample_samples
 from bivo.plan.config import PlannerConfig
-from bivo.plan.methods import Method, SampledMethod
 from bivo.plan.planner import Planner
-from bivo.plan.replay import LoggedScenes, collate, ordered_methods, subsample_samples
 
 #: The method whose samples are drawn (the first sampled method whose name starts with it).
 SAMPLE_METHOD = "BiVO"
@@ -123,7 +107,7 @@ def frame_views(
 ) -> list[FrameView]:
     """The :class:`FrameView` of each cache frame row in ``frames`` (in that order), planned by ``methods``.
 
-    Oracle and Occlusion agnostic are added when missing (:func:`bivo.plan.replay.ordered_methods`).
+    Oracle and Occlusion agnostic are added when missing (:func:`bivo.evaluation.open_loop.ordered_methods`).
     Frames with a complete ego future are planned in batches of ``batch_size`` frames (float64)
     after ``torch.manual_seed(seed)``; the others get no plans. Samples of sampled methods are
     kept for the figure (evenly spaced, at most ``max_plot_samples`` per frame and method).
@@ -202,7 +186,7 @@ def strip_frames(cache: Any, scene: int, panels: int) -> list[int]:
 
 
 def pick_frame(frames_csv: str | Path, tol: float = 1e-6) -> tuple[int, str]:
-    """A frame worth a figure from ``plan_frames.csv`` (:func:`bivo.plan.report.write_frames_csv`).
+    """A frame worth a figure from ``plan_frames.csv`` (:func:`bivo.evaluation.report.write_frames_csv`).
 
     The frame where the Occlusion agnostic plan's hindsight cost exceeds the Oracle's the most
     (a critical frame, difference > ``tol``); else the frame with the most hidden agents; else

@@ -1,12 +1,5 @@
-"""An exported generator (BiVO or Trajectory CVAE artifact) as the replay's occlusion model.
-
-Loads `bivo export`'s artifact with torch alone, feeds it the frame's road raster and its
-conditioning map (M_ego for BiVO, M_obs for the Trajectory CVAE, as recorded in the
-artifact's `model.json`), draws `n_samples` samples (road-user class and trajectory) per
-frame and drops those that start outside occluded space or break their class's limits
-(`class_limits` in `model.json`; `bivo.data.trajectories.sample`). The planner then weighs
-each accepted sample pi_e / K, whatever its class.
-"""
+"""An exported generator (BiVO or Trajectory CVAE artifact, loaded with torch alone) as the replay's occlusion
+model, and the grids it is fed (:func:`generator_grids`, the layout of `GeneratorDataModule` batches)."""
 
 from __future__ import annotations
 
@@ -16,10 +9,23 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from bivo.data.encoding import conditioning_grid, obs_probability, road_input
 from bivo.data.grid import GridSpec
 from bivo.data.trajectories import CLASS_LIMITS, ROAD_USER_CLASSES, DynamicLimits, sample
+from bivo.evaluation.methods import OcclusionModel
 from bivo.plan.artifacts import GENERATOR_KINDS, load_artifact
-from bivo.plan.methods import OcclusionModel, generator_grids
+
+
+def generator_grids(frames_batch: dict[str, Tensor], conditioning: str = "fused") -> dict[str, Tensor]:
+    """The grids as ``GeneratorDataModule`` batches hold them, for wrapping an exported generator.
+
+    ``road`` float32 [B, C, H, W] in {0, 1}; ``obs`` float32 [B, H, W] (0 free, 1 occupied, 0.5
+    occluded); ``cond`` float32 [B, 1, H, W]: M_ego (``"fused"``), ``obs`` (``"obs"``, the
+    Trajectory CVAE's input) or zeros (``"none"``).
+    """
+    obs = obs_probability(frames_batch["obs_ogm"])
+    cond = conditioning_grid(conditioning, obs, frames_batch.get("fused"))
+    return {"road": road_input(frames_batch["road"]), "obs": obs, "cond": cond}
 
 
 class GeneratorOcclusionModel(OcclusionModel):

@@ -1,4 +1,4 @@
-"""Replay evaluation: methods, open loop, critical scenes, closed loop, files (bivo.plan.replay/methods/report).
+"""Replay evaluation: methods, open loop, critical scenes, closed loop, files (bivo.evaluation).
 
 Runs on the session's 6-scene synthetic cache (``cache_path`` in conftest). The DriverSensor
 heuristic needs ``fused/ego_ogm``; the tests write a stand-in (derived from ``gt_ogm``) into a
@@ -17,38 +17,32 @@ import torch
 
 from bivo.data.grid import GridSpec
 from bivo.data.splits import split_scene_rows
-from bivo.plan import Planner, PlannerConfig
-from bivo.plan.methods import (
-    DriverSensorHeuristic,
-    FrameBatch,
-    OcclusionAgnostic,
-    OcclusionModel,
-    Oracle,
-    ReplayOcclusionModel,
-    SampledMethod,
+from bivo.evaluation.closed_loop import run_closed_loop, scene_keyframes
+from bivo.evaluation.config import ReplayConfig
+from bivo.evaluation.driver_sensor_heuristic import DriverSensorHeuristic
+from bivo.evaluation.estimators import (
     estimate_heuristic_threshold,
     estimate_pi_e,
     estimate_typical_speed,
-    generator_grids,
     lift_threshold,
     pi_e_statistics,
 )
-from bivo.plan.replay import (
-    LoggedScenes,
-    ReplayConfig,
+from bivo.evaluation.frames import FrameBatch, collate
+from bivo.evaluation.generator_model import generator_grids
+from bivo.evaluation.geometry import (
     boxes_overlap,
-    collate,
-    critical_scenes,
-    evaluate,
     fused_at_pose,
     relative_pose,
     resample_grid,
-    run_closed_loop,
-    run_open_loop,
-    scene_keyframes,
     states_to_world,
     step_ego,
 )
+from bivo.evaluation.logged import LoggedScenes
+from bivo.evaluation.methods import OcclusionAgnostic, OcclusionModel, Oracle, SampledMethod
+from bivo.evaluation.open_loop import critical_scenes, run_open_loop
+from bivo.evaluation.table2 import evaluate
+from bivo.evaluation.truth_replay import ReplayOcclusionModel
+from bivo.plan import Planner, PlannerConfig
 
 TOL = 1e-9
 #: A smaller candidate grid (12 per lane instead of 24) keeps the tests fast; every property
@@ -311,7 +305,7 @@ def test_sample_quality_by_hand():
     sx = torch.stack([xy[0, 0] + torch.tensor([0.0, 1.0], dtype=torch.float64), xy[0, 0] + 10.0, xy[0, 0]])[None]
     sm = torch.ones(1, 3, 11, dtype=torch.bool)
     sw = torch.tensor([[0.3, 0.1, 0.0]], dtype=torch.float64)
-    from bivo.plan.methods import sample_quality
+    from bivo.evaluation.sample_quality import sample_quality
 
     q = sample_quality(batch, sx, sm, sw, grid, category_codes=[0], radius_m=2.0)
     assert q["truth_agents"].tolist() == [1.0]  # only A: B starts in free space, C is not a subject, D is seen
