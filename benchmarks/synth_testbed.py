@@ -108,7 +108,7 @@ def critical_breakdown(ol, oracle: str, agnostic: str, tol: float) -> dict:
     frame (each frame's plan then costs what the Oracle's does, within ``tol``): moving agents
     alone ("agents that move"), hidden stationary vehicles alone, or only both together.
     """
-    from bivo.plan.gap_by_class import MOVING_UNION
+    from bivo.evaluation.gap_by_class import MOVING_UNION
 
     moving = ol.hindsight[f"perfect {MOVING_UNION}"]
     still = ol.hindsight["perfect stationary vehicles"]
