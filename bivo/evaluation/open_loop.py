@@ -85,6 +85,16 @@ def subsample_samples(xy: np.ndarray, mask: np.ndarray, k: int) -> tuple[np.ndar
     return xy[alive], mask[alive]
 
 
+def plan_and_score(planner: Planner, method: Method, batch: Any) -> tuple[Any, Any, Any]:
+    """One method's plans for a collated batch and their hindsight cost against the truth:
+    (its agent set, the planner's result, the hindsight cost terms)."""
+    aset = method.agent_set(batch)
+    res = planner.plan(batch.ego_state, batch.goal, batch.lanes, batch.lanes_mask, aset.xy, aset.mask, aset.weight)
+    hs = planner.hindsight_cost(res.traj, batch.goal, batch.lanes, batch.lanes_mask, batch.agents_xy,
+                                batch.agents_mask)
+    return aset, res, hs
+
+
 def run_open_loop(
     logged: LoggedScenes,
     methods: Sequence[Method],
@@ -116,11 +126,7 @@ def run_open_loop(
         batch = collate(items, dtype, dev)
         per: dict[str, dict[str, Any]] = {}
         for m in methods:
-            aset = m.agent_set(batch)
-            res = planner.plan(batch.ego_state, batch.goal, batch.lanes, batch.lanes_mask, aset.xy, aset.mask,
-                               aset.weight)
-            hs = planner.hindsight_cost(res.traj, batch.goal, batch.lanes, batch.lanes_mask, batch.agents_xy,
-                                        batch.agents_mask)
+            aset, res, hs = plan_and_score(planner, m, batch)
             terms = torch.stack([getattr(hs, t) for t in TERMS], -1)
             per[m.name] = {"hs": hs.total, "res": res, "aset": aset}
             r = rec[m.name]

@@ -19,7 +19,7 @@ from bivo.data.grid import GridSpec
 from bivo.evaluation.frames import collate
 from bivo.evaluation.logged import LoggedScenes
 from bivo.evaluation.methods import Method, SampledMethod
-from bivo.evaluation.open_loop import ordered_methods, subsample_samples
+from bivo.evaluation.open_loop import ordered_methods, plan_and_score, subsample_samples
 from bivo.plan.config import PlannerConfig
 from bivo.plan.planner import Planner
 
@@ -156,11 +156,7 @@ def frame_views(
             batch = collate([items[f] for f in chunk], torch.float64, device)
             with torch.no_grad():
                 for m in methods:
-                    aset = m.agent_set(batch)
-                    res = planner.plan(batch.ego_state, batch.goal, batch.lanes, batch.lanes_mask, aset.xy, aset.mask,
-                                       aset.weight)
-                    hs = planner.hindsight_cost(res.traj, batch.goal, batch.lanes, batch.lanes_mask, batch.agents_xy,
-                                                batch.agents_mask)
+                    aset, res, hs = plan_and_score(planner, m, batch)
                     for j, f in enumerate(chunk):
                         v = views[f]
                         v.plans[m.name] = res.traj[j].double().cpu().numpy()
