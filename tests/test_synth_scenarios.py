@@ -93,12 +93,15 @@ def test_occlusion_is_common_but_relevant_hidden_agents_are_rare(scenes):
     assert 0.01 < frac_rel < 0.35, frac_rel  # but a hidden agent that matters is the exception
 
 
-def test_planted_hazards_make_the_ego_brake(scenes):
-    hard_crit, hard_other = [], []
-    for sc in scenes:
-        acc = np.diff(sc.ego_speed) / np.diff(sc.times)
-        (hard_crit if sc.hazard else hard_other).append(acc.min() < -2.0)
-    assert sum(1 for sc in scenes if sc.hazard) >= 5
+def test_planted_hazards_make_the_ego_brake(scenes, hazard_scenes):
+    """Scenes whose planted hazard held (the fixture that plants one in every scene) against the
+    ordinary scenes without one: the ego brakes hard (below -2 m/s^2) more often."""
+    def hard(sc) -> bool:
+        return bool((np.diff(sc.ego_speed) / np.diff(sc.times)).min() < -2.0)
+
+    hard_crit = [hard(sc) for sc in hazard_scenes if sc.hazard]
+    hard_other = [hard(sc) for sc in scenes if not sc.hazard]
+    assert len(hard_crit) >= 5 and len(hard_other) >= 15
     assert np.mean(hard_crit) > np.mean(hard_other)
     assert np.mean(hard_crit) > 0.4
 
@@ -238,10 +241,11 @@ def test_witnesses_react_in_view_before_the_hazard_reaches_the_ego_lane(hazard_s
             seen |= bool(vis.get(w) and not vis.get(h, False) and in_grid and slowed)
         shown.append(seen)
     # The ego sees the witness slow down with the hidden hazard ahead of it, at some keyframe of
-    # the window: 5 of the fixture's 6 witnessed hazards under the cache's ray line of sight
-    # (all of them on the synth branch, measured with the centre rule); why the planter's own
-    # check (hazards.py) accepts the sixth is not yet found (issue 13's notes).
-    assert np.mean(shown) >= 0.8, shown
+    # the window, for every witnessed hazard: the planter's check (hazards.hazard_holds) asks for
+    # it over a run of simulation steps that a keyframe cannot miss. (Checked at 0.5 s steps, it
+    # accepted one of the fixture's six whose witness reacted between two keyframes, just before
+    # the hazard came into the ego's view.)
+    assert all(shown), shown
 
 
 def test_cue_drivers_yield_to_a_pedestrian_the_ego_does_not_see_in_time(scenes):

@@ -43,12 +43,22 @@ from .planting import (
 from .population import plan_crossing
 from .world import Mover, World
 
+#: A planted hazard's check holds over a run of simulation steps at least this long (s), so that
+#: the 2 Hz keyframes (0.5 s apart, jittered by `keyframe_jitter_s`) sample it at least once.
+HOLD_RUN_S = 0.6
+#: The witness has braked: its speed fell by at least this much (m/s) over the last second, so
+#: that the keyframes' finite differences (0.5 s apart) show a deceleration of 1 m/s^2 or more.
+WITNESS_DROP_MPS = 1.0
+
 
 def hazard_holds(W: World, ego_sim: np.ndarray) -> bool:
-    """Whether the planted hazard, as simulated (the last pass, `ego_sim` [T, 4]), is hidden from the
-    ego at some moment of its last 2.5 s before entering the ego's lane and, when it has a witness,
-    the witness then has it in its driver grid (20 x 30 m ahead of its front bumper), is in the ego's
-    line of sight and has braked (more than 1 m/s^2 over half a second) in the last 2 s."""
+    """Whether the planted hazard, as simulated (the last pass, `ego_sim` [T, 4]), shows as planned
+    at the keyframes: in its last 2.5 s before entering the ego's lane it is hidden from the ego
+    over a run of at least `HOLD_RUN_S` and, when it has a witness, over such a run the witness
+    also has it in its driver grid (20 x 30 m ahead of its front bumper), is in the ego's line of
+    sight and has braked (`WITNESS_DROP_MPS` over the last second). Checked at every simulation
+    step: a check at 0.5 s steps accepted hazards whose witness reacted between two keyframes,
+    just before the hazard came into the ego's view, which no keyframe showed."""
     info = W.hazard_info
     hz = [i for i, a in enumerate(W.agents) if a.tag == "hazard"]
     wit = [i for i, a in enumerate(W.agents) if a.tag == "witness"]
@@ -57,28 +67,43 @@ def hazard_holds(W: World, ego_sim: np.ndarray) -> bool:
     h = hz[-1]
     t_c = info["t_enter_ego_lane"]
     grid = ego_grid()
-    hidden_any = witnessed = False
-    for t in np.arange(t_c - 2.5, t_c - 0.3 + 1e-9, 0.5):
-        k = int(np.argmin(np.abs(W.t - t)))
+    dt = W.cfg.sim_dt_s
+    lag = int(round(1.0 / dt))
+    steps = np.flatnonzero((W.t >= t_c - 2.5 - 1e-9) & (W.t <= t_c - 0.3 + 1e-9))
+    hidden = np.zeros(len(steps), bool)
+    witnessed = np.zeros(len(steps), bool)
+    for j, k in enumerate(steps):
         idx = [i for i, a in enumerate(W.agents) if a.present[k] and a.role not in ("object", "removed")]
+        if h not in idx:
+            continue
         xy = np.array([W.agents[i].xy[k] for i in idx])
         yaw = np.array([W.agents[i].yaw[k] for i in idx])
         size = np.array([W.agents[i].size[:2] for i in idx])
         labels = rasterize_boxes(to_local(xy, ego_sim[k, :3]), yaw - ego_sim[k, 2], size, grid)
         _, visible = line_of_sight(labels, grid, len(idx))
-        if h not in idx or visible[idx.index(h)]:
+        if visible[idx.index(h)]:
             continue
-        hidden_any = True
+        hidden[j] = True
         for w in wit:
             a = W.agents[w]
-            v = a.speed[max(k - 20, 0):k + 1]  # braking as the statistics count it: > 1 m/s^2 over 0.5 s, last 2 s
-            if w not in idx or not visible[idx.index(w)] or len(v) < 6 or (v[:-5] - v[5:]).max() < 0.5:
+            if w not in idx or not visible[idx.index(w)] or k < lag or a.speed[k - lag] - a.speed[k] < WITNESS_DROP_MPS:
                 continue
             front = a.xy[k] + a.size[1] / 2 * np.array([math.cos(a.yaw[k]), math.sin(a.yaw[k])])
             d = to_local(W.agents[h].xy[k][None], np.array([*front, a.yaw[k]]))[0]
-            witnessed |= bool(0.0 <= d[0] < 30.0 and abs(d[1]) < 10.0)
-    W.hazard_check = (hidden_any, witnessed, bool(wit))
-    return hidden_any and (witnessed or not wit)
+            witnessed[j] |= bool(0.0 <= d[0] < 30.0 and abs(d[1]) < 10.0)
+    need = int(round(HOLD_RUN_S / dt)) + 1  # steps in a run that spans HOLD_RUN_S
+    hidden_run, witnessed_run = _longest_run(hidden) >= need, _longest_run(witnessed) >= need
+    W.hazard_check = (hidden_run, witnessed_run, bool(wit))
+    return hidden_run and (witnessed_run or not wit)
+
+
+def _longest_run(flags: np.ndarray) -> int:
+    """Length of the longest run of True in a bool vector."""
+    best = run = 0
+    for f in flags:
+        run = run + 1 if f else 0
+        best = max(best, run)
+    return best
 
 
 def plant_hazard(W: World, ego: Mover, ego_sim: np.ndarray, rng, witness: bool) -> str:
