@@ -85,6 +85,11 @@ def subsample_samples(xy: np.ndarray, mask: np.ndarray, k: int) -> tuple[np.ndar
     return xy[alive], mask[alive]
 
 
+#: What a critical scene's figure frame keeps of the frame's planner inputs (``LoggedScenes.frame_data``).
+FIGURE_KEYS = ("frame", "road", "obs_ogm", "agents_xy", "agents_mask", "agents_state", "agents_size",
+               "agents_visible", "goal", "lanes", "lanes_mask", "fused")
+
+
 def plan_and_score(planner: Planner, method: Method, batch: Any) -> tuple[Any, Any, Any]:
     """One method's plans for a collated batch and their hindsight cost against the truth:
     (its agent set, the planner's result, the hindsight cost terms)."""
@@ -93,6 +98,38 @@ def plan_and_score(planner: Planner, method: Method, batch: Any) -> tuple[Any, A
     hs = planner.hindsight_cost(res.traj, batch.goal, batch.lanes, batch.lanes_mask, batch.agents_xy,
                                 batch.agents_mask)
     return aset, res, hs
+
+
+def _figure_frames(per: dict[str, dict[str, Any]], items: list[dict], methods: Sequence[Method],
+                   scene_of: np.ndarray, scenes: Sequence[int], config: ReplayConfig) -> dict[int, dict]:
+    """The figure frame of each critical scene of one batch: where the methods' hindsight costs
+    spread most. ``per``: each method's hindsight cost, planner result and agent set for the batch's
+    frames ``items``, whose scene rows are ``scene_of``."""
+    hs_all = torch.stack([per[m.name]["hs"] for m in methods]).double().cpu().numpy()  # [M, B]
+    diff = np.abs(hs_all[1] - hs_all[0]) > config.critical_tol
+    spread = hs_all.max(0) - hs_all.min(0)
+    out: dict[int, dict] = {}
+    for s in scenes:
+        sel = np.flatnonzero(scene_of == s)
+        if not diff[sel].any():
+            continue
+        j = int(sel[np.argmax(spread[sel])])
+        it = items[j]
+        data = {key: it[key] for key in FIGURE_KEYS}
+        data.update({
+            "scene": s,
+            "plans": {m.name: per[m.name]["res"].traj[j].double().cpu().numpy() for m in methods},
+            "hindsight": {m.name: float(hs_all[mi, j]) for mi, m in enumerate(methods)},
+            "samples": {},
+        })
+        for m in methods:
+            aset = per[m.name]["aset"]
+            if aset.samples_xy is not None:
+                sx = aset.samples_xy[j].double().cpu().numpy()
+                sm = aset.samples_mask[j].cpu().numpy()
+                data["samples"][m.name] = subsample_samples(sx, sm, config.max_plot_samples)
+        out[s] = data
+    return out
 
 
 def run_open_loop(
@@ -105,7 +142,6 @@ def run_open_loop(
     """Plan every frame with a complete ego future of ``logged``'s scenes with every method."""
     methods = ordered_methods(methods)
     dtype, dev = config.torch_dtype, config.device
-    oracle, agn = methods[0].name, methods[1].name
     full = logged.ego_future_mask.all(1)
     frames_of = {}
     for s in logged.scenes:
@@ -147,42 +183,7 @@ def run_open_loop(
         n_agents.append(batch.agents_valid.sum(1).cpu().numpy())
         n_vis.append((batch.agents_valid & batch.agents_visible).sum(1).cpu().numpy())
         n_hid.append((batch.hidden & batch.agents_mask[:, :, 1:].any(-1)).sum(1).cpu().numpy())
-        # The figure frame of each critical scene in this batch: where the methods differ most.
-        hs_all = torch.stack([per[m.name]["hs"] for m in methods]).double().cpu().numpy()  # [M, B]
-        diff = np.abs(hs_all[1] - hs_all[0]) > config.critical_tol
-        spread = hs_all.max(0) - hs_all.min(0)
-        scene_of = logged.frame_scene[local]
-        for s in scenes:
-            sel = np.flatnonzero(scene_of == s)
-            if not diff[sel].any():
-                continue
-            j = int(sel[np.argmax(spread[sel])])
-            it = items[j]
-            data = {
-                "frame": it["frame"],
-                "scene": s,
-                "road": it["road"],
-                "obs_ogm": it["obs_ogm"],
-                "agents_xy": it["agents_xy"],
-                "agents_mask": it["agents_mask"],
-                "agents_state": it["agents_state"],
-                "agents_size": it["agents_size"],
-                "agents_visible": it["agents_visible"],
-                "goal": it["goal"],
-                "lanes": it["lanes"],
-                "lanes_mask": it["lanes_mask"],
-                "fused": it["fused"],
-                "plans": {m.name: per[m.name]["res"].traj[j].double().cpu().numpy() for m in methods},
-                "hindsight": {m.name: float(hs_all[mi, j]) for mi, m in enumerate(methods)},
-                "samples": {},
-            }
-            for m in methods:
-                aset = per[m.name]["aset"]
-                if aset.samples_xy is not None:
-                    sx = aset.samples_xy[j].double().cpu().numpy()
-                    sm = aset.samples_mask[j].cpu().numpy()
-                    data["samples"][m.name] = subsample_samples(sx, sm, config.max_plot_samples)
-            figure_frames[s] = data
+        figure_frames.update(_figure_frames(per, items, methods, logged.frame_scene[local], scenes, config))
         if progress:
             print(f"open loop: batch {bi + 1}/{len(batches)} ({len(local)} frames), {time.perf_counter() - t0:.1f} s",
                   file=sys.stderr, flush=True)
@@ -193,7 +194,6 @@ def run_open_loop(
         return np.concatenate(parts) if parts else np.zeros(0)
 
     names = [m.name for m in methods]
-    del oracle, agn
     return OpenLoopResult(
         frames=logged.frame_rows[local] if len(local) else np.zeros(0, np.int64),
         scenes=logged.frame_scene[local] if len(local) else np.zeros(0, np.int64),

@@ -77,26 +77,9 @@ def evaluate(
     with torch.no_grad():
         ol = run_open_loop(logged, methods, planner, config, progress)
     t_open = time.perf_counter() - t0
-    closed = None
     t0 = time.perf_counter()
-    if config.closed_loop:
-        closed = {}
-        with torch.no_grad():
-            for m in methods:
-                torch.manual_seed(config.seed)
-                closed[m.name] = run_closed_loop(logged, m, planner, config, "plan", progress)
-    logged_ego = None
-    if config.closed_loop:
-        # Reference: the logged ego motion, costed and checked the same way (not a method).
-        ref = run_closed_loop(logged, None, planner, config, "log")
-        finite = ref.min_distance_m[np.isfinite(ref.min_distance_m)]
-        logged_ego = {
-            "closed_loop_all": ref.mean_window_cost,
-            "collisions": ref.n_collisions,
-            "collision_scenes": int(sum(1 for x in ref.collisions if x)),
-            "min_distance_m": mean_or_nan(finite),
-            "min_distance_min_m": float(finite.min()) if len(finite) else math.nan,
-        }
+    closed, logged_ego = _closed_loops(logged, methods, planner, config, progress) if config.closed_loop \
+        else (None, None)
     t_closed = time.perf_counter() - t0
     summary = summarize(ol, closed, names, config.critical_tol, cache.scene_names)
     summary["per_scene"] = per_scene_costs(ol, closed, np.asarray(summary["critical_scenes"], np.int64))
@@ -106,13 +89,7 @@ def evaluate(
         summary["closed_loop_logged_ego"] = logged_ego
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    train_stats: dict[str, Any] = {}
-    try:
-        train_stats["pi_e"] = pi_e_statistics(cache, "train", config.split_policy)
-        train_stats["pi_e"]["default_definition"] = DEFAULT_PI_E_DEFINITION
-        train_stats["typical_speed"] = estimate_typical_speed(cache, "train", policy=config.split_policy)
-    except (ValueError, KeyError) as err:  # e.g. a cache without train scenes
-        train_stats["error"] = str(err)
+    train_stats = _training_split_statistics(cache, config)
     results = {
         "cache": str(getattr(cache, "location", cache_path)),
         "config_hash": cache.attrs.get("config_hash"),
@@ -125,26 +102,7 @@ def evaluate(
         "replay": asdict(config),
         "methods": [m.describe() for m in methods],
         "training_split": train_stats,
-        "definitions": {
-            "hindsight_cost": "the planner's cost (sum over the 11 states) of the chosen plan re-evaluated with "
-            "every agent's true future at weight 1 (bivo.plan.hindsight_cost)",
-            "open_loop": "mean over frames with a complete ego future; goal = true ego state at t+T",
-            "critical_scene": f"a scene with a frame where |hindsight(Agnostic) - hindsight(Oracle)| > "
-            f"{config.critical_tol}",
-            "closed_loop": "mean over scenes' executed 11-state windows of their hindsight cost (goal, lanes and "
-            "true agents of the window's first keyframe); scenes cut to "
-            f"{config.closed_loop_keyframes} keyframes",
-            "collisions": "distinct (scene, agent) pairs whose box overlaps the ego's box at an executed keyframe",
-            "min_distance_m": "mean over scenes of the minimum ego-agent centre distance at executed keyframes",
-            "sample_quality": "sampled methods, mean over frames where defined: start_precision = share of sample "
-            "weight starting within sample_radius_m of a true occluded road user (generator categories, full future, "
-            "occluded start), start_recall = share of those agents with such a sample, min_ade_m = mean over them "
-            "of the smallest average displacement of any sample (bivo.evaluation.sample_quality.sample_quality)",
-            "pi_e": "the weight K samples share (pi_k = pi_e / K); the value each method used and how it was "
-            "estimated are in methods[].pi_e / pi_e_definition; see bivo.evaluation.estimators.estimate_pi_e",
-            "closed_loop_logged_ego": "the logged ego motion replayed and costed the same way (a reference for the "
-            "mechanics; its collisions are overlaps present in the log itself)",
-        },
+        "definitions": definitions(config),
         **summary,
         "timing_s": {"read": t_read, "open_loop": t_open, "closed_loop": t_closed},
     }
@@ -164,3 +122,60 @@ def evaluate(
     write_text_atomic(out / "plan_text.txt", text + "\n")
     results["text"] = text
     return results
+
+
+def definitions(config: ReplayConfig) -> dict[str, str]:
+    """What each of Table II's numbers means, written into plan_results.json."""
+    return {
+        "hindsight_cost": "the planner's cost (sum over the 11 states) of the chosen plan re-evaluated with "
+        "every agent's true future at weight 1 (bivo.plan.hindsight_cost)",
+        "open_loop": "mean over frames with a complete ego future; goal = true ego state at t+T",
+        "critical_scene": f"a scene with a frame where |hindsight(Agnostic) - hindsight(Oracle)| > "
+        f"{config.critical_tol}",
+        "closed_loop": "mean over scenes' executed 11-state windows of their hindsight cost (goal, lanes and "
+        "true agents of the window's first keyframe); scenes cut to "
+        f"{config.closed_loop_keyframes} keyframes",
+        "collisions": "distinct (scene, agent) pairs whose box overlaps the ego's box at an executed keyframe",
+        "min_distance_m": "mean over scenes of the minimum ego-agent centre distance at executed keyframes",
+        "sample_quality": "sampled methods, mean over frames where defined: start_precision = share of sample "
+        "weight starting within sample_radius_m of a true occluded road user (generator categories, full future, "
+        "occluded start), start_recall = share of those agents with such a sample, min_ade_m = mean over them "
+        "of the smallest average displacement of any sample (bivo.evaluation.sample_quality.sample_quality)",
+        "pi_e": "the weight K samples share (pi_k = pi_e / K); the value each method used and how it was "
+        "estimated are in methods[].pi_e / pi_e_definition; see bivo.evaluation.estimators.estimate_pi_e",
+        "closed_loop_logged_ego": "the logged ego motion replayed and costed the same way (a reference for the "
+        "mechanics; its collisions are overlaps present in the log itself)",
+    }
+
+
+def _closed_loops(logged: LoggedScenes, methods: Sequence[Method], planner: Planner, config: ReplayConfig,
+                  progress: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Every method's closed-loop replay, and the logged ego motion replayed the same way (a reference)."""
+    closed = {}
+    with torch.no_grad():
+        for m in methods:
+            torch.manual_seed(config.seed)
+            closed[m.name] = run_closed_loop(logged, m, planner, config, "plan", progress)
+    # Reference: the logged ego motion, costed and checked the same way (not a method).
+    ref = run_closed_loop(logged, None, planner, config, "log")
+    finite = ref.min_distance_m[np.isfinite(ref.min_distance_m)]
+    logged_ego = {
+        "closed_loop_all": ref.mean_window_cost,
+        "collisions": ref.n_collisions,
+        "collision_scenes": int(sum(1 for x in ref.collisions if x)),
+        "min_distance_m": mean_or_nan(finite),
+        "min_distance_min_m": float(finite.min()) if len(finite) else math.nan,
+    }
+    return closed, logged_ego
+
+
+def _training_split_statistics(cache: Any, config: ReplayConfig) -> dict[str, Any]:
+    """pi_e and the typical speed estimated on the training split (an error line where it has none)."""
+    out: dict[str, Any] = {}
+    try:
+        out["pi_e"] = pi_e_statistics(cache, "train", config.split_policy)
+        out["pi_e"]["default_definition"] = DEFAULT_PI_E_DEFINITION
+        out["typical_speed"] = estimate_typical_speed(cache, "train", policy=config.split_policy)
+    except (ValueError, KeyError) as err:  # e.g. a cache without train scenes
+        out["error"] = str(err)
+    return out
