@@ -36,7 +36,7 @@ def add_parser(sub) -> None:
     p.add_argument("--ds-epochs", type=positive_int, default=2, help="DriverSensor epochs (default 2)")
     p.add_argument("--gen-epochs", type=positive_int, default=3, help="generator epochs per model and seed (3)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="generator seeds for Table I")
-    p.add_argument("--motion-map", nargs="+", default=["observed", "full"], choices=["observed", "full"],
+    p.add_argument("--motion-map", nargs="+", default=["full", "observed"], choices=["observed", "full"],
                    help="the motion level's map(s) in Table I (the first is every model's; BiVO gets a row per "
                    "further one; default: both, as issue 14 reports them)")
     p.add_argument("--samples", type=positive_int, default=200, help="generator samples per frame when planning")
@@ -208,7 +208,7 @@ def _run(args) -> int:
     from bivo.evaluation.report import format_table as format_plan
     from bivo.evaluation.table2 import evaluate as evaluate_plan
 
-    methods = plan_methods(cache, arts, args.samples, pi_e_definitions=["count", "generator"])
+    methods = plan_methods(cache, arts, args.samples, pi_e_definitions=["generator", "count"])
     plan = evaluate_plan(cache, methods, ev / "plan", split="test")
     seeds_summary = seed_summary(plan)
     write_text_atomic(ev / "plan" / "plan_seeds.json", json.dumps(jsonable(seeds_summary), indent=2))

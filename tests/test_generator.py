@@ -24,10 +24,11 @@ def _batch(b=5, seed=0):
             "cond": torch.rand(b, 1, 80, 80, generator=g)}
 
 
-@pytest.mark.parametrize("likelihood", ["laplace", "gaussian"])
-def test_neg_elbo_is_start_cell_plus_class_plus_motion_nll_plus_the_code_prior(likelihood):
+@pytest.mark.parametrize("likelihood,motion_map", [("laplace", "full"), ("gaussian", "full"), ("laplace", "observed")])
+def test_neg_elbo_is_start_cell_plus_class_plus_motion_nll_plus_the_code_prior(likelihood, motion_map):
     torch.manual_seed(0)
-    m = BiVOGenerator(codes=8, code_dim=4, hidden=32, feat=32, motion_likelihood=likelihood).eval()
+    m = BiVOGenerator(codes=8, code_dim=4, hidden=32, feat=32, motion_likelihood=likelihood,
+                      motion_map=motion_map).eval()
     net = m.net
     with torch.no_grad():  # the start head starts uniform (zeros): give it weights to check
         for conv in (net.start.start_local, *net.start.start_maps):
@@ -49,10 +50,11 @@ def test_neg_elbo_is_start_cell_plus_class_plus_motion_nll_plus_the_code_prior(l
 
     for i in range(len(got)):
         road, cond = b["road"][i:i + 1], b["cond"][i:i + 1]
-        # "where" reads the whole map; "how" only what the ego itself sees (unknown cells as 0.5).
+        # "where" reads the whole map; "how" the whole map too ("full") or only what the ego itself
+        # sees, unknown cells as 0.5 ("observed").
         inp = torch.cat([road, channels(cond)], 1)
         seen = torch.where((cond > 0) & (cond < 1), torch.full_like(cond, 0.5), cond)
-        inp_how = torch.cat([road, channels(seen)], 1)
+        inp_how = inp if motion_map == "full" else torch.cat([road, channels(seen)], 1)
         f1 = torch.relu(net.context.down[0](inp_how))
         f2 = torch.relu(net.context.down[1](f1))
         c, _ = net.context(inp_how)
@@ -152,8 +154,9 @@ def test_the_drivers_evidence_reaches_the_start_and_not_the_motion():
 
 
 def test_bivo_and_the_trajectory_cvae_learn_the_same_motion_from_the_same_seed():
-    """M_ego and M_obs differ only in unknown cells, which reach only the start head: with the same
-    seed and batches, the two models' "how" levels stay bit for bit equal through training."""
+    """With `motion_map="observed"`: M_ego and M_obs differ only in unknown cells, which then reach
+    only the start head; with the same seed and batches, the two models' "how" levels stay bit for
+    bit equal through training."""
     batches = []
     for s in range(4):
         b = _batch(16, seed=s)
@@ -164,7 +167,7 @@ def test_bivo_and_the_trajectory_cvae_learn_the_same_motion_from_the_same_seed()
     models = {}
     for cls, key in ((BiVOGenerator, "cond"), (TrajectoryCVAE, "obs")):
         torch.manual_seed(0)
-        m = cls(codes=8, hidden=32, feat=32)
+        m = cls(codes=8, hidden=32, feat=32, motion_map="observed")  # the option; the default "full" reads M_ego
         opt = torch.optim.Adam(m.parameters(), lr=1e-3)
         for b in batches * 3:
             opt.zero_grad()
@@ -301,7 +304,9 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
     table = res["table"]
     assert set(table) == {"generator", "traj-cvae", "simple-cvae", "generator@full"}
     assert "BiVO (motion map full)" in format_table(res) and "generator@full - generator" in res["gaps"]
-    assert (tmp_path / "ev" / "checkpoints" / "generator-full-seed1.ckpt").is_file()
+    # The default map's checkpoints are untagged, the other map's tagged with it.
+    assert (tmp_path / "ev" / "checkpoints" / "generator-seed1.ckpt").is_file()
+    assert (tmp_path / "ev" / "checkpoints" / "generator-observed-seed1.ckpt").is_file()
     assert set(res["training"]["generator"]["trained_seeds"]) == {0, 1}
     for row in table.values():
         v = np.array(row["test"]["per_seed"])

@@ -119,7 +119,8 @@ def test_pi_e_and_typical_speed_by_hand(fused_cache):
         keep = np.isin(occ["category"], list(cars))
         speeds += list(np.hypot(occ["state"][keep, 3], occ["state"][keep, 4]))
     assert estimate_pi_e(c, "train", "generator") == pytest.approx(with_subject / len(frames))
-    assert estimate_pi_e(c, "train") == estimate_pi_e(c, "train", "count") == pytest.approx(n_subject / len(frames))
+    assert estimate_pi_e(c, "train") == estimate_pi_e(c, "train", "generator")  # the default: the paper's prior
+    assert estimate_pi_e(c, "train", "count") == pytest.approx(n_subject / len(frames))
     assert n_subject > with_subject  # frames hide several vehicles: the count exceeds the probability
     assert estimate_pi_e(c, "train", "any") == pytest.approx(with_any / len(frames))
     st = pi_e_statistics(c, "train")
@@ -577,8 +578,8 @@ def test_evaluate_writes_table_json_csv_and_figures(fused_cache, tmp_path):
     for r in js["table"]:
         assert r["open_loop_all"] >= oracle["open_loop_all"] - TOL
         assert math.isfinite(r["closed_loop_all"])
-    assert js["training_split"]["pi_e"]["count"] == pytest.approx(estimate_pi_e(fused_cache))
-    assert js["training_split"]["pi_e"]["default_definition"] == "count"
+    assert js["training_split"]["pi_e"]["generator"] == pytest.approx(estimate_pi_e(fused_cache))
+    assert js["training_split"]["pi_e"]["default_definition"] == "generator"
     with (out / "plan_results.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [r["method"] for r in rows] == names

@@ -27,7 +27,7 @@ from bivo.models.generator import MOTION_MAPS, BiVOGenerator, SimpleCVAE, Trajec
 #: needs about 3x the epochs to reach the same bound; on a CPU budget 1e-3 converges in a few.
 DEFAULT_LR = 1e-3
 #: The motion level's map by default (`TrajectoryGenerator.motion_map`; docs/models.md).
-DEFAULT_MOTION_MAP = "observed"
+DEFAULT_MOTION_MAP = "full"  # the paper's decoder reads M_ego; chosen by Table I on 300 scenes (docs/models.md)
 #: Bumped when the generator's networks change, so that older saved checkpoints are retrained.
 GENERATOR_FORMAT = 7
 #: Line style of a sample in the figure, by road-user class code (vehicle, cyclist, pedestrian).
@@ -66,9 +66,9 @@ def _training_record(cache: str, seed: int, max_epochs: int, batch_size: int, lr
 
 
 def checkpoint_path(out: str | Path, name: str, seed: int, motion_map: str = DEFAULT_MOTION_MAP) -> Path:
-    """OUT/checkpoints/<model>-seed<S>.ckpt, or <model>-<motion map>-seed<S>.ckpt for the other
-    motion map of BiVO (the map models' motion level; the Simple CVAE has no map)."""
-    tag = "" if motion_map == DEFAULT_MOTION_MAP or name == "simple-cvae" else f"-{motion_map}"
+    """OUT/checkpoints/<model>-seed<S>.ckpt, or generator-<motion map>-seed<S>.ckpt for BiVO's
+    other motion map (the baselines read M_obs, the same under either map, or no map: untagged)."""
+    tag = "" if motion_map == DEFAULT_MOTION_MAP or name != "generator" else f"-{motion_map}"
     return Path(out) / "checkpoints" / f"{name}{tag}-seed{seed}.ckpt"
 
 

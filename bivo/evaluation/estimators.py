@@ -27,7 +27,7 @@ def _cache(cache_or_path: Any) -> Cache:
 
 PI_E_DEFINITIONS = ("count", "generator", "any")
 #: The definition :func:`estimate_pi_e` uses unless told (and ``bivo evaluate plan``).
-DEFAULT_PI_E_DEFINITION = "count"
+DEFAULT_PI_E_DEFINITION = "generator"  # the paper's existence prior; chosen by Table II on 300 scenes (docs/planner.md)
 
 
 def pi_e_statistics(cache_or_path: Any, split: str = "train", policy: str = "official") -> dict[str, Any]:

@@ -200,7 +200,7 @@ class GeneratorNet(nn.Module):
     CELL_CHANNELS = 16 + 32  # the stride-2 and stride-4 feature maps at a start cell
 
     def __init__(self, road_channels: int = 8, use_map: bool = True, codes: int = 64, code_dim: int = 16,
-                 hidden: int = 256, feat: int = 256, grid: GridSpec | None = None, motion_map: str = "observed"):
+                 hidden: int = 256, feat: int = 256, grid: GridSpec | None = None, motion_map: str = "full"):
         super().__init__()
         if motion_map not in MOTION_MAPS:
             raise ValueError(f"motion_map must be one of {', '.join(MOTION_MAPS)}, got {motion_map!r}")
@@ -228,8 +228,8 @@ class GeneratorNet(nn.Module):
 
         The start logits ("where") read the road and the whole map M; c and the feature maps
         ("how": the code prior, the encoder and the decoder) read the road and, with
-        `motion_map="observed"` (default), only the ego's own observation in M
-        (`observed_map`), or with "full" the whole map too.
+        `motion_map="full"` (default, as in the paper), the whole map too, or with "observed"
+        only the ego's own observation in M (`observed_map`).
         """
         if not self.use_map:
             c, maps = self.context(road)
@@ -379,14 +379,15 @@ class TrajectoryGenerator(L.LightningModule):
         motion_likelihood: "laplace" or "gaussian": the family of each step displacement's density.
         lr_schedule: "constant" (the paper's Adam) or "cosine" (annealed to 0 over the fit, per step).
         motion_map: what of the map the "how" level (code prior, encoder, decoder) reads:
-            "observed" (default: the ego's own observation in it, `observed_map`; the drivers'
-            evidence then informs where a hidden agent starts, not how it moves) or "full".
+            "full" (default, as in the paper: M_ego informs how a hidden agent moves too) or
+            "observed" (the ego's own observation in it, `observed_map`; the drivers' evidence
+            then informs only where a hidden agent starts). docs/models.md has the measurement.
     """
 
     def __init__(self, conditioning: str = "fused", codes: int = 64, code_dim: int = 16, hidden: int = 256,
                  feat: int = 256, lr: float = 3e-4, commitment: float = 0.25, road_channels: int = 8,
                  ego_grid: dict[str, float] | None = None, motion_likelihood: str = "laplace",
-                 lr_schedule: str = "constant", motion_map: str = "observed"):
+                 lr_schedule: str = "constant", motion_map: str = "full"):
         super().__init__()
         if conditioning not in ("fused", "obs", "none"):
             raise ValueError(f"conditioning must be fused, obs or none, got {conditioning!r}")
@@ -524,7 +525,7 @@ class BiVOGenerator(TrajectoryGenerator):
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
                  commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "observed"):
+                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "full"):
         super().__init__("fused", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
                          motion_likelihood, lr_schedule, motion_map)
 
@@ -534,7 +535,7 @@ class TrajectoryCVAE(TrajectoryGenerator):
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
                  commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "observed"):
+                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "full"):
         super().__init__("obs", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
                          motion_likelihood, lr_schedule, motion_map)
 
@@ -544,7 +545,7 @@ class SimpleCVAE(TrajectoryGenerator):
 
     def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
                  commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "observed"):
+                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "full"):
         super().__init__("none", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
                          motion_likelihood, lr_schedule, motion_map)
 
