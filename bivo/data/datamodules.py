@@ -74,6 +74,7 @@ from bivo.data.blocks import (
 )
 from bivo.data.cache import Cache, open_cache
 from bivo.data.encoding import Conditioning, conditioning_grid, obs_probability, road_input
+from bivo.data.grid import GridSpec
 from bivo.data.splits import require_rows, split_scenes
 from bivo.data.trajectories import ROAD_USER_CLASSES, class_codes, road_user_categories, road_user_class
 from bivo.errors import BivoError
@@ -490,7 +491,26 @@ class GeneratorDataModule(_BlockDataModule):
         self.categories = categories
         self.frames_per_block = frames_per_block
         self.category_names: list[str] = []
+        self._geometry: tuple[GridSpec, list[str]] | None = None
         self.save_hyperparameters()
+
+    @property
+    def ego_grid(self) -> GridSpec:
+        """The cache's ego grid, which a generator's start cells index (`bivo fit` links the model's
+        `ego_grid` to it); read from the cache's attributes, before `setup` too."""
+        return self._read_geometry()[0]
+
+    @property
+    def road_channels(self) -> list[str]:
+        """The names of the cache's road raster channels (`road`'s C; `bivo fit` links the model's
+        `road_channels` to their number)."""
+        return self._read_geometry()[1]
+
+    def _read_geometry(self) -> tuple[GridSpec, list[str]]:
+        if self._geometry is None:
+            cache = open_cache(self.cache, self.storage_options)
+            self._geometry = (cache.ego_grid, list(cache.attrs["road_channels"]))
+        return self._geometry
 
     def _make_source(self, cache: Cache) -> tuple[BlockSource, np.ndarray]:
         grids = [cache.frames["road"], cache.frames["obs_ogm"]]
