@@ -1,8 +1,12 @@
 """`bivo fit | validate | test`: Lightning's CLI over bivo's models and DataModules.
 
 `bivo fit --model driver-sensor --data.cache cache/X.zarr` is LightningCLI with the short
-model name resolved to its LightningModule and, unless `--data` names another, the
-DataModule that model trains on. Everything else is LightningCLI's own: `--config cfg.yaml`
+model name (`MODELS`) standing for parser defaults: its LightningModule and, unless `--data`
+names another, the DataModule that model trains on (the generators': `GeneratorDataModule`
+with the model's conditioning). The generator's conditioning, ego grid and road channels
+come from the instantiated DataModule, by LightningCLI's `link_arguments`
+(`_BivoCLI.add_arguments_to_parser`), so model and data cannot disagree. Everything else
+is LightningCLI's own: `--config cfg.yaml`
 (configs/ has one per model and scale), `--print_config`, `--trainer.max_epochs 5`,
 `--trainer.accelerator gpu --trainer.devices 4`, `--ckpt_path` for validate/test. Logs and
 checkpoints go to `DIR/version_N/` (checkpoints in its `checkpoints/`), DIR being
@@ -18,6 +22,7 @@ data are set up), a `--ckpt_path` that is no checkpoint.
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import math
 import re
@@ -53,37 +58,28 @@ MODELS: dict[str, tuple[str, str, dict, str]] = {
 CHECKPOINT_DEFAULTS = {"save_last": True, "mode": "min", "save_top_k": 1, "filename": "best-{epoch}-{step}"}
 
 
-def _resolve(argv: list[str]) -> tuple[list[str], str]:
-    """Rewrites `--model SHORT` to the class path and adds the model's DataModule."""
-    out, name, has_data = [], None, False
-    i = 0
-    while i < len(argv):
-        a = argv[i]
-        if a == "--model" and i + 1 < len(argv):
-            key, value = a, argv[i + 1]
-            i += 2
-        elif a.startswith("--model="):
-            key, value = "--model", a.split("=", 1)[1]
-            i += 1
-        else:
-            if a == "--data" or a.startswith("--data="):
-                has_data = True
-            out.append(a)
-            i += 1
-            continue
-        if value in MODELS:
-            name = value
-            value = MODELS[value][0]
-        elif "." not in value:
-            raise BivoError(f"unknown --model {value!r}; available: {', '.join(MODELS)} (or a class path)")
-        out.append(f"{key}={value}")
-    if name and not has_data:
-        # Before any --data.X option: jsonargparse needs the class first; then the
-        # DataModule arguments the model requires (the user's own, later, win).
-        first = next((i for i, a in enumerate(out) if a.startswith("--data.")), len(out))
-        defaults = [f"--data.{k}={v}" for k, v in MODELS[name][2].items()]
-        out[first:first] = [f"--data={MODELS[name][1]}", *defaults]
-    return out, name or "model"
+def _split_model(args: list[str]) -> tuple[str | None, list[str]]:
+    """(the short model name of `--model NAME`, or None, and the arguments LightningCLI parses).
+
+    `--model` with a short name (`MODELS`) is bivo's option: argparse takes it out, and it
+    becomes parser defaults (`_defaults`); the other arguments stay as given, in order. Any
+    other `--model` value (a class path, a JSON object) is LightningCLI's, and `args` go to it
+    whole.
+    """
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False, exit_on_error=False)
+    pre.add_argument("--model")
+    known, rest = pre.parse_known_args(args)
+    if known.model is None or known.model not in MODELS and "." in known.model:
+        return None, args
+    if known.model not in MODELS:
+        raise BivoError(f"unknown --model {known.model!r}; available: {', '.join(MODELS)} (or a class path)")
+    return known.model, rest
+
+
+def _defaults(name: str) -> dict[str, Any]:
+    """The parser defaults that `--model NAME` stands for: the model's class, its DataModule and arguments."""
+    model, data, data_args, _ = MODELS[name]
+    return {"model": {"class_path": model}, "data": {"class_path": data, "init_args": dict(data_args)}}
 
 
 def _logger(name: str) -> dict:
@@ -174,14 +170,23 @@ def _cli_class():
     class _BivoCLI(LightningCLI):
         """LightningCLI with bivo's checks: options before anything is built, one-line errors, the root dir."""
 
-        #: The validation metric of the model named by `--model` (None: a class path or a config file).
-        monitor: str | None = None
+        #: The short name `--model` gave (None: a class path or a config file names the model).
+        model_name: str | None = None
 
         def add_arguments_to_parser(self, parser: Any) -> None:
+            from bivo.models.generator import grid_dict
+
             parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
             parser.set_defaults({f"checkpoint.{k}": v for k, v in CHECKPOINT_DEFAULTS.items()})
-            if self.monitor is not None:
-                parser.set_defaults({"checkpoint.monitor": self.monitor})
+            if self.model_name is not None:
+                parser.set_defaults({**_defaults(self.model_name), "checkpoint.monitor": MODELS[self.model_name][3]})
+            # The generator's arguments that its DataModule gives. A link whose source the DataModule
+            # lacks, or whose target the model lacks (the DriverSensor's), is not applied.
+            parser.link_arguments("data.conditioning", "model.init_args.conditioning", apply_on="instantiate")
+            parser.link_arguments("data.ego_grid", "model.init_args.ego_grid", compute_fn=grid_dict,
+                                  apply_on="instantiate")
+            parser.link_arguments("data.road_channels", "model.init_args.road_channels", compute_fn=len,
+                                  apply_on="instantiate")
 
         def parse_arguments(self, parser: Any, args: Any) -> None:
             super().parse_arguments(parser, args)
@@ -272,21 +277,20 @@ def main(argv: list[str]) -> int:
         return report_error("bivo predict", BivoError(PREDICT_REFUSAL))
     strict = {"exit_on_error": False}  # parse errors are raised, and reported in one line below
     try:
-        rest, name = _resolve(rest)
+        name, rest = _split_model(rest)
         cli = _cli_class()
-        cli.monitor = MODELS[name][3] if name in MODELS else None
+        cli.model_name = name
+        runs = name or "model"
         with quiet_known_warnings():
             cli(
                 model_class=L.LightningModule, datamodule_class=L.LightningDataModule, subclass_mode_model=True,
                 subclass_mode_data=True, args=[sub, *rest],
-                trainer_defaults={"default_root_dir": f"runs/{name}", "logger": _logger(name)},
+                trainer_defaults={"default_root_dir": f"runs/{runs}", "logger": _logger(runs)},
                 save_config_kwargs={"overwrite": True}, parser_kwargs={**strict, sub: strict},
                 seed_everything_default=0,  # Lightning's own default seed, without its warning on every run
             )
     except Exception as err:
-        from argparse import ArgumentError
-
-        if isinstance(err, ArgumentError) or type(err).__name__ == "ArgumentError":
+        if isinstance(err, argparse.ArgumentError) or type(err).__name__ == "ArgumentError":
             err = BivoError(_parse_error_line(err))
         return report_error(f"bivo {sub}", err)
     except KeyboardInterrupt as err:

@@ -140,6 +140,24 @@ def test_print_config_then_config_reruns_the_same_options(cache_path, tmp_path, 
     assert again["model"] == cfg["model"] and again["data"] == cfg["data"] and again["checkpoint"] == cfg["checkpoint"]
 
 
+def test_a_short_model_name_is_taken_out_and_the_rest_kept_in_order():
+    from bivo.cli.train import _defaults, _split_model
+
+    from bivo.errors import BivoError
+
+    args = ["--data.cache", "c.zarr", "--model", "traj-cvae", "--model.hidden", "16", "--model.lr=-1"]
+    assert _split_model(args) == ("traj-cvae", ["--data.cache", "c.zarr", "--model.hidden", "16", "--model.lr=-1"])
+    assert _split_model(["--model=generator"]) == ("generator", [])
+    path = ["--model", "bivo.models.generator.TrajectoryGenerator", "--data.cache", "c.zarr"]
+    assert _split_model(path) == (None, path)  # a class path is LightningCLI's
+    assert _split_model(["--config", "x.yaml"]) == (None, ["--config", "x.yaml"])
+    with pytest.raises(BivoError, match="unknown --model 'cvae'; available: driver-sensor, generator"):
+        _split_model(["--model", "cvae"])
+    assert _defaults("simple-cvae") == {
+        "model": {"class_path": MODELS["simple-cvae"][0]},
+        "data": {"class_path": "bivo.data.datamodules.GeneratorDataModule", "init_args": {"conditioning": "none"}}}
+
+
 def test_predict_is_refused_in_one_line(cache_path, capsys):
     rc = main(["predict", "--model", "driver-sensor", "--data.cache", str(cache_path)])
     err = capsys.readouterr().err
