@@ -19,6 +19,7 @@ import torch
 from bivo.data.datamodules import GeneratorDataModule
 from bivo.evaluation.elbo import DEFAULT_LR, MODELS
 from bivo.models.ensemble import train_ensemble
+from bivo.models.generator import TrajectoryGenerator
 
 
 def main() -> None:
@@ -29,12 +30,12 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=1)
     ap.add_argument("--batch-size", type=int, default=128)
     args = ap.parse_args()
-    cls, cond, label = MODELS[args.model]
+    cond, label = MODELS[args.model]
     alone = []
     for s in args.seeds:
         t = time.perf_counter()
         L.seed_everything(s, workers=True, verbose=False)
-        model = cls(lr=DEFAULT_LR)
+        model = TrajectoryGenerator(cond, lr=DEFAULT_LR)
         trainer = L.Trainer(max_epochs=args.epochs, accelerator="cpu", devices=1, logger=False,
                             enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
                             deterministic=True, num_sanity_val_steps=0, limit_val_batches=0)
@@ -42,7 +43,7 @@ def main() -> None:
                                                           seed=s))
         alone.append(time.perf_counter() - t)
     t = time.perf_counter()
-    _, rec = train_ensemble(cls, args.seeds, args.cache, cond, args.epochs, args.batch_size, progress=False,
+    _, rec = train_ensemble(args.seeds, args.cache, cond, args.epochs, args.batch_size, progress=False,
                             lr=DEFAULT_LR)
     ens = time.perf_counter() - t
     print(f"{label}, {args.epochs} epoch(s) of {rec['steps']} steps, seeds {args.seeds}, "

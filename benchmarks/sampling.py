@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument("--hidden", type=int, nargs="+", default=[256, 128, 64])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    from bivo.models.generator import BiVOGenerator
+    from bivo.models.generator import TrajectoryGenerator
 
     g = torch.Generator().manual_seed(0)
     road = (torch.rand(1, 8, 80, 80, generator=g) < 0.3).float()
@@ -73,7 +73,7 @@ def main() -> None:
     eager = None
     for h in ([] if args.artifact else args.hidden):
         torch.manual_seed(0)
-        e = BiVOGenerator(hidden=h).eval().sampler()
+        e = TrajectoryGenerator("fused", hidden=h).eval().sampler()
         eager = eager or e
         runs.append((f"hidden {h}", _exported(e), e))
     print(f"sampling {args.samples} road users for one frame, CPU, {args.threads} thread(s), median of "

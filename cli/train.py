@@ -40,19 +40,19 @@ PREDICT_REFUSAL = ("bivo predict is not offered: the DriverSensor's predictions 
                    "bivo fuse writes into the cache (fused/ego_ogm); the generators sample through an exported "
                    "artifact (bivo export, bivo.plan.artifacts)")
 
+_GENERATOR = "bivo.models.generator.TrajectoryGenerator"
+_GENERATOR_DATA = "bivo.data.datamodules.GeneratorDataModule"
 # Short name -> (LightningModule, its DataModule, default DataModule arguments, the validation
 # metric the default ModelCheckpoint keeps the lowest of). The DriverSensor's is the Brier
 # score (MSE) of the occupancy it predicts, the probabilities `bivo fuse` fuses; the
-# generators' the -ELBO per trajectory, Table I's quantity.
+# generators' the -ELBO per trajectory, Table I's quantity. The three generators are one
+# class; the DataModule's conditioning (`bivo.models.generator.VARIANTS`) makes each.
 MODELS: dict[str, tuple[str, str, dict, str]] = {
     "driver-sensor": ("bivo.models.driver_sensor.DriverSensor", "bivo.data.datamodules.DriverSensorDataModule", {},
                       "val/mse"),
-    "generator": ("bivo.models.generator.BiVOGenerator", "bivo.data.datamodules.GeneratorDataModule",
-                  {"conditioning": "fused"}, "val/neg_elbo"),
-    "traj-cvae": ("bivo.models.generator.TrajectoryCVAE", "bivo.data.datamodules.GeneratorDataModule",
-                  {"conditioning": "obs"}, "val/neg_elbo"),
-    "simple-cvae": ("bivo.models.generator.SimpleCVAE", "bivo.data.datamodules.GeneratorDataModule",
-                    {"conditioning": "none"}, "val/neg_elbo"),
+    "generator": (_GENERATOR, _GENERATOR_DATA, {"conditioning": "fused"}, "val/neg_elbo"),
+    "traj-cvae": (_GENERATOR, _GENERATOR_DATA, {"conditioning": "obs"}, "val/neg_elbo"),
+    "simple-cvae": (_GENERATOR, _GENERATOR_DATA, {"conditioning": "none"}, "val/neg_elbo"),
 }
 #: The default ModelCheckpoint (`--checkpoint.*`): the best checkpoint is `best-epoch=E-step=S.ckpt`.
 CHECKPOINT_DEFAULTS = {"save_last": True, "mode": "min", "save_top_k": 1, "filename": "best-{epoch}-{step}"}

@@ -14,7 +14,7 @@ trainer:
   log_every_n_steps: 10  # 40 batches per demo epoch: Lightning's 50 would log no training step, and warn
   max_epochs: 3
 model:
-  class_path: bivo.models.generator.BiVOGenerator
+  class_path: bivo.models.generator.TrajectoryGenerator
   init_args:
     lr: 0.001
 data:

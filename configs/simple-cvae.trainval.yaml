@@ -12,7 +12,7 @@ trainer:
   devices: auto
   max_epochs: 5
 model:
-  class_path: bivo.models.generator.SimpleCVAE
+  class_path: bivo.models.generator.TrajectoryGenerator
   init_args:
     lr: 0.0003
 data:

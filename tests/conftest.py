@@ -78,12 +78,12 @@ def generator_artifacts(stand_in_fused_path, tmp_path_factory):
     import lightning as L
 
     from bivo.models.export import export_checkpoint
-    from bivo.models.generator import BiVOGenerator
+    from bivo.models.generator import TrajectoryGenerator
 
     tmp = tmp_path_factory.mktemp("generator-art")
     L.seed_everything(0, verbose=False)
-    model = BiVOGenerator()
-    model.hparams["_class_path"] = "bivo.models.generator.BiVOGenerator"
+    model = TrajectoryGenerator("fused")
+    model.hparams["_class_path"] = "bivo.models.generator.TrajectoryGenerator"
     trainer = L.Trainer(max_steps=0, logger=False, enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False)
     trainer.strategy.connect(model)

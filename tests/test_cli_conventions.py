@@ -158,6 +158,23 @@ def test_a_short_model_name_is_taken_out_and_the_rest_kept_in_order():
         "data": {"class_path": "bivo.data.datamodules.GeneratorDataModule", "init_args": {"conditioning": "none"}}}
 
 
+def test_the_generator_takes_conditioning_grid_and_road_channels_from_its_data(stand_in_fused_path, tmp_path,
+                                                                               monkeypatch, capsys):
+    from bivo.data.datamodules import GeneratorDataModule
+    from bivo.data.grid import GridSpec
+
+    shifted = GridSpec(1.0, -30.0, 50.0, -40.0, 40.0)  # another extent of the same 80 x 80 cells
+    monkeypatch.setattr(GeneratorDataModule, "ego_grid", property(lambda self: shifted))
+    root = tmp_path / "runs"
+    rc = main(["fit", "--model", "traj-cvae", "--data.cache", str(stand_in_fused_path), "--data.conditioning", "none",
+               *SMALL["generator"], *QUICK, "--trainer.default_root_dir", str(root)])
+    out, err = capsys.readouterr()
+    assert rc == 0, err[-3000:]
+    hp = torch.load(_written(out)["last"], map_location="cpu", weights_only=True)["hyper_parameters"]
+    assert hp["conditioning"] == "none" and hp["road_channels"] == 8
+    assert hp["ego_grid"] == {"resolution_m": 1.0, "x_min": -30.0, "x_max": 50.0, "y_min": -40.0, "y_max": 40.0}
+
+
 def test_predict_is_refused_in_one_line(cache_path, capsys):
     rc = main(["predict", "--model", "driver-sensor", "--data.cache", str(cache_path)])
     err = capsys.readouterr().err

@@ -14,7 +14,7 @@ import torch
 
 from bivo.data.grid import ego_grid
 from bivo.data.trajectories import VEHICLE_LIMITS, feasible, sample, starts_occluded
-from bivo.models.generator import BiVOGenerator, SimpleCVAE, TrajectoryCVAE
+from bivo.models.generator import VARIANTS, TrajectoryGenerator
 
 
 def _batch(b=5, seed=0):
@@ -27,7 +27,7 @@ def _batch(b=5, seed=0):
 @pytest.mark.parametrize("likelihood", ["laplace", "gaussian"])
 def test_neg_elbo_is_start_cell_plus_class_plus_motion_nll_plus_the_code_prior(likelihood):
     torch.manual_seed(0)
-    m = BiVOGenerator(codes=8, code_dim=4, hidden=32, feat=32, motion_likelihood=likelihood).eval()
+    m = TrajectoryGenerator("fused", codes=8, code_dim=4, hidden=32, feat=32, motion_likelihood=likelihood).eval()
     net = m.net
     with torch.no_grad():  # the start head starts uniform (zeros): give it weights to check
         for conv in (net.start.start_local, *net.start.start_maps):
@@ -96,7 +96,7 @@ def test_neg_elbo_is_start_cell_plus_class_plus_motion_nll_plus_the_code_prior(l
 
 def test_sampler_draws_start_cells_from_the_start_distribution():
     torch.manual_seed(0)
-    m = TrajectoryCVAE(codes=4, hidden=16, feat=16).eval()
+    m = TrajectoryGenerator("obs", codes=4, hidden=16, feat=16).eval()
     with torch.no_grad():
         for conv in (m.net.start.start_local, *m.net.start.start_maps):
             conv.weight.zero_()
@@ -124,9 +124,9 @@ def test_simple_cvae_ignores_the_map_and_the_others_do_not():
     b = _batch()
     b["cond"] = (b["cond"] > 0.5).float()  # seen cells (0 or 1): the motion reads them too
     b2 = dict(b, cond=(torch.rand_like(b["cond"]) > 0.5).float())
-    s = SimpleCVAE(hidden=32, feat=32).eval()
+    s = TrajectoryGenerator("none", hidden=32, feat=32).eval()
     torch.testing.assert_close(s.neg_elbo(b), s.neg_elbo(b2))
-    t = TrajectoryCVAE(hidden=32, feat=32).eval()
+    t = TrajectoryGenerator("obs", hidden=32, feat=32).eval()
     assert not torch.allclose(t.neg_elbo(b), t.neg_elbo(b2))
 
 
@@ -135,7 +135,7 @@ def test_the_drivers_evidence_reaches_the_start_and_not_the_motion():
     b = _batch()
     b["cond"][:, :, :40] = (b["cond"][:, :, :40] > 0.5).float()  # seen cells: 0 or 1; the rest unknown
     for motion_map in ("observed", "full"):
-        m = BiVOGenerator(hidden=32, feat=32, motion_map=motion_map).eval()
+        m = TrajectoryGenerator("fused", hidden=32, feat=32, motion_map=motion_map).eval()
         with torch.no_grad():
             for conv in (m.net.start.start_local, *m.net.start.start_maps):
                 conv.weight.normal_(0.0, 0.05)
@@ -162,9 +162,9 @@ def test_bivo_and_the_trajectory_cvae_learn_the_same_motion_from_the_same_seed()
         b["obs"] = torch.where(seen, b["cond"], torch.full_like(b["cond"], 0.5))  # M_obs: 0.5 there
         batches.append(b)
     models = {}
-    for cls, key in ((BiVOGenerator, "cond"), (TrajectoryCVAE, "obs")):
+    for conditioning, key in (("fused", "cond"), ("obs", "obs")):
         torch.manual_seed(0)
-        m = cls(codes=8, hidden=32, feat=32)
+        m = TrajectoryGenerator(conditioning, codes=8, hidden=32, feat=32)
         opt = torch.optim.Adam(m.parameters(), lr=1e-3)
         for b in batches * 3:
             opt.zero_grad()
@@ -179,7 +179,7 @@ def test_bivo_and_the_trajectory_cvae_learn_the_same_motion_from_the_same_seed()
 
 def test_training_lowers_the_bound():
     torch.manual_seed(0)
-    m = BiVOGenerator(codes=8, hidden=64, feat=32)
+    m = TrajectoryGenerator("fused", codes=8, hidden=64, feat=32)
     b = _batch(64)
     # Two kinds of agent: each starts in its own cell and drives at its own constant velocity.
     kind = torch.arange(64) % 2
@@ -233,7 +233,7 @@ def test_each_sample_is_held_to_its_own_class_limits():
 
 def test_sample_reports_acceptance_and_probabilities():
     torch.manual_seed(0)
-    m = TrajectoryCVAE(codes=8, hidden=32, feat=32).eval()
+    m = TrajectoryGenerator("obs", codes=8, hidden=32, feat=32).eval()
     b = _batch(2)
     c2f = torch.tensor(ego_grid().cell_to_frame(), dtype=torch.float32)
     all_occ = torch.full((2, 80, 80), 2)
@@ -271,7 +271,7 @@ def test_fit_traj_cvae_then_export_matches(cache_path, tmp_path):
     from bivo.plan.artifacts import load_artifact
 
     art = load_artifact(out)
-    model = TrajectoryCVAE.load_from_checkpoint(str(ck), map_location="cpu").eval()
+    model = TrajectoryGenerator.load_from_checkpoint(str(ck), map_location="cpu").eval()
     b = _batch(3)
     u = torch.rand(3, 50, 4, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
@@ -279,6 +279,41 @@ def test_fit_traj_cvae_then_export_matches(cache_path, tmp_path):
     got = art(b["road"], b["cond"], u)
     for w, g_ in zip(want, got):
         torch.testing.assert_close(g_, w, atol=1e-5, rtol=1e-5)
+    # One class; the conditioning, ego grid and road channels came from the DataModule (LightningCLI's links).
+    from bivo.data.cache import open_cache
+    from bivo.models.generator import grid_dict
+
+    hp = torch.load(ck, map_location="cpu", weights_only=True)["hyper_parameters"]
+    c = open_cache(cache_path)
+    assert hp["_class_path"] == "bivo.models.generator.TrajectoryGenerator" and hp["conditioning"] == "obs"
+    assert hp["ego_grid"] == grid_dict(c.ego_grid) and hp["road_channels"] == len(c.attrs["road_channels"])
+
+    # A checkpoint of the former classes (TrajectoryCVAE, ...: no conditioning recorded) still exports, as its kind.
+    ckpt = torch.load(ck, map_location="cpu", weights_only=True)
+    for former, kind in (("TrajectoryCVAE", "traj-cvae"), ("BiVOGenerator", "generator")):
+        old_hp = {k: v for k, v in ckpt["hyper_parameters"].items() if k != "conditioning"}
+        old = tmp_path / f"{former}.ckpt"
+        torch.save({**ckpt, "hyper_parameters": {**old_hp, "_class_path": f"bivo.models.generator.{former}"}}, old)
+        r = _bivo("export", "--checkpoint", str(old), "--out", str(tmp_path / former), "--cache", str(cache_path))
+        assert r.returncode == 0, r.stderr
+        meta = json.loads((tmp_path / former / "model.json").read_text())
+        assert meta["kind"] == kind and meta["conditioning"] == VARIANTS[kind]
+    got = load_artifact(tmp_path / "TrajectoryCVAE")(b["road"], b["cond"], u)
+    for w, g_ in zip(want, got):
+        torch.testing.assert_close(g_, w, atol=1e-5, rtol=1e-5)
+
+
+def test_a_datamodule_of_another_conditioning_is_refused(cache_path):
+    import lightning as L
+
+    from bivo.data.datamodules import GeneratorDataModule
+    from bivo.errors import BivoError
+
+    trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False)
+    with pytest.raises(BivoError, match="conditioning 'obs' differs from the model's 'fused'"):
+        trainer.fit(TrajectoryGenerator("fused", hidden=16, feat=16),
+                    datamodule=GeneratorDataModule(str(cache_path), conditioning="obs"))
 
 
 def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
@@ -327,7 +362,7 @@ def test_evaluate_elbo_writes_table_i(cache_path, tmp_path):
     # The "where" column, independently: -log softmax(start logits)[start cell] over the split.
     from bivo.data.datamodules import GeneratorDataModule
 
-    m = TrajectoryCVAE.load_from_checkpoint(str(tmp_path / "ev" / "checkpoints" / "traj-cvae-seed0.ckpt")).eval()
+    m = TrajectoryGenerator.load_from_checkpoint(str(tmp_path / "ev" / "checkpoints" / "traj-cvae-seed0.ckpt")).eval()
     dm = GeneratorDataModule(str(work), batch_size=256, conditioning="obs", seed=0)
     dm.setup("fit")
     nll = []
@@ -370,7 +405,7 @@ def test_cosine_lr_schedule_follows_the_formula_per_step():
             self.lrs.append(trainer.optimizers[0].param_groups[0]["lr"])
 
     batches = [_batch(4, seed=s) for s in range(3)]
-    m = SimpleCVAE(codes=4, hidden=16, feat=16, lr=1e-3, lr_schedule="cosine")
+    m = TrajectoryGenerator("none", codes=4, hidden=16, feat=16, lr=1e-3, lr_schedule="cosine")
     rec = LRs()
     trainer = L.Trainer(max_epochs=2, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, callbacks=[rec])
@@ -380,17 +415,17 @@ def test_cosine_lr_schedule_follows_the_formula_per_step():
     np.testing.assert_allclose(rec.lrs, want, rtol=1e-6)
     assert rec.lrs[0] == 1e-3 and rec.lrs[-1] < 0.1e-3
     with pytest.raises(ValueError, match="lr_schedule"):
-        SimpleCVAE(lr_schedule="step")
+        TrajectoryGenerator("none", lr_schedule="step")
 
 
-def _train_alone(cls, seed, cache, cond, epochs, batch_size=32, **kw):
+def _train_alone(seed, cache, cond, epochs, batch_size=32, **kw):
     """What a training of one seed alone gives: Lightning's Trainer.fit, as `bivo fit` trains."""
     import lightning as L
 
     from bivo.data.datamodules import GeneratorDataModule
 
     L.seed_everything(seed, workers=True, verbose=False)
-    model = cls(**kw)
+    model = TrajectoryGenerator(cond, **kw)
     trainer = L.Trainer(max_epochs=epochs, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, deterministic=True,
                         num_sanity_val_steps=0, limit_val_batches=0)
@@ -411,16 +446,16 @@ def test_an_ensemble_member_equals_its_seed_trained_alone(cache_path):
     from bivo.models.ensemble import train_ensemble
 
     kw = dict(codes=8, code_dim=4, hidden=32, feat=32, lr=1e-3)
-    members, rec = train_ensemble(TrajectoryCVAE, [0, 1], str(cache_path), "obs", max_epochs=1, batch_size=64,
+    members, rec = train_ensemble([0, 1], str(cache_path), "obs", max_epochs=1, batch_size=64,
                                   progress=False, **kw)
     assert rec["steps"] > 4 and len(members) == 2
     for seed, member in zip((0, 1), members):
-        alone = _train_alone(TrajectoryCVAE, seed, cache_path, "obs", 1, batch_size=64, **kw).eval()
+        alone = _train_alone(seed, cache_path, "obs", 1, batch_size=64, **kw).eval()
         got, want = member.state_dict(), alone.state_dict()
         assert set(got) == set(want) and all(torch.equal(got[n], want[n]) for n in want)
     # The two members are different trainings (seeds: weights and batch order).
     assert not torch.allclose(members[0].net.decoder.local.weight, members[1].net.decoder.local.weight)
-    vec, _ = train_ensemble(TrajectoryCVAE, [0, 1], str(cache_path), "obs", max_epochs=1, batch_size=64,
+    vec, _ = train_ensemble([0, 1], str(cache_path), "obs", max_epochs=1, batch_size=64,
                             progress=False, vectorize=True, **kw)
     dm = GeneratorDataModule(str(cache_path), batch_size=256, conditioning="obs")
     dm.setup("fit")
@@ -452,7 +487,7 @@ def test_evaluate_elbo_workers_train_in_processes_as_one_thread_would(cache_path
         torch.set_num_threads(threads)
     assert info["trained_seeds"] == [1]
     for seed, model in zip((1,), solo):
-        par = TrajectoryCVAE.load_from_checkpoint(
+        par = TrajectoryGenerator.load_from_checkpoint(
             str(tmp_path / "par" / "checkpoints" / f"traj-cvae-seed{seed}.ckpt"), map_location="cpu")
         for (k, a), b in zip(model.state_dict().items(), par.state_dict().values()):
             assert torch.equal(a, b), (seed, k)

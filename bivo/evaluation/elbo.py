@@ -21,7 +21,7 @@ from bivo.errors import BivoError
 from bivo.evaluation.intervals import format_interval, paired_interval, scene_means
 from bivo.models.checkpoints import load_module, read_checkpoint
 from bivo.models.ensemble import save_checkpoint, train_ensemble
-from bivo.models.generator import MOTION_MAPS, BiVOGenerator, SimpleCVAE, TrajectoryCVAE, TrajectoryGenerator
+from bivo.models.generator import MOTION_MAPS, VARIANTS, TrajectoryGenerator
 
 #: Adam learning rate of Table I's trainings. The paper's 3e-4 (the LightningModules' default)
 #: needs about 3x the epochs to reach the same bound; on a CPU budget 1e-3 converges in a few.
@@ -33,11 +33,13 @@ GENERATOR_FORMAT = 7
 #: Line style of a sample in the figure, by road-user class code (vehicle, cyclist, pedestrian).
 CLASS_STYLE = ("-", "--", ":")
 
-MODELS: dict[str, tuple[type[TrajectoryGenerator], str, str]] = {
-    "generator": (BiVOGenerator, "fused", "BiVO"),
-    "traj-cvae": (TrajectoryCVAE, "obs", "Trajectory CVAE"),
-    "simple-cvae": (SimpleCVAE, "none", "Simple CVAE"),
+#: Table I's models, by `bivo fit --model` name: (the generator's conditioning, the printed name).
+MODELS: dict[str, tuple[str, str]] = {
+    name: (VARIANTS[name], label)
+    for name, label in (("generator", "BiVO"), ("traj-cvae", "Trajectory CVAE"), ("simple-cvae", "Simple CVAE"))
 }
+#: The class path saved checkpoints record (as LightningCLI records it), so that `bivo export` knows the class.
+CLASS_PATH = f"{TrajectoryGenerator.__module__}.{TrajectoryGenerator.__qualname__}"
 
 
 def _per_sample(model: TrajectoryGenerator, loader: Iterable[dict[str, Any]]) -> dict[str, np.ndarray]:
@@ -72,7 +74,7 @@ def checkpoint_path(out: str | Path, name: str, seed: int, motion_map: str = DEF
     return Path(out) / "checkpoints" / f"{name}{tag}-seed{seed}.ckpt"
 
 
-def _load_saved(ckpt: Path, record: dict, cls: type[TrajectoryGenerator]) -> TrajectoryGenerator | None:
+def _load_saved(ckpt: Path, record: dict, conditioning: str) -> TrajectoryGenerator | None:
     if not ckpt.is_file():
         return None
     try:
@@ -80,9 +82,9 @@ def _load_saved(ckpt: Path, record: dict, cls: type[TrajectoryGenerator]) -> Tra
     except BivoError as err:  # e.g. truncated by a killed run: trained again, and replaced
         print(f"bivo evaluate elbo: note: {err}; training it again", file=sys.stderr)
         return None
-    if saved.get("_trained_with") != record:
+    if saved.get("_trained_with") != record or saved.get("conditioning") != conditioning:
         return None
-    return load_module(cls, ckpt, "saved checkpoint")
+    return load_module(TrajectoryGenerator, ckpt, "saved checkpoint")
 
 
 def train_or_load(name: str, cache: str, seeds: tuple[int, ...], out: Path, max_epochs: int, batch_size: int,
@@ -92,23 +94,23 @@ def train_or_load(name: str, cache: str, seeds: tuple[int, ...], out: Path, max_
     the same settings on the same cache (and fused map), the others trained together as one
     ensemble (`bivo.models.ensemble`) and saved there. Returns them in `seeds` order and a
     record of the training (seeds trained, wall time)."""
-    cls, cond, _ = MODELS[name]
+    cond = MODELS[name][0]
     models: dict[int, TrajectoryGenerator] = {}
     for seed in seeds:
         record = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule, motion_map)
-        if (m := _load_saved(checkpoint_path(out, name, seed, motion_map), record, cls)) is not None:
+        if (m := _load_saved(checkpoint_path(out, name, seed, motion_map), record, cond)) is not None:
             models[seed] = m
     missing = [s for s in seeds if s not in models]
     info: dict = {"trained_seeds": missing, "loaded_seeds": [s for s in seeds if s in models], "wall_s": 0.0}
     if missing:
-        trained, rec = train_ensemble(cls, missing, cache, cond, max_epochs, batch_size, progress,
+        trained, rec = train_ensemble(missing, cache, cond, max_epochs, batch_size, progress,
                                       log_dir=out / "runs" / checkpoint_path(out, name, 0, motion_map).stem[:-6],
                                       lr=lr, lr_schedule=lr_schedule, motion_map=motion_map)
         info.update(wall_s=rec["wall_s"], steps=rec["steps"], history=rec["history"])
         dm = GeneratorDataModule(cache, batch_size=batch_size, conditioning=cond)
         for seed, model in zip(missing, trained):
             # Record the class as LightningCLI does, so that `bivo export` knows which model it is.
-            model.hparams["_class_path"] = f"{cls.__module__}.{cls.__qualname__}"
+            model.hparams["_class_path"] = CLASS_PATH
             model.hparams["_trained_with"] = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule,
                                                               motion_map)
             save_checkpoint(model, checkpoint_path(out, name, seed, motion_map), max_epochs, rec["steps"],
@@ -143,10 +145,9 @@ def pretrain(rows: list[tuple[str, str, str]], cache: str, seeds: tuple[int, ...
 
     jobs = []
     for key, name, mm in rows:
-        cls = MODELS[name][0]
         for seed in seeds:
             record = _training_record(cache, seed, max_epochs, batch_size, lr, lr_schedule, mm)
-            if _load_saved(checkpoint_path(out, name, seed, mm), record, cls) is None:
+            if _load_saved(checkpoint_path(out, name, seed, mm), record, MODELS[name][0]) is None:
                 jobs.append((key, name, seed, mm))
     done: dict[str, dict] = {}
     if not jobs:
@@ -182,7 +183,7 @@ def table_rows(models: tuple[str, ...], motion_maps: tuple[str, ...]) -> list[tu
 def row_label(key: str, motion_maps: tuple[str, ...] = (DEFAULT_MOTION_MAP,)) -> str:
     """The printed name of a Table I row key: 'BiVO', 'BiVO (motion map full)', ..."""
     name, _, mm = key.partition("@")
-    label = MODELS[name][2]
+    label = MODELS[name][1]
     if name == "generator" and len(motion_maps) > 1:
         label += f" (motion map {mm or motion_maps[0]})"
     return label
@@ -228,7 +229,7 @@ def evaluate_elbo(cache: str | Path, out_dir: str | Path, seeds: tuple[int, ...]
             training[key]["trained_seeds"] = sorted(parallel[key]["trained_seeds"])
             training[key]["loaded_seeds"] = [sd for sd in seeds if sd not in parallel[key]["trained_seeds"]]
             training[key]["wall_s"] = parallel[key]["wall_s"]
-        dm = GeneratorDataModule(str(cache), batch_size=256, conditioning=MODELS[name][1])
+        dm = GeneratorDataModule(str(cache), batch_size=256, conditioning=MODELS[name][0])
         dm.setup("fit")
         per[key] = {"train": [], "test": [], "test_start": [], "test_class": []}
         test_items[key] = []
@@ -383,7 +384,7 @@ def _figure(path: Path, c: Cache, cache: str, models: dict[str, TrajectoryGenera
             ax.plot(0, 0, marker=">", color="tab:purple", ms=10)
             ax.set_xlim(g.x_min, g.x_max)
             ax.set_ylim(g.y_min, g.y_max)
-            ax.set_title(f"{MODELS[name][2]} — frame {int(f)} (accepted {rate:.0%})", fontsize=9)
+            ax.set_title(f"{MODELS[name][1]} — frame {int(f)} (accepted {rate:.0%})", fontsize=9)
             ax.plot([g.x_min + 5, g.x_min + 15], [g.y_min + 4] * 2, "k-", lw=3)
             ax.text(g.x_min + 10, g.y_min + 5.5, "10 m", ha="center", fontsize=8)
     axes[0][0].plot([], [], "k-", label="hidden agents (truth)")

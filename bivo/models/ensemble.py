@@ -1,7 +1,8 @@
 """Training the seeds of one generator together, as one batched ensemble in one process.
 
-`train_ensemble` makes one model per seed (torch seeded with it first, so each starts from
-the weights a training of that seed alone starts from), stacks their parameters
+`train_ensemble` makes one `TrajectoryGenerator` per seed, with the DataModule's conditioning,
+ego grid and road channels as `bivo fit` links them (torch seeded with the seed first, so each
+starts from the weights a training of that seed alone starts from), stacks their parameters
 (`torch.func.stack_module_state`) and trains them as one: every step takes each seed's own
 next batch (one `GeneratorDataModule` per seed, shuffled by its seed), evaluates every
 member's loss (one after the other on its slice of the stacked parameters, or all at once
@@ -32,10 +33,8 @@ from torch import Tensor, nn
 from torch.func import functional_call, stack_module_state, vmap
 from tqdm.auto import tqdm
 
-from bivo.data.cache import open_cache
 from bivo.data.datamodules import GeneratorDataModule
 from bivo.data.paths import atomic_file
-from bivo.errors import BivoError
 from bivo.models.generator import TrajectoryGenerator, grid_dict, restart_dead_codes
 
 #: What a step reads of a batch (stacked over members) and what it reports per member.
@@ -55,17 +54,11 @@ class _Losses(nn.Module):
         return {k: out[k] for k in (*LOGGED, "k", "z_e")}
 
 
-def _check_grid(model: TrajectoryGenerator, cache: str) -> None:
-    """The cache's ego grid must be the model's (what `TrajectoryGenerator.setup` checks under a Trainer)."""
-    g = grid_dict(open_cache(cache).ego_grid)
-    if g != model.hparams["ego_grid"]:
-        raise BivoError(f"{cache}: ego grid {g} differs from the model's {model.hparams['ego_grid']}")
-
-
-def train_ensemble(cls: type[TrajectoryGenerator], seeds: Sequence[int], cache: str, conditioning: str,
-                   max_epochs: int, batch_size: int = 128, progress: bool = True, log_dir: Path | None = None,
-                   vectorize: bool = False, **model_kwargs: Any) -> tuple[list[TrajectoryGenerator], dict[str, Any]]:
-    """Trains one `cls(**model_kwargs)` per seed, all in one ensemble (module docstring).
+def train_ensemble(seeds: Sequence[int], cache: str, conditioning: str, max_epochs: int, batch_size: int = 128,
+                   progress: bool = True, log_dir: Path | None = None, vectorize: bool = False,
+                   **model_kwargs: Any) -> tuple[list[TrajectoryGenerator], dict[str, Any]]:
+    """Trains one `TrajectoryGenerator(conditioning, **model_kwargs)` per seed, all in one
+    ensemble (module docstring); the ego grid and road channels are the cache's.
 
     `vectorize=True` evaluates the members at once with `torch.func.vmap` (batched matrix
     products, grouped convolutions); `False` (default) evaluates them one after the other on
@@ -79,19 +72,21 @@ def train_ensemble(cls: type[TrajectoryGenerator], seeds: Sequence[int], cache: 
     """
     if not seeds:
         raise ValueError("train_ensemble needs at least one seed")
+    dms = [GeneratorDataModule(cache, batch_size=batch_size, conditioning=conditioning, seed=s) for s in seeds]
+    # What LightningCLI's links give a `bivo fit` of the same DataModule (cli/train.py).
+    kwargs = {"conditioning": conditioning, "ego_grid": grid_dict(dms[0].ego_grid),
+              "road_channels": len(dms[0].road_channels), **model_kwargs}
     members = []
     for s in seeds:
         L.seed_everything(s, workers=True, verbose=False)  # what a training of this seed alone starts with
-        members.append(cls(**model_kwargs))
-    _check_grid(members[0], cache)
-    dms = [GeneratorDataModule(cache, batch_size=batch_size, conditioning=conditioning, seed=s) for s in seeds]
+        members.append(TrajectoryGenerator(**kwargs))
     loaders = [dm.loader("train") for dm in dms]
     steps_per_epoch = len(loaders[0])
     if any(len(ld) != steps_per_epoch for ld in loaders):
         raise RuntimeError("the seeds' training loaders disagree on the number of batches")
     wrappers = [_Losses(m).train() for m in members]
     params, buffers = stack_module_state(wrappers)
-    base = _Losses(cls(**model_kwargs)).to("meta")  # the structure functional_call runs on
+    base = _Losses(TrajectoryGenerator(**kwargs)).to("meta")  # the structure functional_call runs on
 
     def member_loss(p: dict[str, Tensor], b: dict[str, Tensor], batch: dict[str, Tensor]) -> dict[str, Tensor]:
         return functional_call(base, (p, b), (batch,))
@@ -108,7 +103,7 @@ def train_ensemble(cls: type[TrajectoryGenerator], seeds: Sequence[int], cache: 
     history: list[dict[str, list[float]]] = [{k: [] for k in LOGGED} for _ in seeds]
     t0 = time.perf_counter()
     bar = tqdm(total=max_epochs * steps_per_epoch, disable=not progress, unit="step",
-               desc=f"{cls.__name__} seeds {list(seeds)}")
+               desc=f"generator ({conditioning}) seeds {list(seeds)}")
     for epoch in range(max_epochs):
         sums = torch.zeros(len(seeds), len(LOGGED), dtype=torch.float64)
         n = 0

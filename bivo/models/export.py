@@ -22,8 +22,14 @@ Which model a checkpoint holds is found, in this order, from:
 1. `hyper_parameters["_class_path"]`, which LightningCLI (so `bivo fit`) writes;
 2. the `config.yaml` LightningCLI saves in the run folder (`model.class_path`), next to
    `checkpoints/` (or next to the checkpoint file);
-3. otherwise every registered kind is tried with a strict state-dict load (a plain
+3. otherwise every registered class is tried with a strict state-dict load (a plain
    `Trainer.save_checkpoint` records no class); exactly one must fit.
+
+Kinds that share a class (the generator's three, `TrajectoryGenerator`) are told apart by the
+loaded model's hyperparameters (`ModelKind.hparams`: its conditioning). A checkpoint naming
+one of the generator's former classes (`FORMER_CLASSES`: BiVOGenerator, TrajectoryCVAE,
+SimpleCVAE, before they became one class) loads as `TrajectoryGenerator` with the
+conditioning that class meant.
 
 Only classes in the registry are ever imported: a class path from a checkpoint is looked up
 there, not imported, so a checkpoint cannot make export run arbitrary code that way.
@@ -51,11 +57,12 @@ Write a `prepare` function and register it, here, next to `_prepare_driver_senso
             meta={"num_samples": ..., "class_limits": {...}},  # merged into model.json
         )
 
-    register(ModelKind("generator", "bivo.models.generator.BiVOGenerator", _prepare_generator))  # (as below)
+    register(ModelKind("generator", GENERATOR, _prepare_generator, {"conditioning": "fused"}))  # (as below)
 
-One entry per LightningModule class (the name is the `bivo fit --model` short name); several
-classes may share a `prepare`. `prepare` gets the LightningModule in eval mode on the CPU and
-the cache attributes (or None). The module's forward must take only tensors and return a
+One entry per LightningModule class, or per value of the hyperparameters that tell kinds of one
+class apart (the name is the `bivo fit --model` short name); several kinds may share a
+`prepare`. `prepare` gets the LightningModule in eval mode on the CPU and the cache
+attributes (or None). The module's forward must take only tensors and return a
 tensor or a tuple of them. It is traced once: Python branches on hyperparameters are frozen
 (the checkpoint's choice is what is exported), branches on tensor values fail to export (use
 `torch.where`, argmax and indexing, which trace fine), and the module runs as in eval mode
@@ -123,11 +130,16 @@ class ExportSpec:
 
 @dataclass(frozen=True)
 class ModelKind:
-    """A registry entry: short name (as in `bivo fit --model`), LightningModule class path, prepare."""
+    """A registry entry: short name (as in `bivo fit --model`), LightningModule class path, prepare,
+    and the hyperparameter values that tell it from other kinds of the same class (none: the only one)."""
 
     name: str
     class_path: str
     prepare: Callable[[L.LightningModule, Mapping[str, Any] | None], ExportSpec]
+    hparams: Mapping[str, Any] = field(default_factory=dict)
+
+    def matches(self, model: L.LightningModule) -> bool:
+        return all(model.hparams.get(k) == v for k, v in self.hparams.items())
 
     def load_class(self) -> type[L.LightningModule]:
         module, _, name = self.class_path.rpartition(".")
@@ -155,10 +167,23 @@ KINDS: dict[str, ModelKind] = {}
 
 
 def register(kind: ModelKind) -> None:
-    """Adds a model kind to the registry (names and class paths are unique)."""
-    if kind.name in KINDS or any(k.class_path == kind.class_path for k in KINDS.values()):
+    """Adds a model kind to the registry (names, and class paths with their `hparams`, are unique)."""
+    if kind.name in KINDS or any(k.class_path == kind.class_path and (not k.hparams or not kind.hparams
+                                                                      or k.hparams == kind.hparams)
+                                 for k in KINDS.values()):
         raise ValueError(f"model kind {kind.name!r} ({kind.class_path}) is already registered")
     KINDS[kind.name] = kind
+
+
+GENERATOR = "bivo.models.generator.TrajectoryGenerator"
+#: The generator's classes before they became one (`TrajectoryGenerator`, configured by its
+#: conditioning): a checkpoint or run config naming one loads as it, with that conditioning
+#: (their `bivo fit` checkpoints do not record it).
+FORMER_CLASSES: dict[str, tuple[str, dict[str, Any]]] = {
+    "bivo.models.generator.BiVOGenerator": (GENERATOR, {"conditioning": "fused"}),
+    "bivo.models.generator.TrajectoryCVAE": (GENERATOR, {"conditioning": "obs"}),
+    "bivo.models.generator.SimpleCVAE": (GENERATOR, {"conditioning": "none"}),
+}
 
 
 # -- the kinds ------------------------------------------------------------------------------
@@ -221,10 +246,18 @@ def _cli_config_class(path: Path) -> str | None:
     return None
 
 
-def _load_model(path: Path, kind: ModelKind, strict: bool = True) -> L.LightningModule:
+def _load_model(path: Path, kind: ModelKind, overrides: Mapping[str, Any] | None = None) -> L.LightningModule:
+    """`kind`'s class loaded from `path` (strictly, on the CPU, in eval mode); `overrides` replace
+    hyperparameters of the checkpoint (a former class's conditioning and class path)."""
     cls = kind.load_class()
-    model = cls.load_from_checkpoint(str(path), map_location="cpu", strict=strict, weights_only=True)
+    model = cls.load_from_checkpoint(str(path), map_location="cpu", strict=True, weights_only=True,
+                                     **(overrides or {}))
     return model.eval()
+
+
+def _kind_of(model: L.LightningModule, class_path: str) -> ModelKind | None:
+    """The registered kind of a loaded model of class `class_path` (by its hyperparameters)."""
+    return next((k for k in KINDS.values() if k.class_path == class_path and k.matches(model)), None)
 
 
 def _find_model(path: Path, ckpt: Mapping[str, Any]) -> tuple[ModelKind, L.LightningModule, str]:
@@ -234,27 +267,45 @@ def _find_model(path: Path, ckpt: Mapping[str, Any]) -> tuple[ModelKind, L.Light
     if not isinstance(class_path, str):
         class_path, found = _cli_config_class(path), "config.yaml"
     if class_path is not None:
+        overrides: dict[str, Any] = {}
+        if class_path in FORMER_CLASSES:
+            current, overrides = FORMER_CLASSES[class_path]
+            overrides = {"_class_path": current, **overrides}  # for Lightning's check of a recorded class
+            class_path = current
         kind = next((k for k in KINDS.values() if k.class_path == class_path), None)
         if kind is None:
             raise BivoError(f"--checkpoint {path} holds a {class_path} ({found}), which bivo cannot export; "
-                            f"exportable: {', '.join(k.class_path for k in KINDS.values())}")
+                            f"exportable: {', '.join(dict.fromkeys(k.class_path for k in KINDS.values()))}")
         try:
-            return kind, _load_model(path, kind), found
+            model = _load_model(path, kind, overrides)
         except (KeyError, RuntimeError, TypeError, ValueError) as err:
             raise BivoError(f"--checkpoint {path} does not load as a {class_path} ({type(err).__name__}: "
                             f"{str(err).splitlines()[0] if str(err) else ''})") from None
-    # No class recorded: the kind whose class loads the state dict strictly is the one.
+        return _known_kind(path, model, class_path), model, found
+    # No class recorded: the class that loads the state dict strictly is the one.
     fits = []
-    for kind in KINDS.values():
+    for class_path in dict.fromkeys(k.class_path for k in KINDS.values()):
+        kind = next(k for k in KINDS.values() if k.class_path == class_path)
         try:
-            fits.append((kind, _load_model(path, kind)))
+            fits.append((class_path, _load_model(path, kind)))
         except (KeyError, RuntimeError, TypeError, ValueError):
             continue
     if len(fits) != 1:
-        what = "none" if not fits else "several (" + ", ".join(k.name for k, _ in fits) + ")"
-        raise BivoError(f"--checkpoint {path} records no model class and {what} of the exportable kinds "
-                        f"({', '.join(KINDS)}) fit its weights")
-    return fits[0][0], fits[0][1], "state_dict"
+        what = "none" if not fits else "several (" + ", ".join(c for c, _ in fits) + ")"
+        raise BivoError(f"--checkpoint {path} records no model class and {what} of the exportable kinds' "
+                        f"classes ({', '.join(KINDS)}) fit its weights")
+    class_path, model = fits[0]
+    return _known_kind(path, model, class_path), model, "state_dict"
+
+
+def _known_kind(path: Path, model: L.LightningModule, class_path: str) -> ModelKind:
+    kind = _kind_of(model, class_path)
+    if kind is None:
+        told = {k for kd in KINDS.values() if kd.class_path == class_path for k in kd.hparams}
+        raise BivoError(f"--checkpoint {path} holds a {class_path} with "
+                        f"{', '.join(f'{k}={model.hparams.get(k)!r}' for k in sorted(told))}, which no exportable "
+                        f"kind has")
+    return kind
 
 
 def _resolve_cache(cache: str | Path | None, ckpt: Mapping[str, Any]) -> tuple[dict[str, Any] | None, dict | None]:
@@ -489,6 +540,8 @@ def _prepare_generator(model: L.LightningModule, cache: Mapping[str, Any] | None
     )
 
 
-register(ModelKind("generator", "bivo.models.generator.BiVOGenerator", _prepare_generator))
-register(ModelKind("traj-cvae", "bivo.models.generator.TrajectoryCVAE", _prepare_generator))
-register(ModelKind("simple-cvae", "bivo.models.generator.SimpleCVAE", _prepare_generator))
+# The names and conditionings of `bivo.models.generator.VARIANTS` (not imported here: export
+# imports a model's module only when a checkpoint needs it).
+register(ModelKind("generator", GENERATOR, _prepare_generator, {"conditioning": "fused"}))
+register(ModelKind("traj-cvae", GENERATOR, _prepare_generator, {"conditioning": "obs"}))
+register(ModelKind("simple-cvae", GENERATOR, _prepare_generator, {"conditioning": "none"}))

@@ -3,11 +3,13 @@
 A sample is a road user's class y (vehicle, cyclist or pedestrian: `ROAD_USER_CLASSES`) and
 its trajectory x: the position at t (where in occluded space it is) followed by its 10 future
 positions (5 s at 0.5 s), in the ego frame at t, metres: [11, 2]. The context is
-the road raster R (8 channels) and, depending on the model, one occupancy map M:
+the road raster R (8 channels) and, depending on the model, one occupancy map M. The three
+models of the paper are one class, `TrajectoryGenerator`, configured by its `conditioning`
+(`VARIANTS` names them as `bivo fit --model` does):
 
-- `generator` (BiVO): M = M_ego, the fused DriverSensor map (`fused/ego_ogm`);
-- `traj-cvae` (Trajectory CVAE): M = M_obs, the observed map with {0, 1, 0.5} codes;
-- `simple-cvae` (Simple CVAE): no occupancy input at all (R only).
+- `generator` (BiVO, conditioning "fused"): M = M_ego, the fused DriverSensor map (`fused/ego_ogm`);
+- `traj-cvae` (Trajectory CVAE, "obs"): M = M_obs, the observed map with {0, 1, 0.5} codes;
+- `simple-cvae` (Simple CVAE, "none"): no occupancy input at all (R only).
 
 The map enters as four channels computed from M alone (`map_channels`): M, "unknown" =
 [0 < M < 1] (the cells the ego does not see; in M_ego those are exactly the cells fusion
@@ -62,10 +64,15 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from bivo.data.encoding import CONDITIONINGS
 from bivo.data.grid import GridSpec
 from bivo.data.grid import ego_grid as default_ego_grid
 from bivo.data.trajectories import ROAD_USER_CLASSES, Samples, sample
+from bivo.errors import BivoError
 
+#: The paper's three models by their `bivo fit --model` name (and `bivo export` kind): the
+#: conditioning of the `TrajectoryGenerator` each is.
+VARIANTS: dict[str, str] = {"generator": "fused", "traj-cvae": "obs", "simple-cvae": "none"}
 TRAJ_STEPS = 11
 POS_SCALE = 20.0  # metres: network inputs are positions / POS_SCALE
 # Scale (Laplace b or Gaussian sigma) of a step's displacement, metres. The floor is about the
@@ -361,21 +368,24 @@ def restart_dead_codes(codebook: Tensor, k: Tensor, z_e: Tensor, rng: torch.Gene
 def codes_used(k: Tensor) -> Tensor:
     """How many distinct codebook entries the codes k chose (a float tensor, for logging)."""
     return torch.tensor(float(torch.unique(k).numel()))
+
+
 LR_SCHEDULES = ("constant", "cosine")
 
 
 class TrajectoryGenerator(L.LightningModule):
-    """The trajectory VQ-VAE; `conditioning` says which occupancy map it sees.
+    """The trajectory VQ-VAE; `conditioning` says which occupancy map it sees (BiVO or a baseline).
 
     Args:
-        conditioning: "fused" (BiVO, M_ego), "obs" (Trajectory CVAE, M_obs) or "none" (Simple CVAE).
+        conditioning: "fused" (BiVO, M_ego), "obs" (Trajectory CVAE, M_obs) or "none" (Simple CVAE);
+            it must be the DataModule's (`bivo fit` links it from `--data.conditioning`).
         codes, code_dim: codebook size K and code dimension.
         hidden, feat: widths of the linear layers and of the context feature.
         lr: Adam learning rate (3e-4 in the paper).
         commitment: VQ-VAE commitment weight (beta of van den Oord et al.).
-        road_channels: channels of the road raster (8 in schema 1).
-        ego_grid: the ego grid's resolution_m, x_min, x_max, y_min, y_max (metres); must equal the
-            cache's (checked when fitting). Default: `bivo.data.grid.ego_grid()`.
+        road_channels: channels of the road raster (8 in schema 1; `bivo fit` links it from the data).
+        ego_grid: the ego grid's resolution_m, x_min, x_max, y_min, y_max (metres), the cache's
+            (`bivo fit` links it from the DataModule's `ego_grid`). Default: `bivo.data.grid.ego_grid()`.
         motion_likelihood: "laplace" or "gaussian": the family of each step displacement's density.
         lr_schedule: "constant" (the paper's Adam) or "cosine" (annealed to 0 over the fit, per step).
         motion_map: what of the map the "how" level (code prior, encoder, decoder) reads:
@@ -388,8 +398,8 @@ class TrajectoryGenerator(L.LightningModule):
                  ego_grid: dict[str, float] | None = None, motion_likelihood: str = "laplace",
                  lr_schedule: str = "constant", motion_map: str = "observed"):
         super().__init__()
-        if conditioning not in ("fused", "obs", "none"):
-            raise ValueError(f"conditioning must be fused, obs or none, got {conditioning!r}")
+        if conditioning not in CONDITIONINGS:
+            raise ValueError(f"conditioning must be one of {', '.join(CONDITIONINGS)}, got {conditioning!r}")
         if motion_likelihood not in MOTION_NLL:
             raise ValueError(f"motion_likelihood must be one of {', '.join(MOTION_NLL)}, got {motion_likelihood!r}")
         if lr_schedule not in LR_SCHEDULES:
@@ -460,17 +470,18 @@ class TrajectoryGenerator(L.LightningModule):
 
     # -- the Lightning hooks --------------------------------------------------------------
     def setup(self, stage: str) -> None:
-        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
-        path = getattr(dm, "cache", None)
-        if path is None:
-            return
-        from bivo.data.cache import open_cache
-        from bivo.errors import BivoError
-
-        cache_grid = open_cache(path, storage_options=getattr(dm, "storage_options", None)).ego_grid
-        if grid_dict(cache_grid) != self.hparams["ego_grid"]:
-            raise BivoError(f"{path}: ego grid {grid_dict(cache_grid)} differs from the model's "
-                            f"{self.hparams['ego_grid']} (set --model.ego_grid)")
+        """Refuses a DataModule whose conditioning or ego grid is not the model's (`bivo fit` links
+        both from the DataModule, so there they agree; this is for a model and a DataModule made
+        in Python). The DataModule reads its cache; the model opens none."""
+        dm = self.trainer.datamodule if self._trainer is not None else None
+        cond = getattr(dm, "conditioning", None)
+        if cond is not None and cond != self.hparams.conditioning:
+            raise BivoError(f"the DataModule's conditioning {cond!r} differs from the model's "
+                            f"{self.hparams.conditioning!r}")
+        grid = getattr(dm, "ego_grid", None)
+        if isinstance(grid, GridSpec) and grid_dict(grid) != self.hparams["ego_grid"]:
+            raise BivoError(f"{dm.cache}: ego grid {grid_dict(grid)} differs from the model's "
+                            f"{self.hparams['ego_grid']} (make the model with ego_grid=grid_dict(dm.ego_grid))")
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         out = self.losses(batch)
@@ -517,36 +528,6 @@ class TrajectoryGenerator(L.LightningModule):
 def grid_dict(g: GridSpec) -> dict[str, float]:
     """The extent of a grid as the generators record it (`ego_grid` hyperparameter), metres."""
     return {k: float(getattr(g, k)) for k in ("resolution_m", "x_min", "x_max", "y_min", "y_max")}
-
-
-class BiVOGenerator(TrajectoryGenerator):
-    """BiVO's generator: conditioned on the road raster and the fused occupancy map M_ego."""
-
-    def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
-                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "observed"):
-        super().__init__("fused", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
-                         motion_likelihood, lr_schedule, motion_map)
-
-
-class TrajectoryCVAE(TrajectoryGenerator):
-    """Baseline: the same model conditioned on the observed map M_obs ({0, 1, 0.5}) instead of M_ego."""
-
-    def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
-                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "observed"):
-        super().__init__("obs", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
-                         motion_likelihood, lr_schedule, motion_map)
-
-
-class SimpleCVAE(TrajectoryGenerator):
-    """Baseline: the same model without any occupancy input (road raster only)."""
-
-    def __init__(self, codes: int = 64, code_dim: int = 16, hidden: int = 256, feat: int = 256, lr: float = 3e-4,
-                 commitment: float = 0.25, road_channels: int = 8, ego_grid: dict[str, float] | None = None,
-                 motion_likelihood: str = "laplace", lr_schedule: str = "constant", motion_map: str = "observed"):
-        super().__init__("none", codes, code_dim, hidden, feat, lr, commitment, road_channels, ego_grid,
-                         motion_likelihood, lr_schedule, motion_map)
 
 
 def sample_from_model(model: TrajectoryGenerator, road: Tensor, cond: Tensor, obs: Tensor, cell_to_frame: Tensor,
