@@ -7,6 +7,7 @@ import json
 import time
 
 from bivo.data.synth.dataset import SynthConfig, synthesize
+from bivo.data.synth.mapjson import MAP_SCALES
 
 
 def positive_int(text: str) -> int:
@@ -29,6 +30,10 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--version", default="v1.0-trainval",
                    help="v1.0-trainval (default), v1.0-mini or v1.0-test: which official scene names to use")
+    p.add_argument("--map-scale", choices=MAP_SCALES, default=SynthConfig.map_scale,
+                   help=f"small: one arterial with six sites per map (default: {SynthConfig.map_scale}); "
+                        "real: a street grid of the real map's size and about its layer counts "
+                        "(boston-seaport ~3 x 2 km, ~1,200 lanes), scenes at six sites on it")
     p.add_argument("--workers", type=positive_int, default=None, help="processes (default: all cores)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -37,7 +42,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     t0 = time.perf_counter()
-    cfg = SynthConfig(scenes=args.scenes, seed=args.seed, version=args.version)
+    cfg = SynthConfig(scenes=args.scenes, seed=args.seed, version=args.version, map_scale=args.map_scale)
     summary = synthesize(args.out, cfg, overwrite=args.overwrite, workers=args.workers, progress=not args.quiet)
     shown = {k: v for k, v in summary.items() if k != "config"}
     print(json.dumps(shown, indent=2))

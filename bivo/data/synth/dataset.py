@@ -1,7 +1,8 @@
 """`bivo synth`: a synthetic dataset in the exact nuScenes on-disk format.
 
 Writes `DIR/<version>/*.json` (the 13 tables), `DIR/maps/expansion/<map>.json` (the four map
-expansions), `DIR/maps/<token>.png` (the semantic prior masks the `map` table points to),
+expansions, small or real-scale: `SynthConfig.map_scale`), `DIR/maps/<token>.png` (the
+semantic prior masks the `map` table points to),
 `DIR/maps/prediction/prediction_scenes.json` (the prediction challenge split) and
 `DIR/bivo_synth.json` (the generator's configuration and a summary). No sensor files are
 written: `sample_data` records point to LIDAR_TOP files that do not exist, which is fine for
@@ -22,7 +23,6 @@ from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
-import cv2
 import numpy as np
 from nuscenes.utils.splits import create_splits_scenes
 from tqdm import tqdm
@@ -33,7 +33,7 @@ from bivo.errors import BivoError
 
 from .agents import ATTRIBUTES, CATEGORIES, LIDARSEG_INDEX, VISIBILITY
 from .annotate import annotated_keyframes, sensor_view
-from .mapjson import MAP_NAMES, build_map, map_json, render_prior
+from .mapjson import DEFAULT_MAP_SCALE, MAP_NAMES, MAP_SCALES, build_map, map_json, write_prior
 from .scenarios import ScenarioConfig, Scene, simulate_scene
 from .tokens import make_token
 
@@ -58,6 +58,17 @@ class SynthConfig:
     seed: int = 0
     version: str = "v1.0-trainval"
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    # "small": six sites along one arterial per map; "real": a street grid of the real map's
+    # size and about its layer counts, with the same six sites in it (mapjson.MAP_SCALES).
+    map_scale: str = DEFAULT_MAP_SCALE
+
+    def summary_config(self) -> dict:
+        """The config as bivo_synth.json records it: `map_scale` only when it is not the default,
+        so that small-map datasets keep the bytes they had before the option existed."""
+        out = asdict(self)
+        if self.map_scale == SynthConfig.map_scale:
+            del out["map_scale"]
+        return out
 
 
 def scene_names(version: str, n: int) -> list[tuple[str, str]]:
@@ -86,8 +97,17 @@ def _quat(yaw: float) -> list[float]:
 
 
 @lru_cache(maxsize=8)
-def _map(name: str, seed: int):
-    return build_map(name, seed)
+def _map(name: str, seed: int, scale: str = DEFAULT_MAP_SCALE):
+    return build_map(name, seed, scale)
+
+
+def _scene_sites(name: str, seed: int, scale: str):
+    """The sites a scene of map `name` may take place at (only those are built at real scale)."""
+    if scale == "small":
+        return _map(name, seed).sites
+    from .grid import real_scene_sites
+
+    return real_scene_sites(name, seed)
 
 
 @dataclass
@@ -98,6 +118,7 @@ class _SceneJob:
     map_name: str
     seed: int
     scenario: ScenarioConfig
+    map_scale: str = DEFAULT_MAP_SCALE
 
 
 def _attribute(role: str, kind: str, speed: float) -> str:
@@ -115,9 +136,9 @@ def _attribute(role: str, kind: str, speed: float) -> str:
 def _scene_records(job: _SceneJob) -> dict:
     """Simulates one scene and returns its table records (plain dicts, JSON-ready)."""
     seed = job.seed
-    m = _map(job.map_name, seed)
+    sites = _scene_sites(job.map_name, seed, job.map_scale)
     rng = np.random.default_rng([seed, job.index, 104729])
-    site = m.sites[int(rng.integers(len(m.sites)))]
+    site = sites[int(rng.integers(len(sites)))]
     scene: Scene = simulate_scene(site, job.scenario, rng)
     cfg = job.scenario
     K = len(scene.times)
@@ -250,6 +271,8 @@ def synthesize(out: str | Path, cfg: SynthConfig, overwrite: bool = False, worke
     """Writes a synthetic nuScenes-format dataset to `out`. Returns the summary written."""
     out = Path(out)
     names = scene_names(cfg.version, cfg.scenes)  # validates version and count first
+    if cfg.map_scale not in MAP_SCALES:
+        raise BivoError(f"unknown --map-scale {cfg.map_scale!r}; expected one of {', '.join(MAP_SCALES)}")
     _check_output(out, overwrite)
     parent = out.resolve().parent
     tmp = parent / f".{out.name}.tmp-{os.getpid()}"
@@ -315,7 +338,7 @@ def _write(root: Path, cfg: SynthConfig, names: list[tuple[str, str]], workers: 
     ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
     pool = ctx.Pool(min(workers, max(len(names), len(MAP_NAMES)))) if workers > 1 else None
     try:
-        map_jobs = [(str(root), name, seed) for name in MAP_NAMES]
+        map_jobs = [(str(root), name, seed, cfg.map_scale) for name in MAP_NAMES]
         for name, token, png in (pool.imap(_write_map, map_jobs) if pool else map(_write_map, map_jobs)):
             maps.append({"token": token, "log_tokens": [lg["token"] for lg in logs if lg["location"] == name],
                          "category": "semantic_prior", "filename": png})
@@ -329,12 +352,12 @@ def _write(root: Path, cfg: SynthConfig, names: list[tuple[str, str]], workers: 
             pool.terminate()
 
 
-def _write_map(job: tuple[str, str, int]) -> tuple[str, str, str]:
+def _write_map(job: tuple[str, str, int, str]) -> tuple[str, str, str]:
     """Writes one map's expansion JSON and semantic prior PNG; returns (name, token, png path)."""
-    root, name, seed = job
-    m = _map(name, seed)
+    root, name, seed, scale = job
+    m = build_map(name, seed, scale) if scale != "small" else _map(name, seed)
     png = f"maps/{m.token}.png"
-    cv2.imwrite(str(Path(root) / png), render_prior(m), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    write_prior(m, Path(root) / png)
     with open(Path(root) / "maps" / "expansion" / f"{name}.json", "w") as f:
         json.dump(map_json(m, seed), f)
     return name, m.token, png
@@ -345,7 +368,7 @@ def _write_scenes(root: Path, tables: Path, cfg: SynthConfig, names: list[tuple[
     """Simulates the scenes (in the pool if any) and streams their records into the tables."""
     seed = cfg.seed
 
-    jobs = [_SceneJob(i, n, i // SCENES_PER_LOG, log_map[i // SCENES_PER_LOG], seed, cfg.scenario)
+    jobs = [_SceneJob(i, n, i // SCENES_PER_LOG, log_map[i // SCENES_PER_LOG], seed, cfg.scenario, cfg.map_scale)
             for i, (n, _) in enumerate(names)]
     streamed = ["scene", "sample", "sample_data", "ego_pose", "sample_annotation", "instance"]
     writers = {t: _JsonArray(tables / f"{t}.json") for t in streamed}
@@ -383,7 +406,7 @@ def _write_scenes(root: Path, tables: Path, cfg: SynthConfig, names: list[tuple[
     with open(root / "maps" / "prediction" / "prediction_scenes.json", "w") as f:
         json.dump(pred, f)
     summary = {
-        "bivo_version": __version__, "config": asdict(cfg), "scenes": len(names),
+        "bivo_version": __version__, "config": cfg.summary_config(), "scenes": len(names),
         "samples": len(names) * cfg.scenario.n_keyframes,
         "splits": {s: sum(1 for _, sp in names if sp == s) for s in sorted({sp for _, sp in names})},
         "logs": n_logs, **stats,

@@ -28,6 +28,23 @@ ARM_DIRS = {"W": (-1.0, 0.0), "E": (1.0, 0.0), "N": (0.0, 1.0), "S": (0.0, -1.0)
 STRAIGHT_RADIUS = 999.999  # the devkit's convention for a straight arcline path
 
 
+@dataclass(frozen=True)
+class ArmSpec:
+    """One arm of a site placed in a street grid (real-scale maps, :mod:`.grid`). Lengths in metres.
+
+    ``crossing``: a marked pedestrian crossing where the arm meets the junction (with a stop line);
+    ``stop_line``: a stop line there (a crossing implies one); ``road_divider``: the centre line
+    is a road divider (None: when the arm has several lanes per direction, as on the small maps);
+    ``curb_lines``: a lane divider between the outer lane and the parking strip on both sides.
+    """
+
+    length: float
+    crossing: bool = True
+    stop_line: bool = True
+    road_divider: bool | None = None
+    curb_lines: bool = False
+
+
 @dataclass
 class SiteParams:
     """Shape of one site. Lengths in metres."""
@@ -44,6 +61,11 @@ class SiteParams:
     # Curbs (arm, side of the arm's centre line: +1 left, -1 right) where parking is allowed;
     # None: every curb.
     parking_curbs: tuple[tuple[str, int], ...] | None = None
+    # Per-arm shape in a street grid (real-scale maps): arm -> ArmSpec. None: every arm is
+    # `half_length` long, with a crossing and stop line at each junction arm (the small maps).
+    arm_specs: dict[str, ArmSpec] | None = None
+    # Traffic lights at the stop lines of a four-way intersection. None: every "cross" site.
+    signals: bool | None = None
 
 
 @dataclass
@@ -191,8 +213,13 @@ def _densify(arclines: list[dict]) -> np.ndarray:
     return poses[keep]
 
 
-def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], token) -> Site:
-    """Builds the geometry of one site. `token(*parts)` makes deterministic record tokens."""
+def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], token,
+               for_scenes: bool = True) -> Site:
+    """Builds the geometry of one site. `token(*parts)` makes deterministic record tokens.
+
+    ``for_scenes=False`` leaves out what only the scenario simulator uses (routes, curb parking
+    slots): the grid of a real-scale map builds its hundreds of filler sites that way.
+    """
     P = params
     F = _Frame(pose)
     ds = P.drive_side
@@ -209,7 +236,8 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
         else:
             cross_half = half["N"] if a in "WE" else half["W"]
             J[a] = cross_half + 3.0
-    L = P.half_length
+    specs = P.arm_specs
+    Ls = {a: (specs[a].length if specs else P.half_length) for a in arms}  # arm lengths
 
     def frame(a):
         u = np.array(ARM_DIRS[a])
@@ -239,7 +267,7 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
         for k in range(n_of[a]):
             for inbound in (False, True):
                 q = q_in(k) if inbound else q_out(k)
-                r0, r1 = J[a], L
+                r0, r1 = J[a], Ls[a]
                 if inbound:
                     start, heading = local(a, r1, q), h_in
                 else:
@@ -318,7 +346,7 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
     junction_local = box(-J.get("W", 0), -J.get("S", J.get("N", 0)) if "S" in arms else -half["W"],
                          J.get("E", 0), J.get("N", 0) if has_side else half["W"])
     junction_world = F.poly(junction_local)
-    for a, b, kind, ka, kb in movements:
+    for a, b, kind, ka, kb in (movements if for_scenes else ()):
         src, dst = lane_of(a, True, ka), lane_of(b, False, kb)
         seq = [src.token]
         if has_side:
@@ -337,7 +365,7 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
         routes.append(Route(seq, poses, a, b, "straight" if not has_side else kind, ka, js))
 
     # Area layers.
-    road_parts = [arm_rect(a, 0.0, L, -half[a], half[a]) for a in arms]
+    road_parts = [arm_rect(a, 0.0, Ls[a], -half[a], half[a]) for a in arms]
     if has_side:
         road_parts.append(junction_local)
     road = unary_union(road_parts)
@@ -372,14 +400,14 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
 
     seg_tokens = {}
     for a in arms:
-        seg = F.poly(arm_rect(a, J[a], L, -half[a], half[a]))
+        seg = F.poly(arm_rect(a, J[a], Ls[a], -half[a], half[a]))
         st = token(name, "road_segment", a)
         seg_tokens[a] = st
         polygons["road_segment"].append({"token": st, "geom": seg, "is_intersection": False,
                                          "drivable_area_token": da_token})
         for inbound in (False, True):
             qs = sorted([0.0, (1 if inbound else -1) * ds * half[a]])
-            blk = F.poly(arm_rect(a, J[a], L, qs[0], qs[1]))
+            blk = F.poly(arm_rect(a, J[a], Ls[a], qs[0], qs[1]))
             polygons["road_block"].append({"token": token(name, "road_block", a, inbound), "geom": blk,
                                            "road_segment_token": st})
     if has_side:
@@ -392,26 +420,39 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
         polygons[ln.layer].append({"token": ln.token, "geom": ln.polygon, "lane": ln})
 
     crossings: list[Crossing] = []
-    crossing_r = []
+    crossing_r = []  # (arm, r) of the crossings
+    stop_r = []  # (arm, r, with a crossing) of the stop lines
     for a in arms:
+        spec = specs[a] if specs else ArmSpec(Ls[a])
+        if not (spec.crossing or spec.stop_line):
+            continue
         if has_side:
-            crossing_r.append((a, J[a] + 0.5))
-        elif a == "E":
-            crossing_r.append((a, 55.0))
-    for a, r0 in crossing_r:
-        pc = F.poly(arm_rect(a, r0, r0 + 4.0, -half[a], half[a]))
+            r0 = J[a] + 0.5
+        elif a == "E" or specs:
+            r0 = 55.0
+            if r0 + 10.0 > Ls[a]:
+                continue
+        else:
+            continue
+        stop_r.append((a, r0, spec.crossing))
+        if spec.crossing:
+            crossing_r.append((a, r0))
+    signals = P.kind == "cross" if P.signals is None else P.signals
+    for a, r0, marked in stop_r:
         pct = token(name, "ped_crossing", a)
-        polygons["ped_crossing"].append({"token": pct, "geom": pc, "road_segment_token": seg_tokens[a]})
-        ca = F.pt(local(a, r0 + 2.0, -half[a] - 1.0))
-        cb = F.pt(local(a, r0 + 2.0, half[a] + 1.0))
-        crossings.append(Crossing(ca, cb, True, a, r0 + 2.0))
+        if marked:
+            pc = F.poly(arm_rect(a, r0, r0 + 4.0, -half[a], half[a]))
+            polygons["ped_crossing"].append({"token": pct, "geom": pc, "road_segment_token": seg_tokens[a]})
+            ca = F.pt(local(a, r0 + 2.0, -half[a] - 1.0))
+            cb = F.pt(local(a, r0 + 2.0, half[a] + 1.0))
+            crossings.append(Crossing(ca, cb, True, a, r0 + 2.0))
         # Stop line on the inbound lanes, just before the crossing.
         qs = sorted([0.0, ds * n_of[a] * w])
         sl = F.poly(arm_rect(a, r0 + 4.5, r0 + 5.5, qs[0], qs[1]))
         rec = {"token": token(name, "stop_line", a), "geom": sl, "road_block_token":
-               token(name, "road_block", a, True), "ped_crossing_tokens": [pct],
-               "traffic_light_tokens": [], "stop_line_type": "PED_CROSSING"}
-        if P.kind == "cross":
+               token(name, "road_block", a, True), "ped_crossing_tokens": [pct] if marked else [],
+               "traffic_light_tokens": [], "stop_line_type": "PED_CROSSING" if marked else "STOP_SIGN"}
+        if signals and P.kind == "cross":
             tl = token(name, "traffic_light", a)
             rec["stop_line_type"] = "TRAFFIC_LIGHT"
             rec["ped_crossing_tokens"] = []
@@ -421,7 +462,7 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
             lines["traffic_light"].append({"token": tl, "geom": LineString([p0, p1]),
                                            "from_road_block_token": token(name, "road_block", a, True),
                                            "traffic_light_type": "VERTICAL"})
-        elif P.kind == "t_junction" and a == "N":
+        elif (P.kind == "t_junction" and a == "N") or P.kind == "cross":
             rec["stop_line_type"] = "STOP_SIGN"
             rec["ped_crossing_tokens"] = []
         polygons["stop_line"].append(rec)
@@ -431,7 +472,7 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
     for a in arms:
         for sgn in (-1, 1):
             q0, q1 = sorted([sgn * half[a], sgn * (half[a] + P.walkway_width)])
-            strips.append(arm_rect(a, 0.0, L, q0, q1))
+            strips.append(arm_rect(a, 0.0, Ls[a], q0, q1))
     walk = unary_union(strips).difference(road.buffer(0.01))
     walk_parts = [walk] if walk.geom_type == "Polygon" else list(walk.geoms)
     for i, wp in enumerate(sorted(walk_parts, key=lambda g: (round(g.centroid.x, 3), round(g.centroid.y, 3)))):
@@ -442,7 +483,7 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
     for a in arms:
         for sgn in (-1, 1):
             q = sgn * (half[a] + P.walkway_width / 2)
-            walk_lines.append(F.pt(np.array([local(a, J[a] + 1.0, q), local(a, L, q)])))
+            walk_lines.append(F.pt(np.array([local(a, J[a] + 1.0, q), local(a, Ls[a], q)])))
 
     if carpark_local is not None:
         polygons["carpark_area"].append({"token": token(name, "carpark"), "geom": F.poly(carpark_local),
@@ -454,8 +495,9 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
     for a in arms:
         n = n_of[a]
         r0 = J[a] + (6.0 if has_side else 0.0)
-        cl = F.pt(np.array([local(a, r0, 0.0), local(a, L, 0.0)]))
-        if n > 1:
+        cl = F.pt(np.array([local(a, r0, 0.0), local(a, Ls[a], 0.0)]))
+        median = specs[a].road_divider if specs else None
+        if (n > 1) if median is None else median:
             lines["road_divider"].append({"token": token(name, "road_divider", a), "geom": LineString(cl),
                                           "road_segment_token": seg_tokens[a]})
         else:
@@ -463,12 +505,17 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
                                           "geom": LineString(cl), "segment_type": "DOUBLE_SOLID_YELLOW"})
         for k in range(1, n):
             for q in (k * w, -k * w):
-                dl = F.pt(np.array([local(a, r0, q), local(a, L, q)]))
+                dl = F.pt(np.array([local(a, r0, q), local(a, Ls[a], q)]))
                 lines["lane_divider"].append({"token": token(name, "lane_divider", a, q), "geom": LineString(dl),
                                               "segment_type": "DOUBLE_DASHED_WHITE"})
+        if specs and specs[a].curb_lines:
+            for sgn in (1, -1):
+                dl = F.pt(np.array([local(a, r0, sgn * n * w), local(a, Ls[a], sgn * n * w)]))
+                lines["lane_divider"].append({"token": token(name, "lane_divider", a, "curb", sgn),
+                                              "geom": LineString(dl), "segment_type": "SINGLE_SOLID_WHITE"})
 
     parking: list[ParkingSlot] = []
-    for a in arms:
+    for a in (arms if for_scenes else ()):
         for side in (-1, 1):
             if P.parking_curbs is not None and (a, side) not in P.parking_curbs:
                 continue
@@ -477,7 +524,7 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
             outbound_side = (side == -ds)
             u, _ = frame(a)
             h = math.atan2(u[1], u[0]) if outbound_side else _wrap(math.atan2(u[1], u[0]) + math.pi)
-            for r in np.arange(J[a] + 9.0, L - 4.0, 0.5):
+            for r in np.arange(J[a] + 9.0, Ls[a] - 4.0, 0.5):
                 # Keep crossings and the car-park driveway clear.
                 if any(ca == a and abs(r - cr) < 7.0 for ca, cr in crossing_r):
                     continue
@@ -493,5 +540,5 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
     return Site(name=name, params=P, pose=pose, arms=arms, lanes=lanes, routes=routes,
                 polygons=polygons, lines=lines, parking=parking, crossings=crossings,
                 walk_lines=walk_lines, carpark_slots=carpark_slots, junction_xy=F.o.copy(),
-                extent=L + 40.0)
+                extent=max(Ls.values()) + 40.0)
 

@@ -6,20 +6,30 @@ JSON holds every layer `NuScenesMap` reads (version 1.3): polygon, line, node,
 drivable_area, road_segment, road_block, lane, ped_crossing, walkway, stop_line,
 carpark_area, road_divider, lane_divider, traffic_light, lane_connector, arcline_path_3,
 connectivity, canvas_edge.
+
+Two scales (`MAP_SCALES`): "small" (the default), six sites along one arterial; "real", a
+street grid of the real map's size and about its layer counts with the same six sites in it
+(:mod:`.grid`).
 """
 
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from .layout import Site, SiteParams, build_site
-from .tokens import make_token
+from .tokens import make_token, token_hasher
 
 MAP_NAMES = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+#: `bivo synth --map-scale`: "small" (one arterial, six sites) or "real" (a street grid of the real map's size).
+MAP_SCALES = ("small", "real")
+DEFAULT_MAP_SCALE = "small"  # SynthConfig.map_scale's default (and so bivo synth's)
 SITE_MARGIN_M = 100.0
 PRIOR_RESOLUTION_M = 0.1  # the devkit's MapMask convention for maps/<token>.png
 
@@ -30,6 +40,13 @@ class SynthMap:
     token: str
     sites: list[Site]
     canvas: tuple[float, float]  # width (x), height (y) in metres
+    scale: str = DEFAULT_MAP_SCALE
+    extras: object = None  # real scale: the grid and its block car parks (grid.RealMapExtras)
+
+    @property
+    def scene_sites(self) -> list[Site]:
+        """The sites scenes take place at: every site of a small map, the six scene sites of a real one."""
+        return self.sites if self.scale == "small" else self.sites[:6]
 
 
 # Lanes per direction on each map's arterial, and its heading on the canvas (rad).
@@ -71,15 +88,27 @@ def site_params_for(map_name: str, rng: np.random.Generator,
     return out
 
 
-def build_map(map_name: str, seed: int) -> SynthMap:
-    """Geometry of one synthetic map, deterministic for (map_name, seed).
-
-    The sites sit end to end along one straight arterial (site half-length apart, so arm
-    ends meet), rotated by the map's heading and shifted so that every coordinate is
-    positive, as on the real nuScenes canvases.
-    """
+def scene_site_params(map_name: str, seed: int) -> list[SiteParams]:
+    """The six scene sites' parameters of `map_name` (the same at either map scale)."""
     rng = np.random.default_rng([seed, MAP_NAMES.index(map_name), 7919])
-    params = site_params_for(map_name, rng, np.random.default_rng([seed, MAP_NAMES.index(map_name), 7919, 17]))
+    return site_params_for(map_name, rng, np.random.default_rng([seed, MAP_NAMES.index(map_name), 7919, 17]))
+
+
+def build_map(map_name: str, seed: int, scale: str = DEFAULT_MAP_SCALE) -> SynthMap:
+    """Geometry of one synthetic map, deterministic for (map_name, seed, scale).
+
+    Small: the sites sit end to end along one straight arterial (site half-length apart, so arm
+    ends meet), rotated by the map's heading and shifted so that every coordinate is
+    positive, as on the real nuScenes canvases. Real: :func:`.grid.build_real_map`.
+    """
+    if scale not in MAP_SCALES:
+        raise ValueError(f"unknown map scale {scale!r}; expected one of {', '.join(MAP_SCALES)}")
+    if scale == "real":
+        from .grid import build_real_map
+
+        plan, sites, extras = build_real_map(map_name, seed, scene_site_params(map_name, seed))
+        return SynthMap(map_name, make_token(seed, "map-record", map_name), sites, plan.canvas, scale, extras)
+    params = scene_site_params(map_name, seed)
     heading = ARTERIAL[map_name][1]
     u = np.array([math.cos(heading), math.sin(heading)])
     spacing = 2 * params[0].half_length
@@ -125,10 +154,17 @@ class _Writer:
         self.polygons: list[dict] = []
         self.lines: list[dict] = []
         self.n = 0
+        self._prefix: dict[str, object] = {}
 
     def _tok(self, kind: str) -> str:
+        """`make_token(seed, "geom", map_name, kind, n)`, hashing the common prefix once per kind."""
         self.n += 1
-        return make_token(self.seed, "geom", self.map_name, kind, self.n)
+        h = self._prefix.get(kind)
+        if h is None:
+            h = self._prefix[kind] = token_hasher(self.seed, "geom", self.map_name, kind)
+        h = h.copy()
+        h.update(str(self.n).encode())
+        return h.hexdigest()
 
     def node(self, xy) -> str:
         t = self._tok("node")
@@ -152,6 +188,75 @@ class _Writer:
         return t, nodes
 
 
+def _write_records(W: _Writer, layers: dict, arcline: dict, connectivity: dict, P: dict, Ls: dict) -> None:
+    """Appends one set of layer records (a site's, or a whole real-scale map's) to the JSON layers."""
+    for rec in P["drivable_area"]:
+        geoms = rec["geom"] if isinstance(rec["geom"], list) else [rec["geom"]]
+        layers["drivable_area"].append({"token": rec["token"], "polygon_tokens": [W.polygon(g) for g in geoms]})
+    for rec in P["road_segment"]:
+        layers["road_segment"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
+                                       "is_intersection": rec["is_intersection"],
+                                       "drivable_area_token": rec["drivable_area_token"]})
+    for rec in P["road_block"]:
+        e0, _ = W.line(np.asarray(rec["geom"].exterior.coords)[0:2])
+        e1, _ = W.line(np.asarray(rec["geom"].exterior.coords)[2:4])
+        layers["road_block"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
+                                     "from_edge_line_token": e0, "to_edge_line_token": e1,
+                                     "road_segment_token": rec["road_segment_token"]})
+    for layer in ("lane", "lane_connector"):
+        for rec in P[layer]:
+            ln = rec["lane"]
+            out = {"token": ln.token, "polygon_token": W.polygon(ln.polygon)}
+            if layer == "lane":
+                e0, _ = W.line(np.array([ln.left_edge[0], ln.right_edge[0]]))
+                e1, _ = W.line(np.array([ln.left_edge[1], ln.right_edge[1]]))
+                out.update({
+                    "lane_type": "CAR", "from_edge_line_token": e0, "to_edge_line_token": e1,
+                    "left_lane_divider_segments": [{"node_token": W.node(p), "segment_type": "DOUBLE_DASHED_WHITE"}
+                                                   for p in ln.left_edge],
+                    "right_lane_divider_segments": [{"node_token": W.node(p), "segment_type": "NIL"}
+                                                    for p in ln.right_edge],
+                })
+            layers[layer].append(out)
+            arcline[ln.token] = ln.arcline
+            connectivity[ln.token] = {"incoming": list(ln.incoming), "outgoing": list(ln.outgoing)}
+    for rec in P["ped_crossing"]:
+        layers["ped_crossing"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
+                                       "road_segment_token": rec["road_segment_token"]})
+    for rec in P["walkway"]:
+        layers["walkway"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"])})
+    for rec in P["stop_line"]:
+        layers["stop_line"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
+                                    "stop_line_type": rec["stop_line_type"],
+                                    "ped_crossing_tokens": rec["ped_crossing_tokens"],
+                                    "traffic_light_tokens": rec["traffic_light_tokens"],
+                                    "road_block_token": rec["road_block_token"]})
+    for rec in P["carpark_area"]:
+        layers["carpark_area"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
+                                       "orientation": rec["orientation"],
+                                       "road_block_token": rec["road_block_token"]})
+    for rec in Ls["road_divider"]:
+        lt, _ = W.line(rec["geom"].coords)
+        layers["road_divider"].append({"token": rec["token"], "line_token": lt,
+                                       "road_segment_token": rec["road_segment_token"]})
+    for rec in Ls["lane_divider"]:
+        lt, nodes = W.line(rec["geom"].coords)
+        layers["lane_divider"].append({"token": rec["token"], "line_token": lt,
+                                       "lane_divider_segments": [{"node_token": n, "segment_type":
+                                                                  rec["segment_type"]} for n in nodes]})
+    for rec in Ls["traffic_light"]:
+        lt, nodes = W.line(rec["geom"].coords)
+        c = np.asarray(rec["geom"].coords)
+        layers["traffic_light"].append({
+            "token": rec["token"], "line_token": lt, "traffic_light_type": rec["traffic_light_type"],
+            "from_road_block_token": rec["from_road_block_token"],
+            "items": [{"color": "RED", "shape": "CIRCLE", "rel_pos": {"tx": 0.0, "ty": 0.0, "tz": 0.6,
+                                                                      "rx": 0.0, "ry": 0.0, "rz": 0.0},
+                       "to_road_block_tokens": []}],
+            "pose": {"tx": float(c[0, 0]), "ty": float(c[0, 1]), "tz": 2.5, "rx": 0.0, "ry": 0.0, "rz": 0.0},
+        })
+
+
 def map_json(m: SynthMap, seed: int) -> dict:
     """The map expansion JSON object of a synthetic map."""
     W = _Writer(seed, m.name)
@@ -160,79 +265,56 @@ def map_json(m: SynthMap, seed: int) -> dict:
                               "lane_connector")}
     arcline: dict[str, list[dict]] = {}
     connectivity: dict[str, dict] = {}
-    for site in m.sites:
-        P = site.polygons
-        for rec in P["drivable_area"]:
-            layers["drivable_area"].append({"token": rec["token"], "polygon_tokens": [W.polygon(rec["geom"])]})
-        for rec in P["road_segment"]:
-            layers["road_segment"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
-                                           "is_intersection": rec["is_intersection"],
-                                           "drivable_area_token": rec["drivable_area_token"]})
-        for rec in P["road_block"]:
-            e0, _ = W.line(np.asarray(rec["geom"].exterior.coords)[0:2])
-            e1, _ = W.line(np.asarray(rec["geom"].exterior.coords)[2:4])
-            layers["road_block"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
-                                         "from_edge_line_token": e0, "to_edge_line_token": e1,
-                                         "road_segment_token": rec["road_segment_token"]})
-        for layer in ("lane", "lane_connector"):
-            for rec in P[layer]:
-                ln = rec["lane"]
-                out = {"token": ln.token, "polygon_token": W.polygon(ln.polygon)}
-                if layer == "lane":
-                    e0, _ = W.line(np.array([ln.left_edge[0], ln.right_edge[0]]))
-                    e1, _ = W.line(np.array([ln.left_edge[1], ln.right_edge[1]]))
-                    out.update({
-                        "lane_type": "CAR", "from_edge_line_token": e0, "to_edge_line_token": e1,
-                        "left_lane_divider_segments": [{"node_token": W.node(p), "segment_type": "DOUBLE_DASHED_WHITE"}
-                                                       for p in ln.left_edge],
-                        "right_lane_divider_segments": [{"node_token": W.node(p), "segment_type": "NIL"}
-                                                        for p in ln.right_edge],
-                    })
-                layers[layer].append(out)
-                arcline[ln.token] = ln.arcline
-                connectivity[ln.token] = {"incoming": list(ln.incoming), "outgoing": list(ln.outgoing)}
-        for rec in P["ped_crossing"]:
-            layers["ped_crossing"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
-                                           "road_segment_token": rec["road_segment_token"]})
-        for rec in P["walkway"]:
-            layers["walkway"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"])})
-        for rec in P["stop_line"]:
-            layers["stop_line"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
-                                        "stop_line_type": rec["stop_line_type"],
-                                        "ped_crossing_tokens": rec["ped_crossing_tokens"],
-                                        "traffic_light_tokens": rec["traffic_light_tokens"],
-                                        "road_block_token": rec["road_block_token"]})
-        for rec in P["carpark_area"]:
-            layers["carpark_area"].append({"token": rec["token"], "polygon_token": W.polygon(rec["geom"]),
-                                           "orientation": rec["orientation"],
-                                           "road_block_token": rec["road_block_token"]})
-        Ls = site.lines
-        for rec in Ls["road_divider"]:
-            lt, _ = W.line(rec["geom"].coords)
-            layers["road_divider"].append({"token": rec["token"], "line_token": lt,
-                                           "road_segment_token": rec["road_segment_token"]})
-        for rec in Ls["lane_divider"]:
-            lt, nodes = W.line(rec["geom"].coords)
-            layers["lane_divider"].append({"token": rec["token"], "line_token": lt,
-                                           "lane_divider_segments": [{"node_token": n, "segment_type":
-                                                                      rec["segment_type"]} for n in nodes]})
-        for rec in Ls["traffic_light"]:
-            lt, nodes = W.line(rec["geom"].coords)
-            c = np.asarray(rec["geom"].coords)
-            layers["traffic_light"].append({
-                "token": rec["token"], "line_token": lt, "traffic_light_type": rec["traffic_light_type"],
-                "from_road_block_token": rec["from_road_block_token"],
-                "items": [{"color": "RED", "shape": "CIRCLE", "rel_pos": {"tx": 0.0, "ty": 0.0, "tz": 0.6,
-                                                                          "rx": 0.0, "ry": 0.0, "rz": 0.0},
-                           "to_road_block_tokens": []}],
-                "pose": {"tx": float(c[0, 0]), "ty": float(c[0, 1]), "tz": 2.5, "rx": 0.0, "ry": 0.0, "rz": 0.0},
-            })
+    if m.scale == "small":
+        for site in m.sites:
+            _write_records(W, layers, arcline, connectivity, site.polygons, site.lines)
+    else:
+        from .grid import real_map_records
+
+        _write_records(W, layers, arcline, connectivity, *real_map_records(m))
     obj = {"version": "1.3", "canvas_edge": [float(m.canvas[0]), float(m.canvas[1])],
            "polygon": W.polygons, "line": W.lines, "node": W.nodes}
     obj.update(layers)
     obj["arcline_path_3"] = arcline
     obj["connectivity"] = connectivity
     return obj
+
+
+def write_prior(m: SynthMap, path: str | Path) -> None:
+    """Writes the map's semantic prior PNG (see :func:`render_prior`).
+
+    A real-scale canvas at 0.1 m is up to ~1.2 gigapixels, so it is drawn and compressed in
+    strips of rows (holes of the drivable area cleared) instead of as one image in memory.
+    """
+    if m.scale == "small":
+        cv2.imwrite(str(path), render_prior(m), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        return
+    from .grid import real_map_records
+
+    res = PRIOR_RESOLUTION_M
+    H, W = int(round(m.canvas[1] / res)), int(round(m.canvas[0] / res))
+    rings = []
+    for rec in real_map_records(m)[0]["drivable_area"]:
+        for poly in rec["geom"]:
+            for ring in (poly.exterior, *poly.interiors):
+                xy = np.asarray(ring.coords)
+                rings.append(np.stack([xy[:, 0] / res, H - xy[:, 1] / res], axis=1))
+    comp = zlib.compressobj(1)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    strip = 1024
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", W, H, 8, 0, 0, 0, 0)))
+        for r0 in range(0, H, strip):
+            h = min(strip, H - r0)
+            img = np.zeros((h, W), np.uint8)
+            # One call with every ring: cv2 fills them even-odd, so the holes stay empty.
+            cv2.fillPoly(img, [np.round(p - [0, r0]).astype(np.int32) for p in rings], 255)
+            rows = np.concatenate([np.zeros((h, 1), np.uint8), img], axis=1)  # filter byte 0 per row
+            f.write(chunk(b"IDAT", comp.compress(rows.tobytes())))
+        f.write(chunk(b"IDAT", comp.flush()) + chunk(b"IEND", b""))
 
 
 def render_prior(m: SynthMap) -> np.ndarray:

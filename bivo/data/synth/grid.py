@@ -1,0 +1,666 @@
+"""Real-scale synthetic maps (`bivo synth --map-scale real`): a street grid the size of a real map.
+
+The small maps (:func:`.mapjson.build_map`) are one arterial with six sites. A real-scale map
+covers the canvas of the real nuScenes map of the same name (boston-seaport 2979.5 x 2118.1 m,
+singapore-queenstown 3228.6 x 3687.1 m, ...) with a street grid, turned by a small angle:
+
+- Streets run along grid rows and columns, junction to junction about ``BLOCK_M`` apart
+  (per map, jittered), with one or two lanes per direction, and dead-end arms (``STUB_M``) where they
+  leave the grid. Some street pieces are left out at random, so the grid has four-way
+  intersections, T-junctions and straight pieces: the site types of the small maps. Each
+  junction is one :class:`~.layout.Site`, built by :func:`~.layout.build_site` with per-arm
+  lengths (arms meet halfway between junctions), so every junction has its lane connectors
+  (through, far-side and near-side turns) and the lanes of neighbouring junctions join.
+- The six scene sites are the small maps' six (same parameters from the same seed: two of each
+  kind, 150 m arms) on two rows and three columns of the grid, 300 m apart; scenes take place
+  there exactly as on the small maps (the simulator works on the local site).
+- Stop lines, marked crossings, traffic lights, centre-line road dividers and car parks along
+  the blocks are drawn at rates tuned so that boston-seaport's layer counts come out near the
+  real ones (the devkit's ``test_layer_stats``, :data:`REAL_LAYER_COUNTS`). The other three
+  maps use the same rates with a street density chosen so that their lane counts come out near
+  their real ones; their other layers follow boston's proportions, not their own (the real
+  Singapore maps have e.g. hundreds of drivable-area records and almost no car parks).
+
+In the map expansion JSON (:func:`real_map_records`) the two halves of a street between two
+junctions are one road segment, two road blocks (one per direction) and one lane per lane and
+direction, as in nuScenes; walkways are united around each block and the drivable area is one
+record. Everything is deterministic for (map name, seed).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, replace
+from functools import lru_cache
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, Polygon
+
+from .layout import ArmSpec, Lane, Site, SiteParams, _straight_arc, build_site
+from .tokens import make_token
+
+#: The devkit's map sizes [width, height] (m), from the `NuScenesMap` docstring.
+REAL_CANVAS = {"singapore-onenorth": (1585.6, 2025.0), "singapore-hollandvillage": (2808.3, 2922.9),
+               "singapore-queenstown": (3228.6, 3687.1), "boston-seaport": (2979.5, 2118.1)}
+#: Layer counts of the real maps (nuscenes-devkit map_expansion/tests/test_all_maps.py,
+#: test_layer_stats), in the order of `NuScenesMap.non_geometric_layers`.
+REAL_LAYER_COUNTS = {
+    name: dict(zip(("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
+                    "stop_line", "carpark_area", "road_divider", "lane_divider", "traffic_light"), counts))
+    for name, counts in {
+        "singapore-onenorth": (1, 783, 645, 936, 120, 838, 451, 39, 152, 357, 127),
+        "singapore-hollandvillage": (426, 167, 387, 601, 28, 498, 300, 0, 107, 220, 119),
+        "singapore-queenstown": (219, 260, 676, 910, 75, 457, 437, 40, 172, 257, 81),
+        "boston-seaport": (2, 928, 969, 1215, 340, 301, 775, 275, 377, 671, 307),
+    }.items()
+}
+#: Heading of the grid's rows on the canvas (rad).
+GRID_YAW = {"singapore-onenorth": 0.12, "singapore-hollandvillage": -0.08, "singapore-queenstown": 0.1,
+            "boston-seaport": 0.06}
+
+#: Mean distance between neighbouring junctions (m), per map: boston-seaport's tuned to its real
+#: layer counts, the others' so that their lane counts come out near their real ones.
+BLOCK_M = {"singapore-onenorth": 58.0, "singapore-hollandvillage": 170.0, "singapore-queenstown": 166.0,
+           "boston-seaport": 97.0}
+SPACING_JITTER = (0.8, 1.25)  # each spacing is BLOCK_M times a uniform draw in this range
+SCENE_ARM_M = 150.0  # arm length of the scene sites (SiteParams.half_length of the small maps)
+MIN_ARM_M = 22.0  # room for a junction's crossing, stop line and the start of its dividers
+STUB_M = 60.0  # dead-end arms where the streets leave the grid
+OUTER_M = 20.0  # beyond a stub's end: its road half-width and walkway, with room to spare
+CANVAS_MARGIN_M = 30.0  # between the geometry and the canvas edge
+P_TWO_LANES = 0.08  # a street with two lanes per direction (else one)
+P_MEDIAN = 0.6  # a one-lane street whose centre line is a road divider (else a lane divider)
+P_CURB_LINES = 0.31  # a street with lane dividers along its parking strips
+P_REMOVE = 0.1  # a street piece left out (where the junctions at its ends stay valid)
+P_STOP = 0.78  # a junction arm with a stop line
+P_CROSSING = 0.33  # a junction arm with a marked crossing (and its stop line)
+P_SIGNALS = 0.5  # a four-way intersection with traffic lights (else all-way stop signs)
+P_CARPARK = 0.34  # a block side with a car park behind its walkway
+
+_DIRS = {"W": (-1, 0), "E": (1, 0), "N": (0, 1), "S": (0, -1)}
+_OPPOSITE = {"W": "E", "E": "W", "N": "S", "S": "N"}
+_STEM_ROTATION = {"S": 0, "E": 1, "N": 2, "W": 3}  # T-junction: missing world arm -> quarter turns
+
+
+def _rotate_dir(d: str, k: int) -> str:
+    """World direction of local arm `d` on a site turned by k quarter turns counter-clockwise."""
+    x, y = _DIRS[d]
+    for _ in range(k % 4):
+        x, y = -y, x
+    return next(n for n, v in _DIRS.items() if v == (x, y))
+
+
+@dataclass
+class GridNode:
+    """One junction of the grid (a site): where it is and how it is built."""
+
+    index: int
+    col: int
+    row: int
+    xy: tuple[float, float]  # grid frame (m)
+    params: SiteParams
+    quarter_turns: int  # the site frame is the grid frame turned by this many quarter turns
+    scene: bool
+
+
+@dataclass
+class GridPlan:
+    """The street grid of one real-scale map, before any geometry is built."""
+
+    map_name: str
+    seed: int
+    canvas: tuple[float, float]
+    yaw: float
+    origin: np.ndarray  # world xy of the grid frame's origin
+    nodes: list[GridNode]  # scene sites first (in the order of the small map's sites)
+    joins: list[tuple[int, str, int, str]]  # (node a, local arm of a, node b, local arm of b) per street piece
+    cols: np.ndarray
+    rows: np.ndarray
+    edges: set  # street pieces ((col, row), (col, row)), grid-aligned neighbours
+
+    def pose(self, node: GridNode) -> tuple[float, float, float]:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        x, y = node.xy
+        wx = self.origin[0] + c * x - s * y
+        wy = self.origin[1] + s * x + c * y
+        return float(wx), float(wy), float(self.yaw + node.quarter_turns * math.pi / 2)
+
+    def token(self, *parts) -> str:
+        return make_token(self.seed, "map", self.map_name, *parts)
+
+    def build_site(self, node: GridNode) -> Site:
+        return build_site(f"{self.map_name}/site{node.index}", node.params, self.pose(node), self.token,
+                          for_scenes=node.scene)
+
+
+def _lines(span: float, fixed: list[float], block: float, rng: np.random.Generator) -> tuple[np.ndarray, list[int]]:
+    """Grid lines in [0, span], about `block` apart, around the scene lines `fixed` (offsets from the first).
+
+    The regular lines next to the scene lines are a scene arm plus half a spacing away from it, so
+    that the junctions there keep arms of regular length. Returns the sorted positions and the
+    indices of the fixed lines among them.
+    """
+    lo_gap = SCENE_ARM_M + 0.5 * block * SPACING_JITTER[1]
+    free = span - fixed[-1] - 2 * lo_gap
+    if free < 0:
+        raise ValueError(f"a grid of {span:.0f} m cannot hold the scene sites")
+    start = lo_gap + float(rng.uniform(0.25, 0.75)) * free
+    scene = [start + f for f in fixed]
+
+    def gap() -> float:
+        return SCENE_ARM_M + 0.5 * block * float(rng.uniform(*SPACING_JITTER))
+
+    before, after = [scene[0] - gap()], [scene[-1] + gap()]
+    while True:
+        x = before[-1] - block * float(rng.uniform(*SPACING_JITTER))
+        if x < 0:
+            break
+        before.append(x)
+    while True:
+        x = after[-1] + block * float(rng.uniform(*SPACING_JITTER))
+        if x > span:
+            break
+        after.append(x)
+    pos = np.array(sorted(before) + scene + after)
+    return pos, [len(before) + i for i in range(len(scene))]
+
+
+def _grid_span(canvas: tuple[float, float], yaw: float) -> tuple[float, float]:
+    """Grid-frame width and height whose rectangle, turned by `yaw`, fills the canvas less its margins."""
+    c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
+    W, H = canvas[0] - 2 * CANVAS_MARGIN_M, canvas[1] - 2 * CANVAS_MARGIN_M
+    det = c * c - s * s
+    gw, gh = (W * c - H * s) / det, (H * c - W * s) / det
+    pad = 2 * (STUB_M + OUTER_M)
+    return gw - pad, gh - pad
+
+
+def _valid(arms: set[str]) -> bool:
+    """Arm sets a site type has: three or four arms, or two opposite ones (a straight road)."""
+    return len(arms) >= 3 or arms in ({"W", "E"}, {"N", "S"})
+
+
+def _connected(edges: set, nodes: list) -> bool:
+    adj: dict = {n: [] for n in nodes}
+    for a, b in edges:
+        adj[a].append(b)
+        adj[b].append(a)
+    seen, todo = {nodes[0]}, deque([nodes[0]])
+    while todo:
+        for m in adj[todo.popleft()]:
+            if m not in seen:
+                seen.add(m)
+                todo.append(m)
+    return len(seen) == len(nodes)
+
+
+def grid_plan(map_name: str, seed: int, scene_params: list[SiteParams]) -> GridPlan:
+    """Lays out the street grid of `map_name` around its six scene sites (`scene_params`)."""
+    from .mapjson import MAP_NAMES
+
+    rng = np.random.default_rng([seed, MAP_NAMES.index(map_name), 7919, 2718])
+    canvas = REAL_CANVAS[map_name]
+    yaw = GRID_YAW[map_name]
+    span_x, span_y = _grid_span(canvas, yaw)
+    scene_step = 2 * SCENE_ARM_M
+    block = BLOCK_M[map_name]
+    cols, scene_cols = _lines(span_x, [0.0, scene_step, 2 * scene_step], block, rng)
+    rows, scene_rows = _lines(span_y, [0.0, scene_step], block, rng)
+    C, R = len(cols), len(rows)
+
+    # Scene sites: three columns of two (top, bottom); the two straight roads share a column, as a
+    # straight road has no side arm to meet the site above or below it.
+    straight = [i for i, p in enumerate(scene_params) if p.kind == "straight"]
+    other = [i for i, p in enumerate(scene_params) if p.kind != "straight"]
+    columns = [other[0:2], other[2:4]]
+    columns.insert(int(rng.integers(3)), straight)
+    scene_at: dict[tuple[int, int], tuple[int, set[str], int]] = {}  # (col, row) -> (param index, world arms, turns)
+    for ci, pair in zip(scene_cols, columns):
+        top, bottom = pair
+        for pi, r, mate in ((top, scene_rows[1], bottom), (bottom, scene_rows[0], top)):
+            kind = scene_params[pi].kind
+            toward = "S" if r == scene_rows[1] else "N"  # the arm toward the other site of the column
+            mate_meets = scene_params[mate].kind != "straight"
+            if kind == "cross":
+                arms, turns = {"W", "E", "N", "S"}, 0
+            elif kind == "straight":
+                arms, turns = {"W", "E"}, 0
+            else:  # t_junction: its stem toward the site it shares the column with, if that one meets it
+                stem = toward if mate_meets else _OPPOSITE[toward]
+                arms, turns = {"W", "E", stem}, (0 if stem == "N" else 2)
+            scene_at[(ci, r)] = (pi, arms, turns)
+
+    # Street pieces: every grid neighbour pair and a dead-end stub outward at the grid's edge.
+    edges: set = set()
+    for i in range(C):
+        for j in range(R):
+            if i + 1 < C:
+                edges.add(((i, j), (i + 1, j)))
+            if j + 1 < R:
+                edges.add(((i, j), (i, j + 1)))
+    stubs = {((i, j), d) for i in range(C) for j in range(R)
+             for d, edge in (("W", i == 0), ("E", i == C - 1), ("S", j == 0), ("N", j == R - 1)) if edge}
+
+    def arms_of(n, es, ss) -> set[str]:
+        out = {d for (m, d) in ss if m == n}
+        for a, b in es:
+            if a == n:
+                out.add("E" if b[0] > a[0] else "N")
+            elif b == n:
+                out.add("W" if b[0] > a[0] else "S")
+        return out
+
+    # The scene sites' missing arms.
+    for (ci, rj), (_, arms, _) in scene_at.items():
+        for d in set(_DIRS) - arms:
+            dx, dy = _DIRS[d]
+            nb = (ci + dx, rj + dy)
+            edges.discard(((ci, rj), nb) if (dx, dy) in ((1, 0), (0, 1)) else (nb, (ci, rj)))
+    nodes_ij = [(i, j) for j in range(R) for i in range(C)]
+    arm_sets = {n: arms_of(n, edges, stubs) for n in nodes_ij}
+    bad = [n for n in nodes_ij if not _valid(arm_sets[n])]
+    assert not bad, f"grid junctions without a site type: {bad}"
+
+    # Random street pieces left out, where both ends keep a site type and the grid stays connected.
+    fixed = set(scene_at)
+    cand = sorted(e for e in edges if e[0] not in fixed and e[1] not in fixed)
+    cand_stubs = sorted(s for s in stubs if s[0] not in fixed)
+    pieces = [("edge", e) for e in cand] + [("stub", s) for s in cand_stubs]
+    for k in rng.permutation(len(pieces)):
+        if rng.random() >= P_REMOVE:
+            continue
+        what, piece = pieces[int(k)]
+        if what == "edge":
+            a, b = piece
+            da = "E" if b[0] > a[0] else "N"
+            if not (_valid(arm_sets[a] - {da}) and _valid(arm_sets[b] - {_OPPOSITE[da]})):
+                continue
+            if not _connected(edges - {piece}, nodes_ij):
+                continue
+            edges.discard(piece)
+            arm_sets[a].discard(da)
+            arm_sets[b].discard(_OPPOSITE[da])
+        else:
+            n, d = piece
+            if not _valid(arm_sets[n] - {d}):
+                continue
+            stubs.discard(piece)
+            arm_sets[n].discard(d)
+
+    # Lanes per direction along each row and column: the scene rows carry the arterial's lanes,
+    # the scene columns their sites' side roads.
+    row_lanes = [1 + int(rng.random() < P_TWO_LANES) for _ in range(R)]
+    col_lanes = [1 + int(rng.random() < P_TWO_LANES) for _ in range(C)]
+    for rj in scene_rows:
+        row_lanes[rj] = scene_params[0].lanes_main
+    for ci, pair in zip(scene_cols, columns):
+        side = [scene_params[p].lanes_side for p in pair if scene_params[p].kind != "straight"]
+        if side:
+            col_lanes[ci] = side[0]
+
+    # Arm lengths: a street piece is split halfway, or at a scene site's arm length.
+    def length(n, d) -> float:
+        if (n, d) in stubs:
+            return STUB_M
+        dx, dy = _DIRS[d]
+        m = (n[0] + dx, n[1] + dy)
+        span = abs(cols[m[0]] - cols[n[0]]) if dx else abs(rows[m[1]] - rows[n[1]])
+        if n in scene_at:
+            return SCENE_ARM_M
+        if m in scene_at:
+            return float(span - SCENE_ARM_M)
+        return float(span / 2)
+
+    # Per street piece: a road divider for a centre line (one-lane streets; multi-lane ones
+    # always), and lines along the parking strips.
+    # Pieces that end at a scene site follow its rule (the small maps': a road divider on
+    # multi-lane roads only, no curb lines).
+    median, curb = {}, {}
+    for e in sorted(edges):
+        lanes = row_lanes[e[0][1]] if e[0][1] == e[1][1] else col_lanes[e[0][0]]
+        m_draw, c_draw = rng.random() < P_MEDIAN, rng.random() < P_CURB_LINES
+        at_scene = e[0] in scene_at or e[1] in scene_at
+        median[e] = lanes > 1 or (bool(m_draw) and not at_scene)
+        curb[e] = bool(c_draw) and not at_scene
+    for s in sorted(stubs):
+        n, d = s
+        lanes = row_lanes[n[1]] if d in "WE" else col_lanes[n[0]]
+        median[s] = lanes > 1 or bool(rng.random() < P_MEDIAN)
+        curb[s] = bool(rng.random() < P_CURB_LINES)
+
+    def piece_of(n, d):
+        if (n, d) in stubs:
+            return (n, d)
+        dx, dy = _DIRS[d]
+        m = (n[0] + dx, n[1] + dy)
+        return (n, m) if d in "EN" else (m, n)
+
+    for n in nodes_ij:
+        for d in arm_sets[n]:
+            assert length(n, d) >= MIN_ARM_M, (map_name, n, d, length(n, d))
+
+    base = scene_params[0]
+    nodes: list[GridNode] = []
+    scene_index = {n: v[0] for n, v in scene_at.items()}
+    order = sorted(scene_at, key=lambda n: scene_index[n]) + [n for n in nodes_ij if n not in scene_at]
+    for idx, n in enumerate(order):
+        i, j = n
+        xy = (float(cols[i]), float(rows[j]))
+        if n in scene_at:
+            pi, arms, turns = scene_at[n]
+            p = scene_params[pi]
+            if p.lanes_side != col_lanes[i]:
+                p = replace(p, lanes_side=col_lanes[i])
+            nodes.append(GridNode(idx, i, j, xy, p, turns, True))
+            continue
+        arms = arm_sets[n]
+        if len(arms) == 4:
+            kind, turns = "cross", 0
+        elif len(arms) == 3:
+            kind, turns = "t_junction", _STEM_ROTATION[next(iter(set(_DIRS) - arms))]
+        else:
+            kind, turns = "straight", (0 if arms == {"W", "E"} else 1)
+        local_arms = {"straight": "WE", "t_junction": "WEN", "cross": "WENS"}[kind]
+        specs = {}
+        for a in local_arms:
+            d = _rotate_dir(a, turns)
+            assert d in arms
+            stop = kind != "straight" and bool(rng.random() < P_STOP)
+            crossing = stop and bool(rng.random() < P_CROSSING / P_STOP)
+            piece = piece_of(n, d)
+            specs[a] = ArmSpec(length(n, d), crossing=crossing, stop_line=stop, road_divider=median[piece],
+                               curb_lines=curb[piece])
+        main, side = (row_lanes[j], col_lanes[i]) if turns % 2 == 0 else (col_lanes[i], row_lanes[j])
+        signals = kind == "cross" and bool(rng.random() < P_SIGNALS)
+        p = SiteParams(kind=kind, lanes_main=main, lanes_side=side, lane_width=base.lane_width,
+                       parking_width=base.parking_width, walkway_width=base.walkway_width,
+                       half_length=max(s.length for s in specs.values()), drive_side=base.drive_side,
+                       carpark=False, parking_curbs=(), arm_specs=specs, signals=signals)
+        nodes.append(GridNode(idx, i, j, xy, p, turns, False))
+
+    # Which local arms meet across each street piece.
+    by_ij = {(nd.col, nd.row): nd for nd in nodes}
+
+    def local_arm(nd: GridNode, d: str) -> str:
+        return next(a for a in "WENS" if _rotate_dir(a, nd.quarter_turns) == d)
+
+    joins = []
+    for a, b in sorted(edges):
+        d = "E" if b[0] > a[0] else "N"
+        na, nb = by_ij[a], by_ij[b]
+        joins.append((na.index, local_arm(na, d), nb.index, local_arm(nb, _OPPOSITE[d])))
+
+    # Grid frame -> world: the grid's bounding box (stubs included) centred on the canvas.
+    reach = STUB_M + OUTER_M
+    lo = np.array([cols[0] - reach, rows[0] - reach])
+    hi = np.array([cols[-1] + reach, rows[-1] + reach])
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s], [s, c]])
+    corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]) @ rot.T
+    mid = 0.5 * (corners.min(axis=0) + corners.max(axis=0))
+    origin = np.array(canvas) / 2 - mid
+    return GridPlan(map_name, seed, canvas, yaw, origin, nodes, joins, cols, rows, edges)
+
+
+@dataclass
+class RealMapExtras:
+    """What a real-scale map holds beyond its sites: the grid and the block car parks."""
+
+    plan: GridPlan
+    carparks: list[dict]  # {"token", "geom", "orientation", "driveway"}
+    records: tuple | None = None  # real_map_records(), once computed
+
+
+def find_lane(site: Site, arm: str, inbound: bool, k: int) -> Lane:
+    """The lane of `site` on local `arm`, direction and index `k` (0 = innermost)."""
+    for ln in site.lanes.values():
+        if ln.layer == "lane" and ln.arm == arm and ln.inbound == inbound and ln.index == k:
+            return ln
+    raise KeyError((site.name, arm, inbound, k))
+
+
+def join_lanes(plan: GridPlan, sites: list[Site]) -> None:
+    """Links the lanes of the two arms that meet across every street piece (both directions)."""
+    for ia, aa, ib, ab in plan.joins:
+        A, B = sites[ia], sites[ib]
+        n = A.params.lanes_main if aa in "WE" else A.params.lanes_side
+        for k in range(n):
+            for src, dst in ((find_lane(A, aa, False, k), find_lane(B, ab, True, k)),
+                             (find_lane(B, ab, False, k), find_lane(A, aa, True, k))):
+                gap = np.hypot(*(np.array(src.arcline[-1]["end_pose"][:2]) - dst.arcline[0]["start_pose"][:2]))
+                assert gap < 1e-6, (A.name, aa, B.name, ab, k, gap)
+                src.outgoing.append(dst.token)
+                dst.incoming.append(src.token)
+
+
+def _block_carparks(plan: GridPlan, sites: list[Site]) -> list[dict]:
+    """Car parks behind the walkways of the blocks, each with a driveway to its street."""
+    from .mapjson import MAP_NAMES
+
+    rng = np.random.default_rng([plan.seed, MAP_NAMES.index(plan.map_name), 7919, 2718, 5])
+    base = plan.nodes[0].params
+    c, s = math.cos(plan.yaw), math.sin(plan.yaw)
+    rot = np.array([[c, -s], [s, c]])
+
+    def world(poly_xy) -> Polygon:
+        return Polygon(np.asarray(poly_xy) @ rot.T + plan.origin)
+
+    taken = [rec["geom"].buffer(1.0) for st in sites for rec in st.polygons["carpark_area"]]
+    row_lanes = {}
+    col_lanes = {}
+    for nd in plan.nodes:
+        p = nd.params
+        h, v = (p.lanes_main, p.lanes_side) if nd.quarter_turns % 2 == 0 else (p.lanes_side, p.lanes_main)
+        row_lanes[nd.row] = h
+        col_lanes[nd.col] = v
+    out = []
+    cols, rows = plan.cols, plan.rows
+    for j in range(len(rows) - 1):
+        for i in range(len(cols) - 1):
+            x0, x1, y0, y1 = cols[i], cols[i + 1], rows[j], rows[j + 1]
+            # Sides of the block: (street piece, along-axis range, the street's line, inward sign, axis).
+            sides = [(((i, j), (i + 1, j)), (x0, x1), y0, +1, 0, row_lanes[j]),
+                     (((i, j + 1), (i + 1, j + 1)), (x0, x1), y1, -1, 0, row_lanes[j + 1]),
+                     (((i, j), (i, j + 1)), (y0, y1), x0, +1, 1, col_lanes[i]),
+                     (((i + 1, j), (i + 1, j + 1)), (y0, y1), x1, -1, 1, col_lanes[i + 1])]
+            for piece, (a0, a1), line, inward, axis, lanes in sides:
+                draw = rng.random()
+                depth = float(rng.uniform(16.0, 24.0))
+                if piece not in plan.edges or draw >= P_CARPARK:
+                    continue
+                half = lanes * base.lane_width + base.parking_width
+                near = half + base.walkway_width
+                L = min(0.45 * (a1 - a0), 50.0)
+                m = 0.5 * (a0 + a1)
+                q0, q1 = sorted([line + inward * near, line + inward * (near + depth)])
+                d0, d1 = sorted([line + inward * (half - 0.5), line + inward * near])  # into the road
+                if axis == 0:
+                    lot = [(m - L / 2, q0), (m + L / 2, q0), (m + L / 2, q1), (m - L / 2, q1)]
+                    drive = [(m - 3.0, d0), (m + 3.0, d0), (m + 3.0, d1), (m - 3.0, d1)]
+                    facing = plan.yaw + (math.pi / 2 if inward > 0 else -math.pi / 2)
+                else:
+                    lot = [(q0, m - L / 2), (q1, m - L / 2), (q1, m + L / 2), (q0, m + L / 2)]
+                    drive = [(d0, m - 3.0), (d1, m - 3.0), (d1, m + 3.0), (d0, m + 3.0)]
+                    facing = plan.yaw + (0.0 if inward > 0 else math.pi)
+                geom = world(lot)
+                if any(geom.intersects(t) for t in taken):
+                    continue
+                taken.append(geom.buffer(1.0))
+                tok = plan.token("block_carpark", i, j, piece, axis)
+                out.append({"token": tok, "geom": geom, "driveway": world(drive),
+                            "orientation": float((facing + math.pi) % (2 * math.pi) - math.pi)})
+    return out
+
+
+def build_real_map(map_name: str, seed: int, scene_params: list[SiteParams]):
+    """Every site of the grid (scene sites first), their lanes joined, and the block car parks."""
+    plan = grid_plan(map_name, seed, scene_params)
+    sites = [plan.build_site(nd) for nd in plan.nodes]
+    join_lanes(plan, sites)
+    return plan, sites, RealMapExtras(plan, _block_carparks(plan, sites))
+
+
+@lru_cache(maxsize=8)
+def real_scene_sites(map_name: str, seed: int) -> tuple[Site, ...]:
+    """Only the six scene sites of a real-scale map (cheap: the grid's plan, six sites built)."""
+    from .mapjson import scene_site_params
+
+    plan = grid_plan(map_name, seed, scene_site_params(map_name, seed))
+    return tuple(plan.build_site(nd) for nd in plan.nodes if nd.scene)
+
+
+def _union_parts(geoms, grid: float = 1e-3) -> list[Polygon]:
+    """Polygons of the union of `geoms`, snapped to a `grid` (m) so that touching pieces merge,
+    in a fixed order (by centroid)."""
+    u = shapely.union_all(shapely.set_precision(np.asarray(geoms, dtype=object), grid))
+    parts = [u] if u.geom_type == "Polygon" else [g for g in u.geoms if g.geom_type == "Polygon"]
+    return sorted((p for p in parts if p.area >= 1.0),
+                  key=lambda g: (round(g.centroid.x, 3), round(g.centroid.y, 3)))
+
+
+def _rect_union(a: Polygon, b: Polygon) -> Polygon:
+    """Two rectangles that share a side (the halves of a street piece) as one rectangle."""
+    return shapely.oriented_envelope(shapely.union(a, b))
+
+
+def real_map_records(m) -> tuple[dict[str, list[dict]], dict[str, list[dict]]]:
+    """The map's layers as records (as `Site.polygons` / `Site.lines`), street halves merged.
+
+    Computed once per map (kept in `m.extras`): the JSON and the prior PNG both use them.
+    """
+    if m.extras.records is None:
+        m.extras.records = _merged_records(m)
+    return m.extras.records
+
+
+def _merged_records(m) -> tuple[dict[str, list[dict]], dict[str, list[dict]]]:
+    plan: GridPlan = m.extras.plan
+    sites: list[Site] = m.sites
+    tok = plan.token
+    polygons: dict[str, list[dict]] = {k: [] for k in ("drivable_area", "road_segment", "road_block", "lane",
+                                                       "ped_crossing", "walkway", "stop_line", "carpark_area",
+                                                       "lane_connector")}
+    lines: dict[str, list[dict]] = {k: [] for k in ("road_divider", "lane_divider", "traffic_light")}
+    by_token: dict[str, dict] = {}
+    for st in sites:
+        for layer in ("road_segment", "road_block"):
+            for rec in st.polygons[layer]:
+                by_token[rec["token"]] = dict(rec)
+    lanes: dict[str, Lane] = {t: ln for st in sites for t, ln in st.lanes.items()}
+    remap: dict[str, str] = {}
+    dropped: set[str] = set()
+    merged_lanes: dict[str, Lane] = {}
+
+    def stok(site: Site, *parts) -> str:
+        return tok(site.name, *parts)
+
+    for ia, aa, ib, ab in plan.joins:
+        A, B = sites[ia], sites[ib]
+        sa, sb = stok(A, "road_segment", aa), stok(B, "road_segment", ab)
+        by_token[sa]["geom"] = _rect_union(by_token[sa]["geom"], by_token[sb]["geom"])
+        remap[sb] = sa
+        dropped.add(sb)
+        for ina in (True, False):
+            ba, bb = stok(A, "road_block", aa, ina), stok(B, "road_block", ab, not ina)
+            by_token[ba]["geom"] = _rect_union(by_token[ba]["geom"], by_token[bb]["geom"])
+            remap[bb] = ba
+            dropped.add(bb)
+        n = A.params.lanes_main if aa in "WE" else A.params.lanes_side
+        for k in range(n):
+            for up, down in ((find_lane(A, aa, False, k), find_lane(B, ab, True, k)),
+                             (find_lane(B, ab, False, k), find_lane(A, aa, True, k))):
+                u0 = up.arcline[0]
+                length = up.arcline[0]["segment_length"][1] + down.arcline[0]["segment_length"][1]
+                arc = _straight_arc(np.array(u0["start_pose"][:2]), u0["start_pose"][2], length)
+                left = np.array([up.left_edge[0], down.left_edge[1]])
+                right = np.array([up.right_edge[0], down.right_edge[1]])
+                poly = Polygon([left[0], left[1], right[1], right[0]])
+                merged_lanes[up.token] = Lane(up.token, "lane", [arc], poly, left, right,
+                                              incoming=list(up.incoming),
+                                              outgoing=[t for t in down.outgoing if t != up.token],
+                                              arm=up.arm, inbound=up.inbound, index=up.index)
+                remap[down.token] = up.token
+                dropped.add(down.token)
+
+    def rm(t: str) -> str:
+        return remap.get(t, t)
+
+    da_token = tok("drivable_area")
+    # Drivable area: one record, the union of every site's road and the car parks' driveways.
+    roads = [rec["geom"] for st in sites for rec in st.polygons["drivable_area"]]
+    roads += [cp["driveway"] for cp in m.extras.carparks]
+    polygons["drivable_area"].append({"token": da_token, "geom": _union_parts(roads)})
+    for st in sites:
+        for rec in st.polygons["road_segment"]:
+            if rec["token"] in dropped:
+                continue
+            polygons["road_segment"].append({**by_token[rec["token"]], "drivable_area_token": da_token})
+    for st in sites:
+        for rec in st.polygons["road_block"]:
+            if rec["token"] in dropped:
+                continue
+            r = by_token[rec["token"]]
+            polygons["road_block"].append({**r, "road_segment_token": rm(r["road_segment_token"])})
+    for st in sites:
+        for layer in ("lane", "lane_connector"):
+            for rec in st.polygons[layer]:
+                t = rec["token"]
+                if t in dropped:
+                    continue
+                ln = merged_lanes.get(t, lanes[t])
+                ln = replace(ln, incoming=[rm(x) for x in ln.incoming if rm(x) != t],
+                             outgoing=[rm(x) for x in ln.outgoing if rm(x) != t])
+                polygons[layer].append({"token": t, "geom": ln.polygon, "lane": ln})
+    for st in sites:
+        for rec in st.polygons["ped_crossing"]:
+            polygons["ped_crossing"].append({**rec, "road_segment_token": rm(rec["road_segment_token"])})
+    walks = [rec["geom"] for st in sites for rec in st.polygons["walkway"]]
+    for i, g in enumerate(_union_parts(walks)):
+        polygons["walkway"].append({"token": tok("walkway", i), "geom": g})
+    for st in sites:
+        for rec in st.polygons["stop_line"]:
+            polygons["stop_line"].append({**rec, "road_block_token": rm(rec["road_block_token"])})
+    for st in sites:
+        for rec in st.polygons["carpark_area"]:
+            polygons["carpark_area"].append({**rec, "road_block_token": rm(rec["road_block_token"])})
+    if m.extras.carparks:
+        blocks = polygons["road_block"]
+        tree = shapely.STRtree([b["geom"] for b in blocks])
+        for cp in m.extras.carparks:
+            near = int(tree.query_nearest(cp["driveway"])[0])
+            polygons["carpark_area"].append({"token": cp["token"], "geom": cp["geom"],
+                                             "orientation": cp["orientation"],
+                                             "road_block_token": blocks[near]["token"]})
+
+    # Centre and lane dividers: the two halves of a street piece end at the same point.
+    ends: dict[tuple, list[tuple[int, str, dict]]] = {}
+    for si, st in enumerate(sites):
+        for layer in ("road_divider", "lane_divider"):
+            for rec in st.lines[layer]:
+                end = np.asarray(rec["geom"].coords)[-1]
+                ends.setdefault((round(float(end[0]), 2), round(float(end[1]), 2)), []).append((si, layer, rec))
+    partner: dict[str, dict] = {}
+    skip: set[str] = set()
+    for group in ends.values():
+        if len(group) == 2 and group[0][0] != group[1][0]:
+            (_, la, ra), (_, lb, rb) = group
+            assert la == lb, (la, lb)
+            first, second = (ra, rb) if ra["token"] < rb["token"] else (rb, ra)
+            geom = LineString([np.asarray(first["geom"].coords)[0], np.asarray(second["geom"].coords)[0]])
+            partner[first["token"]] = {**first, "geom": geom}
+            skip.add(second["token"])
+    for st in sites:
+        for layer in ("road_divider", "lane_divider"):
+            for rec in st.lines[layer]:
+                if rec["token"] in skip:
+                    continue
+                r = partner.get(rec["token"], rec)
+                if layer == "road_divider":
+                    r = {**r, "road_segment_token": rm(r["road_segment_token"])}
+                lines[layer].append(r)
+        for rec in st.lines["traffic_light"]:
+            lines["traffic_light"].append({**rec, "from_road_block_token": rm(rec["from_road_block_token"])})
+    return polygons, lines
+
