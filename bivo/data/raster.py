@@ -80,6 +80,7 @@ DEVKIT_LINE_WIDTH_M = 3.0
 
 _LONG_SPAN_PX = 256  # spans at least this long are filled as slices
 _CHUNK_SPANS = 1 << 15  # short spans filled per numpy call (at most 8M pixels)
+_BATCH_CROSSINGS = 1 << 20  # row crossings computed per batch of polygons (~80 MB of temporaries)
 _MAX_CANVAS_PX = 32767  # cv2.warpAffine addresses source pixels with int16 coordinates
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # (col, row) <-> (row, col)
 
@@ -124,35 +125,63 @@ def _polygons_of(geom: BaseGeometry) -> Iterable[Polygon]:
 def _fill(packed: NDArray[np.uint8], geom: BaseGeometry, canvas: GridSpec, bit: int) -> None:
     """Set ``bit`` of the pixels of ``packed`` whose centre lies inside polygon(s) ``geom`` (world).
 
+    One geometry; see :func:`_fill_many`.
+    """
+    _fill_many(packed, [geom], canvas, bit)
+
+
+def _fill_many(packed: NDArray[np.uint8], geoms: Iterable[BaseGeometry], canvas: GridSpec, bit: int) -> None:
+    """Set ``bit`` of the pixels of ``packed`` whose centre lies inside any polygon of ``geoms`` (world).
+
     An exact scanline fill: each pixel row's centre line is crossed with every ring edge (rows
     half-open in y, so a vertex counts once); sorted along the row, crossings pair up into the
-    spans inside the polygon (even-odd rule, so holes stay out), and a span holds the pixels
-    whose centre x is in [x_in, x_out). The work is the polygon's area in pixels, not its
-    bounding box's. cv2.fillPoly is not used because it also fills pixels that an edge merely
-    touches (up to one pixel outside the polygon).
+    spans inside the polygon (even-odd rule per polygon, so holes stay out and overlapping
+    polygons both count), and a span holds the pixels whose centre x is in [x_in, x_out). The
+    work is the polygons' area in pixels, not their bounding boxes'. All polygons of a call are
+    done together, in batches of about ``_BATCH_CROSSINGS`` row crossings (a real map's layer has
+    thousands of small polygons). cv2.fillPoly is not used because it also fills pixels that an
+    edge merely touches (up to one pixel outside the polygon).
     """
     h, w = packed.shape
     flat = packed.reshape(-1)
     value = np.uint8(1 << bit)
-    for poly in _polygons_of(geom):
-        rings = [_to_px(np.asarray(r.coords, dtype=np.float64)[:, :2], canvas)
-                 for r in (poly.exterior, *poly.interiors)]
-        p0 = np.concatenate([r[:-1] for r in rings])  # shapely rings are closed: last == first
-        p1 = np.concatenate([r[1:] for r in rings])
-        y_lo, y_hi = np.minimum(p0[:, 1], p1[:, 1]), np.maximum(p0[:, 1], p1[:, 1])
-        first = np.maximum(np.ceil(y_lo), 0).astype(np.int64)  # rows r with y_lo <= r < y_hi
-        last = np.minimum(np.ceil(y_hi) - 1, h - 1).astype(np.int64)
-        n = np.maximum(last - first + 1, 0)
+    polys = [p for g in geoms for p in _polygons_of(g)]
+    if not polys:
+        return
+    rings, ring_poly = shapely.get_rings(np.asarray(polys, dtype=object), return_index=True)
+    coords, ring_of = shapely.get_coordinates(rings, return_index=True)
+    px = _to_px(coords.astype(np.float64), canvas)
+    same = ring_of[1:] == ring_of[:-1]  # consecutive points of one (closed) ring make an edge
+    p0, p1 = px[:-1][same], px[1:][same]
+    edge_poly = ring_poly[ring_of[:-1][same]]
+    y_lo, y_hi = np.minimum(p0[:, 1], p1[:, 1]), np.maximum(p0[:, 1], p1[:, 1])
+    first_all = np.maximum(np.ceil(y_lo), 0).astype(np.int64)  # rows r with y_lo <= r < y_hi
+    last_all = np.minimum(np.ceil(y_hi) - 1, h - 1).astype(np.int64)
+    n_all = np.maximum(last_all - first_all + 1, 0)
+    per_poly = np.bincount(edge_poly, weights=n_all, minlength=len(polys))
+    # Batches of whole polygons (edges are in polygon order).
+    cuts = [0]
+    acc = 0.0
+    for i, c in enumerate(per_poly.tolist()):
+        if acc and acc + c > _BATCH_CROSSINGS:
+            cuts.append(i)
+            acc = 0.0
+        acc += c
+    cuts.append(len(polys))
+    edge_start = np.searchsorted(edge_poly, cuts)
+    for e0, e1 in zip(edge_start[:-1].tolist(), edge_start[1:].tolist()):
+        n = n_all[e0:e1]
         total = int(n.sum())
         if total == 0:
             continue
-        edge = np.repeat(np.arange(len(n)), n)
-        rows = first[edge] + np.arange(total) - np.repeat(np.cumsum(n) - n, n)
+        edge = np.repeat(np.arange(e0, e1), n)
+        rows = first_all[edge] + np.arange(total) - np.repeat(np.cumsum(n) - n, n)
         a, b = p0[edge], p1[edge]
         x = a[:, 0] + (rows - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-        order = np.lexsort((x, rows))
+        order = np.lexsort((x, rows, edge_poly[edge]))
         rows, x = rows[order], x[order]
-        # Every closed ring crosses a row an even number of times, so pairs never straddle rows.
+        # Every closed ring crosses a row an even number of times, so pairs never straddle rows
+        # (nor polygons).
         c0 = np.clip(np.ceil(x[0::2]), 0, w).astype(np.int64)
         c1 = np.clip(np.ceil(x[1::2]), 0, w).astype(np.int64)
         span_rows = rows[0::2]
@@ -256,8 +285,7 @@ class MapRaster:
         canvas = _canvas_for((g for gs in shapes.values() for g in gs), resolution_m, pad_m=2 * resolution_m)
         packed = np.zeros(canvas.shape, np.uint8)
         for bit, name in enumerate(layers):
-            for g in shapes[name]:
-                _fill(packed, g, canvas, bit)
+            _fill_many(packed, shapes[name], canvas, bit)
         return cls(packed, canvas, layers, line_width_m, map_name)
 
     @classmethod
