@@ -252,3 +252,39 @@ def test_order_determinism_and_pickle(synth_root, nusc_maps, graphs, devkit_lane
             assert abs(row.distance_m - ref) < 1e-6 and row.distance_m <= 30.0
     with pytest.raises(ValueError):
         graph.nearby((math.nan, 0.0, 0.0))
+
+
+def test_discretize_lanes_is_the_devkit_discretization_bit_for_bit(nusc_maps):
+    """`discretize_lanes` (all lanes at once) gives the bytes of the devkit's `discretize_lane`:
+    on every lane and connector of the synthetic maps, and on random arcline paths of every
+    shape, with zero-length, short and long pieces and several resolutions."""
+    from nuscenes.map_expansion.arcline_path_utils import discretize_lane
+
+    from bivo.data.lanes import discretize_lane_array, discretize_lanes
+
+    for m in nusc_maps.values():
+        paths = list(m.arcline_path_3.values())
+        ours = discretize_lanes(paths, 0.5)
+        for path, pts in zip(paths, ours):
+            ref = np.asarray(discretize_lane(path, 0.5), dtype=np.float64)
+            assert pts.shape == ref.shape and pts.tobytes() == ref.tobytes()
+    rng = np.random.default_rng(0)
+    lanes = []
+    for _ in range(300):
+        lane = []
+        for _ in range(int(rng.integers(1, 4))):
+            seg = [float(x) for x in rng.choice([0.0, 0.3, 1.0, 7.25, 40.0], 3) * rng.uniform(0.5, 1.5, 3)]
+            if sum(seg) == 0.0:
+                seg[1] = 2.0
+            lane.append({"start_pose": [float(v) for v in rng.uniform([-500, -500, -4], [500, 500, 4])],
+                         "end_pose": [0.0, 0.0, 0.0],  # not read by the discretization
+                         "shape": str(rng.choice(["LSL", "RSR", "LSR", "RSL", "LRL", "RLR"])),
+                         "radius": float(rng.choice([999.999, rng.uniform(2.0, 60.0)])),
+                         "segment_length": seg})
+        lanes.append(lane)
+    for res in (0.5, 0.25, 1.3):
+        for lane, pts in zip(lanes, discretize_lanes(lanes, res)):
+            ref = np.asarray(discretize_lane(lane, res), dtype=np.float64)
+            assert pts.shape == ref.shape and pts.tobytes() == ref.tobytes()
+    assert discretize_lane_array(lanes[0], 0.5).tobytes() == discretize_lanes(lanes[:1], 0.5)[0].tobytes()
+    assert discretize_lanes([], 0.5) == [] and discretize_lanes([[]], 0.5)[0].shape == (0, 3)

@@ -1,7 +1,8 @@
 """Nearby lane centrelines for the planner: the cache arrays ``frames/lanes`` and ``lanes_mask``.
 
 A :class:`LaneGraph` discretizes every lane and lane connector of a map ONCE from its arcline
-path (the devkit's ``arcline_path_utils.discretize_lane``), keeps the devkit's connectivity
+path (the devkit's ``arcline_path_utils.discretize_lane``, computed bit for bit by
+:func:`discretize_lane_array`), keeps the devkit's connectivity
 (``get_outgoing_lane_ids`` / ``get_incoming_lane_ids``) and indexes all points with a
 ``scipy.spatial.cKDTree`` (scipy is a dependency of nuscenes-devkit).
 
@@ -37,7 +38,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from nuscenes.map_expansion.arcline_path_utils import discretize_lane
+from nuscenes.map_expansion.arcline_path_utils import compute_segment_sign, pose_at_length
 from scipy.spatial import cKDTree
 
 from bivo.data.geometry import to_local, wrap_angle
@@ -46,6 +47,88 @@ from bivo.data.geometry import to_local, wrap_angle
 Segment = tuple[int, float, float]
 
 _EPS = 1e-6
+
+
+def discretize_lanes(lanes: Sequence[Sequence[Mapping[str, Any]]], resolution_m: float) -> list[NDArray[np.float64]]:
+    """The devkit's ``discretize_lane`` of each lane (a list of arcline paths), as arrays [K, 3], bit for bit.
+
+    The same float operations in the same order as ``arcline_path_utils.discretize``, for all
+    points of all lanes at once instead of one Python call chain per point (a real-scale map
+    has hundreds of thousands): ``math.cos``/``math.sin`` as the devkit (numpy's may differ
+    in the last bit), the devkit's own ``pose_at_length`` where a step enters the next piece
+    of a path, and its step rule (at most one piece change per step). tests/test_lanes.py
+    compares it with the devkit on every lane of the synthetic maps and on random paths.
+    """
+    # Runs of consecutive steps of one path that share a base pose and a curvature, in output
+    # order: (base pose, g_s, kappa, step length, first step number in the path, steps).
+    runs: list[tuple[Sequence[float], float, float, float, int, int]] = []
+    sizes = []
+    for lane in lanes:
+        total = 0
+        for path in lane:
+            seg = path["segment_length"]
+            path_length = sum(seg)
+            n = int(max(math.ceil(path_length / resolution_m) + 1.5, 2))
+            res = path_length / (n - 1)
+            cumulative = (seg[0], seg[0] + seg[1], path_length + res)
+            kappa = [sg / path["radius"] for sg in compute_segment_sign(path)]
+            starts, g, k = [0], 0, 0
+            while g < 2 and k < n:  # the first later step past the end of piece g
+                st = max(k, min(n, int(cumulative[g] / res)))
+                while st > k and (st - 1) * res > cumulative[g]:
+                    st -= 1
+                while st < n and not st * res > cumulative[g]:
+                    st += 1
+                if st >= n:
+                    break
+                starts.append(st)
+                g += 1
+                k = st + 1
+            bounds = [*starts, n]
+            for g, (k0, k1) in enumerate(zip(bounds[:-1], bounds[1:])):
+                if k1 <= k0:
+                    continue
+                if g == 0:
+                    base, g_s = path["start_pose"], 0.0
+                else:
+                    g_s = k0 * res
+                    base = pose_at_length(path, g_s)
+                runs.append((base, g_s, kappa[g], res, k0, k1 - k0))
+            total += n
+        sizes.append(total)
+    if not runs:
+        return [np.zeros((0, 3)) for _ in lanes]
+    r_len = np.array([r[5] for r in runs], np.int64)
+
+    def per_step(values: list[float]) -> NDArray[np.float64]:
+        return np.repeat(np.array(values, np.float64), r_len)
+
+    within = np.arange(int(r_len.sum())) - np.repeat(np.cumsum(r_len) - r_len, r_len)
+    step_no = np.repeat(np.array([r[4] for r in runs], np.int64), r_len) + within
+    kp = per_step([r[2] for r in runs])
+    step = step_no * per_step([r[3] for r in runs]) - per_step([r[1] for r in runs])
+    theta = kp * step
+    tx, ty = 1.0 * step, 0.0 * step
+    curved = np.abs(kp) >= 1e-6
+    if curved.any():
+        th = theta[curved].tolist()
+        ct = np.fromiter(map(math.cos, th), np.float64, len(th))
+        sn = np.fromiter(map(math.sin, th), np.float64, len(th))
+        tx[curved] = (0.0 * (ct - 1.0) + 1.0 * sn) / kp[curved]
+        ty[curved] = (1.0 * (1.0 - ct) + 0.0 * sn) / kp[curved]
+    yaw0 = [float(r[0][2]) for r in runs]
+    c0 = per_step(list(map(math.cos, yaw0)))
+    s0 = per_step(list(map(math.sin, yaw0)))
+    out = np.empty((len(step), 3), np.float64)
+    out[:, 0] = c0 * tx - s0 * ty + per_step([float(r[0][0]) for r in runs])
+    out[:, 1] = s0 * tx + c0 * ty + per_step([float(r[0][1]) for r in runs])
+    out[:, 2] = (per_step(yaw0) + theta - -math.pi) % (2 * math.pi) + -math.pi
+    return np.split(out, np.cumsum(sizes)[:-1])
+
+
+def discretize_lane_array(lane: Sequence[Mapping[str, Any]], resolution_m: float) -> NDArray[np.float64]:
+    """The devkit's ``discretize_lane`` of one lane as an array [K, 3], bit for bit (see :func:`discretize_lanes`)."""
+    return discretize_lanes([lane], resolution_m)[0]
 
 
 class LaneRow(NamedTuple):
@@ -133,11 +216,12 @@ class LaneGraph:
     @classmethod
     def from_nusc_map(cls, nusc_map: Any, resolution_m: float = 0.5) -> LaneGraph:
         """Discretize every lane and lane connector of a devkit ``NuScenesMap`` (once per map)."""
-        polylines = {}
+        paths = {}
         for rec in list(nusc_map.lane) + list(nusc_map.lane_connector):
             path = nusc_map.arcline_path_3.get(rec["token"], [])
             if path:
-                polylines[rec["token"]] = np.asarray(discretize_lane(path, resolution_m), dtype=np.float64)
+                paths[rec["token"]] = path
+        polylines = dict(zip(paths, discretize_lanes(list(paths.values()), resolution_m)))
         conn = nusc_map.connectivity
         outgoing = {t: conn[t]["outgoing"] for t in polylines if t in conn}
         incoming = {t: conn[t]["incoming"] for t in polylines if t in conn}
