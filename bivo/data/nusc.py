@@ -123,7 +123,8 @@ def load_map(dataroot: str | Path, map_name: str):
     if not path.is_file():
         raise BivoError(f"missing map expansion {path} (download the nuScenes map expansion v1.3)")
     try:
-        return NuScenesMap(dataroot=str(dataroot), map_name=map_name)
+        with no_gc():  # a real map is a million small records, as the tables are
+            return NuScenesMap(dataroot=str(dataroot), map_name=map_name)
     except json.JSONDecodeError as err:
         raise BivoError(f"malformed map expansion {path}: {err.msg} at line {err.lineno}") from None
     except (KeyError, TypeError, IndexError) as err:

@@ -219,6 +219,10 @@ def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: st
             lane_layer = raster if "lane" in raster.layers else MapRaster.from_nusc_map(
                 m, layers=("lane",), resolution_m=cfg.map_resolution_m)
             _MAPS[key] = MapContext(raster, LaneGraph.from_nusc_map(m), lane_layer)
+            del m
+    # The devkit's NuScenesMap is a reference cycle (its explorer points back at it): free it
+    # now, not in the forked workers (a real-scale map holds a few hundred MB of records).
+    gc.collect()
     if timings is not None:
         timings["map_build_s"] = time.perf_counter() - t0
     attrs = {
