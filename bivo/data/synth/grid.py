@@ -485,7 +485,7 @@ def _block_carparks(plan: GridPlan, sites: list[Site]) -> list[dict]:
                     drive = [(d0, m - 3.0), (d1, m - 3.0), (d1, m + 3.0), (d0, m + 3.0)]
                     facing = plan.yaw + (0.0 if inward > 0 else math.pi)
                 geom = world(lot)
-                if any(geom.intersects(t) for t in taken):
+                if taken and shapely.intersects(geom, np.asarray(taken, dtype=object)).any():
                     continue
                 taken.append(geom.buffer(1.0))
                 tok = plan.token("block_carpark", i, j, piece, axis)

@@ -20,9 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
-from nuscenes.map_expansion.arcline_path_utils import discretize_lane
 from shapely.geometry import LineString, Polygon, box
 from shapely.ops import unary_union
+
+from bivo.data.lanes import discretize_lanes
 
 ARM_DIRS = {"W": (-1.0, 0.0), "E": (1.0, 0.0), "N": (0.0, 1.0), "S": (0.0, -1.0)}
 STRAIGHT_RADIUS = 999.999  # the devkit's convention for a straight arcline path
@@ -206,11 +207,18 @@ def _turn_arc(start: np.ndarray, h0: float, end: np.ndarray, h1: float) -> dict:
 
 
 def _densify(arclines: list[dict]) -> np.ndarray:
-    poses = np.asarray(discretize_lane(arclines, ROUTE_STEP_M), dtype=float)
-    # Consecutive arcline pieces repeat their joint; drop zero-length steps.
-    keep = np.ones(len(poses), bool)
-    keep[1:] = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1) > 1e-6
-    return poses[keep]
+    return _densify_many([arclines])[0]
+
+
+def _densify_many(paths: list[list[dict]]) -> list[np.ndarray]:
+    """Poses every `ROUTE_STEP_M` along each path (the devkit's discretize_lane, bit for bit)."""
+    out = []
+    for poses in discretize_lanes(paths, ROUTE_STEP_M):
+        # Consecutive arcline pieces repeat their joint; drop zero-length steps.
+        keep = np.ones(len(poses), bool)
+        keep[1:] = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1) > 1e-6
+        out.append(poses[keep])
+    return out
 
 
 def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], token,
@@ -313,6 +321,7 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
                 movements.append((a, b, kind, ka, kb))
 
     connectors: list[tuple[str, str, str, str, str]] = []  # (token, from, to, maneuver, arm pair)
+    arcs = {}  # movement -> the connector's arcline path (junctions)
     for a, b, kind, ka, kb in movements:
         src, dst = lane_of(a, True, ka), lane_of(b, False, kb)
         if not has_side:
@@ -324,10 +333,18 @@ def build_site(name: str, params: SiteParams, pose: tuple[float, float, float], 
         p1 = np.array(dst.arcline[0]["start_pose"][:2])
         h1 = dst.arcline[0]["start_pose"][2]
         if kind == "through":
-            arc = _straight_arc(p0, h0, float(np.linalg.norm(p1 - p0)))
+            arcs[(a, b, ka, kb)] = _straight_arc(p0, h0, float(np.linalg.norm(p1 - p0)))
         else:
-            arc = _turn_arc(p0, h0, p1, h1)
-        centre = _densify([arc])[:, :2]
+            arcs[(a, b, ka, kb)] = _turn_arc(p0, h0, p1, h1)
+    centres = dict(zip(arcs, _densify_many([[arc] for arc in arcs.values()])))
+    for a, b, kind, ka, kb in (movements if has_side else ()):
+        src, dst = lane_of(a, True, ka), lane_of(b, False, kb)
+        p0 = np.array(src.arcline[-1]["end_pose"][:2])
+        h0 = src.arcline[-1]["end_pose"][2]
+        p1 = np.array(dst.arcline[0]["start_pose"][:2])
+        h1 = dst.arcline[0]["start_pose"][2]
+        arc = arcs[(a, b, ka, kb)]
+        centre = centres[(a, b, ka, kb)][:, :2]
         line = LineString(centre)
         poly = line.buffer(w / 2, cap_style="flat", join_style="round")
         nrm = np.array([-math.sin(h0), math.cos(h0)]) * w / 2
