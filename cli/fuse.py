@@ -27,16 +27,18 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from bivo.errors import BivoError
-    from bivo.models.fused_cache import fuse_cache
-    from bivo.models.fusion import FusionConfig  # here: torch loads only for this command
 
-    if args.evidence is None:
-        args.evidence = FusionConfig().evidence
-    if not 0.0 < args.evidence <= 1.0:
+    # Checked before torch loads (2 s): a bad value fails at once.
+    if args.evidence is not None and not 0.0 < args.evidence <= 1.0:
         raise BivoError(f"--evidence must be in (0, 1], got {args.evidence}")
     for flag, v in (("--driver-rate", args.driver_rate), ("--cell-rate", args.cell_rate)):
         if v is not None and not 0.0 < v < 1.0:
             raise BivoError(f"{flag} must be in (0, 1), got {v}")
+    from bivo.models.fused_cache import fuse_cache
+    from bivo.models.fusion import FusionConfig
+
+    if args.evidence is None:
+        args.evidence = FusionConfig().evidence
     cfg = FusionConfig(evidence=args.evidence, driver_rate=args.driver_rate, cell_rate=args.cell_rate)
     attrs = fuse_cache(args.cache, args.checkpoint, cfg, overwrite=args.overwrite, progress=not args.quiet)
     print(json.dumps({k: attrs[k] for k in ("checkpoint_name", "checkpoint_sha256", "fusion", "complete")}))

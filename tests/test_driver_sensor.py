@@ -177,9 +177,6 @@ def test_fuse_writes_resumes_and_guards(cache_path, checkpoint, tmp_path, monkey
     r = _bivo("fuse", "--cache", str(work), "--checkpoint", str(other))
     assert r.returncode != 0 and "--overwrite" in r.stderr and "Traceback" not in r.stderr
     np.testing.assert_array_equal(open_cache(work).fused["ego_ogm"][:], fused)
-    r = _bivo("fuse", "--cache", str(work), "--checkpoint", str(other), "--overwrite", "--quiet")
-    assert r.returncode == 0, r.stderr
-    assert open_cache(work).fused.attrs["checkpoint_name"] == "other.ckpt"
     # Rates given on the command line are used as given (another cache's fusion), not estimated.
     r = _bivo("fuse", "--cache", str(work), "--checkpoint", str(other), "--cell-rate", "1.5")
     assert r.returncode == 2 and "--cell-rate must be in (0, 1)" in r.stderr and "Traceback" not in r.stderr
@@ -187,6 +184,7 @@ def test_fuse_writes_resumes_and_guards(cache_path, checkpoint, tmp_path, monkey
               "--driver-rate", "0.07", "--cell-rate", "0.05")
     assert r.returncode == 0, r.stderr
     given = open_cache(work).fused.attrs
+    assert given["checkpoint_name"] == "other.ckpt"  # --overwrite replaced the first checkpoint's map
     assert given["fusion"]["driver_rate"] == given["fusion_requested"]["driver_rate"] == 0.07
     assert given["fusion"]["cell_rate"] == 0.05 and given["complete"]
     # bivo cache verify still passes with the fused group in place.

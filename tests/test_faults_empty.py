@@ -37,7 +37,7 @@ def _strip_annotations(root, version: str) -> None:
 
 def test_v1_0_test_synth_preprocess_verify_end_to_end(tmp_path):
     root, out = tmp_path / "nuscenes", tmp_path / "test.zarr"
-    r = _bivo("synth", "--out", str(root), "--version", "v1.0-test", "--scenes", "2", "--workers", "1", "--quiet")
+    r = _bivo("synth", "--out", str(root), "--version", "v1.0-test", "--scenes", "2", "--workers", "2", "--quiet")
     assert r.returncode == 0, r.stderr
     _strip_annotations(root, "v1.0-test")
     r = _bivo("preprocess", "--dataroot", str(root), "--version", "v1.0-test", "--out", str(out),

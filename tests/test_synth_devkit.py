@@ -158,7 +158,7 @@ def test_same_seed_same_files_and_different_seed_different_content(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     synthesize(a, SynthConfig(scenes=2, seed=5), workers=1, progress=False)
     synthesize(b, SynthConfig(scenes=2, seed=5), workers=2, progress=False)
-    synthesize(c, SynthConfig(scenes=2, seed=6), workers=1, progress=False)
+    synthesize(c, SynthConfig(scenes=2, seed=6), workers=2, progress=False)
     assert _digest(a) == _digest(b)
     da, dc = _digest(a), _digest(c)
     assert da.keys() - {k for k in da if k.endswith(".png")} != set()
