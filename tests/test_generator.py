@@ -292,14 +292,16 @@ def test_fit_traj_cvae_then_export_matches(cache_path, tmp_path):
     assert hp["_class_path"] == "bivo.models.generator.TrajectoryGenerator" and hp["conditioning"] == "obs"
     assert hp["ego_grid"] == grid_dict(c.ego_grid) and hp["road_channels"] == len(c.attrs["road_channels"])
 
-    # A checkpoint of the former classes (TrajectoryCVAE, ...: no conditioning recorded) still exports, as its kind.
+    # A checkpoint of the former classes (TrajectoryCVAE, ...: no conditioning recorded) still exports, as its kind
+    # (in this process: the command line's export is checked above).
+    from bivo.models.export import export_checkpoint
+
     ckpt = torch.load(ck, map_location="cpu", weights_only=True)
     for former, kind in (("TrajectoryCVAE", "traj-cvae"), ("BiVOGenerator", "generator")):
         old_hp = {k: v for k, v in ckpt["hyper_parameters"].items() if k != "conditioning"}
         old = tmp_path / f"{former}.ckpt"
         torch.save({**ckpt, "hyper_parameters": {**old_hp, "_class_path": f"bivo.models.generator.{former}"}}, old)
-        r = _bivo("export", "--checkpoint", str(old), "--out", str(tmp_path / former), "--cache", str(cache_path))
-        assert r.returncode == 0, r.stderr
+        export_checkpoint(old, tmp_path / former, cache=cache_path)
         meta = json.loads((tmp_path / former / "model.json").read_text())
         assert meta["kind"] == kind and meta["conditioning"] == VARIANTS[kind]
     got = load_artifact(tmp_path / "TrajectoryCVAE")(b["road"], b["cond"], u)
