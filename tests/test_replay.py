@@ -286,12 +286,17 @@ def test_heuristic_threshold_from_the_training_split(fused_cache):
     assert model.describe()["statistics"]["threshold"]["lift"] == 2.0
 
 
-def test_sample_quality_by_hand():
-    grid = _grid()
+def _right_half_occluded(grid):
+    """A hand batch on `grid` whose cells at x >= 10 m are occluded (M = 0.5 everywhere)."""
     h, w = grid.shape
     obs = np.zeros((h, w), np.uint8)
     obs[:, 20:] = 2  # occluded for x >= 10 m
-    batch = _hand_batch(grid, np.full((h, w), 0.5, np.float32), obs)
+    return _hand_batch(grid, np.full((h, w), 0.5, np.float32), obs)
+
+
+def test_sample_quality_by_hand():
+    grid = _grid()
+    batch = _right_half_occluded(grid)
     t = torch.arange(11, dtype=torch.float64) * 0.5
     n = 4  # A: hidden car in occluded space; B: hidden car in free space; C: hidden pedestrian; D: visible car
     xy = torch.zeros(1, n, 11, 2, dtype=torch.float64)
@@ -331,10 +336,7 @@ class _Fixed(OcclusionModel):
 
 def test_sampled_method_weights_and_start_filter():
     grid = _grid()
-    h, w = grid.shape
-    obs = np.zeros((h, w), np.uint8)
-    obs[:, 20:] = 2  # occluded for x >= 10 m
-    batch = _hand_batch(grid, np.full((h, w), 0.5, np.float32), obs)
+    batch = _right_half_occluded(grid)
     xy = torch.zeros(1, 4, 11, 2, dtype=torch.float64)
     xy[0, :, 0, 0] = torch.tensor([15.0, 12.0, 5.0, 20.0])  # the third starts in free space
     mask = torch.ones(1, 4, 11, dtype=torch.bool)
