@@ -28,6 +28,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache", default=None, help="its cache (default: DATA.zarr; made if missing)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--scenario", action="append", default=[], metavar="NAME=VALUE",
+                    help="ScenarioConfig override for the dataset written (as `bivo synth --scenario`)")
     ap.add_argument("--out", default=None, help="JSON file for the results (default: DATA-testbed.json)")
     ap.add_argument("--no-gap", action="store_true", help="only the critical share (no per-class replay)")
     args = ap.parse_args()
@@ -37,8 +39,10 @@ def main() -> None:
     t0 = time.perf_counter()
     if not data.exists():
         from bivo.data.synth.dataset import SynthConfig, synthesize
+        from bivo.data.synth.scenarios import scenario_config
 
-        synthesize(data, SynthConfig(scenes=args.scenes, seed=args.seed), workers=args.workers, progress=False)
+        synthesize(data, SynthConfig(scenes=args.scenes, seed=args.seed, scenario=scenario_config(args.scenario)),
+                   workers=args.workers, progress=False)
         res["synth_s"] = time.perf_counter() - t0
     from bivo.data.synth.statistics import dataset_statistics
 

@@ -33,6 +33,9 @@ def add_parser(sub) -> None:
                    help=f"small: one arterial with six sites per map (default: {DEFAULT_MAP_SCALE}); "
                         "real: a street grid of the real map's size and about its layer counts "
                         "(boston-seaport ~3 x 2 km, ~1,200 lanes), scenes at six sites on it")
+    p.add_argument("--scenario", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a ScenarioConfig field (repeatable; tuples as LO,HI), e.g. "
+                        "--scenario hazard_fraction=0.5; the fields are listed in docs/synthetic-data.md")
     p.add_argument("--workers", type=positive_int, default=None, help="processes (default: all cores)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -42,9 +45,12 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     # Imported here: `bivo --help` and the other commands need no devkit.
     from bivo.data.synth.dataset import SynthConfig, synthesize
+    from bivo.data.synth.scenarios import scenario_config
 
     t0 = time.perf_counter()
-    cfg = SynthConfig(scenes=args.scenes, seed=args.seed, version=args.version, map_scale=args.map_scale)
+    scenario = scenario_config(args.scenario)  # before anything is written
+    cfg = SynthConfig(scenes=args.scenes, seed=args.seed, version=args.version, map_scale=args.map_scale,
+                      scenario=scenario)
     summary = synthesize(args.out, cfg, overwrite=args.overwrite, workers=args.workers, progress=not args.quiet)
     shown = {k: v for k, v in summary.items() if k != "config"}
     print(json.dumps(shown, indent=2))

@@ -458,6 +458,20 @@ def test_9_option_errors_are_one_line_and_come_before_the_data(tmp_path, capsys,
     assert not (tmp_path / "runs").exists()  # nothing was set up or written
 
 
+def test_9_a_bad_scenario_override_is_one_line_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "ds"
+    for pair, want in (("no_such=1", "expected NAME=VALUE with NAME one of"),
+                       ("hazard_fraction=lots", "hazard_fraction takes float values like 0.3"),
+                       ("ego_speed=8", "ego_speed takes tuple values like (8.0, 12.5)")):
+        line = _error_line(_bivo_here(capsys, "synth", "--out", out, "--scenario", pair, "--quiet"))
+        assert repr(pair) in line and want in line, line
+    assert not out.exists()
+    from bivo.data.synth.scenarios import ScenarioConfig, scenario_config
+
+    cfg = scenario_config(["hazard_fraction=0.5", "ego-speed=9,11", "hazard_tries=3"])
+    assert cfg == ScenarioConfig(hazard_fraction=0.5, ego_speed=(9.0, 11.0), hazard_tries=3)
+
+
 def test_9_a_bug_still_shows_its_traceback(monkeypatch, capsys):
     from bivo.cli import cache as cache_cmd
     from bivo.cli import main as cli_main

@@ -248,6 +248,21 @@ def test_witnesses_react_in_view_before_the_hazard_reaches_the_ego_lane(hazard_s
     assert all(shown), shown
 
 
+def test_planted_hazards_are_annotated_while_hidden(hazard_scenes):
+    """A planted hazard is in the data while it is hidden: the lidar saw it (walking to where it
+    crosses) before it went out of the ego's line of sight, so nuScenes' rule (boxes from the
+    first sighting on, annotate.py) gives it a box at a keyframe where the ego cannot see it."""
+    planted = [sc for sc in hazard_scenes if sc.hazard]
+    assert planted
+    for sc in planted:
+        _, keep = _annotation(sc, ScenarioConfig(), np.random.default_rng(0))
+        h = next(i for i, a in enumerate(sc.agents) if a.tag == "hazard")
+        t_c = sc.hazard_info["t_enter_ego_lane"]
+        win = np.flatnonzero((sc.times >= t_c - 2.5) & (sc.times <= t_c))
+        hidden_boxes = [k for k in win if keep[h, k] and not _visible(sc, k).get(h, True)]
+        assert hidden_boxes, (sc.hazard, t_c)
+
+
 def test_cue_drivers_yield_to_a_pedestrian_the_ego_does_not_see_in_time(scenes):
     """Cue events (cues.py): the driver slows with the pedestrian in its driver grid, in the ego's
     line of sight, while the pedestrian is hidden from the ego at some of those keyframes."""

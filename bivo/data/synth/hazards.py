@@ -28,6 +28,7 @@ from bivo.data.grid import ego_grid
 from bivo.data.occlusion import line_of_sight
 
 from .agents import KINDS, PED_MIX, pick
+from .annotate import sensor_view
 from .planting import (
     Box,
     Section,
@@ -46,9 +47,25 @@ from .world import Mover, World
 #: A planted hazard's check holds over a run of simulation steps at least this long (s), so that
 #: the 2 Hz keyframes (0.5 s apart, jittered by `keyframe_jitter_s`) sample it at least once.
 HOLD_RUN_S = 0.6
-#: The witness has braked: its speed fell by at least this much (m/s) over the last second, so
-#: that the keyframes' finite differences (0.5 s apart) show a deceleration of 1 m/s^2 or more.
+#: The witness has braked: its speed fell by at least this much (m/s) over the last
+#: `WITNESS_LOOKBACK_S`, so that the keyframes' finite differences (0.5 s apart; the
+#: statistics' braking looks at the accelerations of the 2 s past) show a deceleration of
+#: 1 m/s^2 or more. A witness that has just come to a stop still counts, as it does there.
 WITNESS_DROP_MPS = 1.0
+WITNESS_LOOKBACK_S = 1.5
+#: The statistics' hazard horizon (s): a keyframe counts only with this much future in the scene
+#: (`bivo.data.synth.statistics.StatsConfig.horizon_steps` keyframes), so a planted hazard is
+#: timed for the keyframes before the scene's last `HORIZON_S`.
+HORIZON_S = 5.0
+#: A planted pedestrian walks this far (m) along its walkway to its crossing point (a cyclist
+#: twice as far), from ahead of it or from behind, at random.
+APPROACH_M = (10.0, 25.0)
+
+
+def last_hazard_time(cfg) -> float:
+    """The latest time (s) at which a planted hazard may still be hidden and witnessed: the last
+    keyframe with a full `HORIZON_S` of future, less the keyframes' jitter."""
+    return (cfg.n_keyframes - 1) * cfg.keyframe_dt_s - HORIZON_S - cfg.keyframe_jitter_s
 
 
 def hazard_holds(W: World, ego_sim: np.ndarray) -> bool:
@@ -56,7 +73,8 @@ def hazard_holds(W: World, ego_sim: np.ndarray) -> bool:
     at the keyframes: in its last 2.5 s before entering the ego's lane it is hidden from the ego
     over a run of at least `HOLD_RUN_S` and, when it has a witness, over such a run the witness
     also has it in its driver grid (20 x 30 m ahead of its front bumper), is in the ego's line of
-    sight and has braked (`WITNESS_DROP_MPS` over the last second). Checked at every simulation
+    sight and has braked (`WITNESS_DROP_MPS` over the last `WITNESS_LOOKBACK_S`), at times
+    before `last_hazard_time` (keyframes with a full horizon). Checked at every simulation
     step: a check at 0.5 s steps accepted hazards whose witness reacted between two keyframes,
     just before the hazard came into the ego's view, which no keyframe showed."""
     info = W.hazard_info
@@ -68,8 +86,8 @@ def hazard_holds(W: World, ego_sim: np.ndarray) -> bool:
     t_c = info["t_enter_ego_lane"]
     grid = ego_grid()
     dt = W.cfg.sim_dt_s
-    lag = int(round(1.0 / dt))
-    steps = np.flatnonzero((W.t >= t_c - 2.5 - 1e-9) & (W.t <= t_c - 0.3 + 1e-9))
+    lag = int(round(WITNESS_LOOKBACK_S / dt))
+    steps = np.flatnonzero((W.t >= t_c - 2.5 - 1e-9) & (W.t <= min(t_c - 0.3, last_hazard_time(W.cfg)) + 1e-9))
     hidden = np.zeros(len(steps), bool)
     witnessed = np.zeros(len(steps), bool)
     for j, k in enumerate(steps):
@@ -92,9 +110,30 @@ def hazard_holds(W: World, ego_sim: np.ndarray) -> bool:
             d = to_local(W.agents[h].xy[k][None], np.array([*front, a.yaw[k]]))[0]
             witnessed[j] |= bool(0.0 <= d[0] < 30.0 and abs(d[1]) < 10.0)
     need = int(round(HOLD_RUN_S / dt)) + 1  # steps in a run that spans HOLD_RUN_S
-    hidden_run, witnessed_run = _longest_run(hidden) >= need, _longest_run(witnessed) >= need
+    # Only the part of a run after the lidar first saw the hazard is annotated (annotate.py).
+    t_seen = _first_sighting(W, ego_sim, h, float(W.t[steps[-1]]) if len(steps) else -np.inf)
+    after = W.t[steps] >= t_seen
+    hidden_run = _longest_run(hidden & after) >= need
+    witnessed_run = _longest_run(witnessed & after) >= need
     W.hazard_check = (hidden_run, witnessed_run, bool(wit))
     return hidden_run and (witnessed_run or not wit)
+
+
+def _first_sighting(W: World, ego_sim: np.ndarray, h: int, t_end: float) -> float:
+    """When the ego's lidar first sees agent h (s; inf if not by t_end): the annotation's 2.5-D cast
+    (:func:`~.annotate.sensor_view`), every 0.5 s from the first keyframe on."""
+    ks = np.flatnonzero((W.t >= -1e-9) & (W.t <= t_end + 1e-9))[:: int(round(0.5 / W.cfg.sim_dt_s))]
+    if not len(ks):
+        return np.inf
+    agents = [a for a in W.agents if a.present is not None]
+    order = [i for i, a in enumerate(W.agents) if a.present is not None]
+    xy = np.stack([a.xy[ks] for a in agents])
+    yaw = np.stack([a.yaw[ks] for a in agents])
+    present = np.stack([a.present[ks] for a in agents]) & np.array([a.role != "removed" for a in agents])[:, None]
+    size = np.array([a.size for a in agents], float)
+    view = sensor_view(ego_sim[ks, :3], xy, yaw, size, present, W.cfg.annotation_range_m)
+    seen = np.flatnonzero(view.sighted[order.index(h)])
+    return float(W.t[ks[seen[0]]]) if len(seen) else np.inf
 
 
 def _longest_run(flags: np.ndarray) -> int:
@@ -126,7 +165,7 @@ def _conflict_steps(W: World, ego: Mover, ego_sim: np.ndarray, rng) -> list[int]
     idx = np.arange(0, len(t), 5)
     s_ego = np.array([R.s_of(ego.route, p) for p in ego_sim[idx, :2]])
     fast = np.array([ego_sim[max(i - 20, 0):i + 1, 3].min() for i in idx])  # over the 2 s up to it
-    ok = (t[idx] > 4.0) & (t[idx] < W.cfg.duration_s - 3.0) & (fast > 4.0)
+    ok = (t[idx] > 4.0) & (t[idx] < last_hazard_time(W.cfg) + 1.0) & (fast > 4.0)
     zebra = W.crossings.s[ego.route]
     zebra = zebra[np.isfinite(zebra)]
     at_zebra = ok & (np.abs(s_ego[:, None] - zebra[None]).min(1) < 1.0) if len(zebra) else np.zeros(len(idx), bool)
@@ -177,12 +216,20 @@ def _crossing_plan(W: World, ego: Mover, ego_sim: np.ndarray, k: int, rng, witne
     def t_at(lat: float) -> float:  # when it reaches lateral offset lat (s)
         return t_go + abs(lat_a - lat) / v
 
+    # It walks (rides) along its walkway to where it crosses, from APPROACH_M ahead or behind,
+    # arriving at t_go: road users do not appear behind occluders, and one that the ego's lidar
+    # never saw before it steps out is not annotated while hidden (annotate.py).
+    approach = -float(rng.uniform(*APPROACH_M)) * (2.0 if cyclist else 1.0)
+
     def path(t: float) -> np.ndarray:
-        return sec.point(lat_a - side * max(0.0, t - t_go) * v)
+        if t < t_go:
+            return sec.point(lat_a, approach * min((t_go - t) * v / abs(approach), 1.0))
+        return sec.point(lat_a - side * (t - t_go) * v)
 
     lat_w = sec.lane_between(side) if threat else sec.o_e - side * sec.w
     t_react = t_at(lat_w + side * sec.w / 2) - float(rng.uniform(0.5, 1.5)) if threat else \
-        t_c - float(rng.uniform(1.0, 3.0))
+        t_c - float(rng.uniform(1.5, 3.0))
+    t_react = max(t_react, t_c - 3.0)  # 1-3 s before the hazard reaches the ego's lane
     t_release = t_at(lat_w - side * sec.w / 2) + 0.5
     has_w = witness and sec.is_lane(lat_w)
     natural = natural_witness(W, ego_sim, sec, lat_w, t_react) if has_w else None
@@ -206,7 +253,8 @@ def _crossing_plan(W: World, ego: Mover, ego_sim: np.ndarray, k: int, rng, witne
         return None
 
     def plant() -> str:
-        hz = plan_crossing(W, sec.point(lat_a), sec.point(-lat_a), t_go, rng, kind=kind, speed=v)
+        hz = plan_crossing(W, sec.point(lat_a), sec.point(-lat_a), t_go, rng, kind=kind, speed=v,
+                           approach=sec.point(lat_a, approach))
         W.agents[hz].tag = "hazard"
         W.hazard_info = {"t_enter_ego_lane": t_c, "t_ego": t_e, "t_react": t_react if has_w else None}
         name = "cyclist" if cyclist else "ped"
@@ -263,7 +311,7 @@ def plant_pullout(W: World, ego: Mover, ego_sim: np.ndarray, rng, witness: bool)
     t_c = t_e - float(rng.uniform(0.8, 2.0))  # the car reaches the ego's path
     t_spawn = max(-W.cfg.warmup_s, t_c - s_car / v_c)
     s0 = s_car - v_c * (t_c - t_spawn)
-    if not 2.0 < t_c < W.cfg.duration_s - 2.0:
+    if not 2.0 < t_c < last_hazard_time(W.cfg) + 0.5:
         return ""
     lat_adj = sec.o_e + side * sec.w
     between = sec.is_lane(lat_adj)  # a lane between the side street and the ego's

@@ -12,9 +12,11 @@ from the scene's first keyframe.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
+
+from bivo.errors import BivoError
 
 from . import population as pop
 from .cues import plant_cue
@@ -37,7 +39,7 @@ class ScenarioConfig:
     dropout_prob: float = 0.08
     hazard_fraction: float = 0.3  # scenes with a planted hazard for the ego (hazards.py)
     witness_share: float = 0.75  # planted hazards with a planted witness; the rest have none
-    hazard_tries: int = 5  # places tried for a planted hazard until one comes out as planned
+    hazard_tries: int = 10  # places tried for a planted hazard until one comes out as planned
     cue_events_mean: float = 3.0  # planted pedestrians crossing ahead of another driver (cues.py)
     traffic_density: tuple[float, float] = (0.5, 1.3)  # multiplies vehicle inflow, per scene
     parked_occupancy: tuple[float, float] = (0.25, 0.75)  # fraction of curb taken by parked vehicles
@@ -59,6 +61,33 @@ class ScenarioConfig:
     @property
     def n_keyframes(self) -> int:
         return int(round(self.duration_s / self.keyframe_dt_s))
+
+
+def scenario_config(pairs: list[str]) -> ScenarioConfig:
+    """A :class:`ScenarioConfig` with ``NAME=VALUE`` overrides (tuples as ``LO,HI``); a
+    :class:`~bivo.errors.BivoError` naming the bad pair."""
+    defaults = ScenarioConfig()
+    kinds = {f.name: type(getattr(defaults, f.name)) for f in fields(ScenarioConfig)}
+    out = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in kinds:
+            raise BivoError(f"--scenario {pair!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(kinds))}")
+        kind = kinds[name]
+        try:
+            if kind is tuple:
+                item = type(getattr(defaults, name)[0])
+                value = tuple(item(v) for v in text.split(","))
+                if len(value) != len(getattr(defaults, name)):
+                    raise ValueError
+            else:
+                value = kind(text)
+        except ValueError:
+            raise BivoError(f"--scenario {pair!r}: {name} takes {kind.__name__} values like "
+                             f"{getattr(defaults, name)!r}") from None
+        out[name] = value
+    return replace(defaults, **out)
 
 
 @dataclass
@@ -131,9 +160,9 @@ def _plant_checked(W: World, ego: Mover, ego_first: np.ndarray, rng) -> tuple[st
     for _ in range(W.cfg.hazard_tries):
         snap = W.checkpoint()
         kind = plant_hazard(W, ego, ego_first, rng, witness)
-        if not kind:
+        if not kind:  # no place on this draw (the draws of the place and the hazard differ per try)
             W.rollback(snap)
-            return "", ego_sim
+            continue
         ego_sim = W.simulate(ego)
         if hazard_holds(W, ego_sim):
             return kind, ego_sim
