@@ -56,7 +56,7 @@ Reads = list[tuple[zarr.Array, int, int]]
 
 def make_cache(folder: Path, scenes: int) -> Path:
     from bivo.data.preprocess import preprocess
-    from bivo.data.synth.dataset import SynthConfig, synthesize
+    from bivo.synth.dataset import SynthConfig, synthesize
 
     synthesize(folder / "nuscenes", SynthConfig(scenes=scenes, seed=0), workers=2, progress=False)
     out = folder / "synth.zarr"

@@ -178,7 +178,7 @@ def main() -> None:
     try:
         root = Path(args.dataroot) if args.dataroot else tmp / "synth"
         if not args.dataroot:
-            from bivo.data.synth.dataset import SynthConfig, synthesize
+            from bivo.synth.dataset import SynthConfig, synthesize
 
             synthesize(root, SynthConfig(scenes=args.scenes), workers=args.workers, progress=False)
         n_scenes = len(json.loads((root / args.version / "scene.json").read_text()))

@@ -22,8 +22,8 @@ from nuscenes.map_expansion.map_api import NuScenesMap
 from bivo.data.grid import ego_grid
 from bivo.data.lanes import LaneGraph
 from bivo.data.raster import ROAD_LAYERS, MapRaster, devkit_patch
-from bivo.data.synth.dataset import SynthConfig, synthesize
-from bivo.data.synth.mapjson import MAP_NAMES
+from bivo.synth.dataset import SynthConfig, synthesize
+from bivo.synth.mapjson import MAP_NAMES
 
 # The devkit's own map sizes (m), from NuScenesMapExplorer.get_map_mask.
 REAL_MAP_DIMS = {"singapore-onenorth": (1585.6, 2025.0), "singapore-hollandvillage": (2808.3, 2922.9),

@@ -149,7 +149,7 @@ def run_whole(root: Path, workers: int, out: Path) -> tuple[float, float]:
 
 
 def dataset(base: Path, scale: str, scenes: int, seed: int, workers: int) -> Path:
-    from bivo.data.synth.dataset import SynthConfig, synthesize
+    from bivo.synth.dataset import SynthConfig, synthesize
 
     root = base / scale
     cfg = SynthConfig(scenes=scenes, seed=seed, map_scale=scale)

@@ -4,7 +4,7 @@
         [--cache /tmp/synth/s100.zarr] [--out /tmp/synth/s100-testbed.json]
 
 Writes the dataset (`bivo synth`) and its cache (`bivo preprocess`) where they do not exist yet,
-then measures (1) `bivo.data.synth.statistics.dataset_statistics` on the tables and (2) on the
+then measures (1) `bivo.synth.statistics.dataset_statistics` on the tables and (2) on the
 cache, the open-loop replay of Oracle and Occlusion agnostic over ALL scenes (the critical
 share, overall and per split) and the Agnostic-to-Oracle gap in critical scenes by agent
 class (`bivo.evaluation.gap_by_class`), over all critical scenes and over the test split's. No
@@ -38,13 +38,13 @@ def main() -> None:
     res: dict = {"data": str(data), "cache": str(cache_path)}
     t0 = time.perf_counter()
     if not data.exists():
-        from bivo.data.synth.dataset import SynthConfig, synthesize
-        from bivo.data.synth.scenarios import scenario_config
+        from bivo.synth.dataset import SynthConfig, synthesize
+        from bivo.synth.scenarios import scenario_config
 
         synthesize(data, SynthConfig(scenes=args.scenes, seed=args.seed, scenario=scenario_config(args.scenario)),
                    workers=args.workers, progress=False)
         res["synth_s"] = time.perf_counter() - t0
-    from bivo.data.synth.statistics import dataset_statistics
+    from bivo.synth.statistics import dataset_statistics
 
     t0 = time.perf_counter()
     res["statistics"] = dataset_statistics(data)

@@ -97,7 +97,7 @@ def _fit_driver_sensor(cache: Path, out: Path, epochs: int, seed: int) -> Path:
 def test_scenes(scenes: int, version: str = VERSION) -> int:
     """Scenes of bivo's test split (`bivo.data.splits`) in a synthetic dataset of `scenes` scenes."""
     from bivo.data.splits import split_scenes
-    from bivo.data.synth.dataset import scene_names
+    from bivo.synth.dataset import scene_names
 
     return len(split_scenes([split for _, split in scene_names(version, scenes)])["test"])
 
@@ -113,7 +113,7 @@ def check_scenes(scenes: int, version: str = VERSION) -> None:
     from nuscenes.utils.splits import create_splits_scenes
 
     from bivo.data.splits import VAL_SPLITS
-    from bivo.data.synth.dataset import VERSION_SPLITS, scene_names
+    from bivo.synth.dataset import VERSION_SPLITS, scene_names
 
     most = sum(len(create_splits_scenes()[s]) for s in VERSION_SPLITS[version])
     smallest = next((n for n in range(1, most + 1) if test_scenes(n, version)), None)
@@ -136,7 +136,7 @@ def _run(args) -> int:
     from bivo.data.cache import open_cache
     from bivo.data.paths import write_text_atomic
     from bivo.data.preprocess import preprocess
-    from bivo.data.synth.dataset import SynthConfig, synthesize
+    from bivo.synth.dataset import SynthConfig, synthesize
 
     out = Path(args.out)
     if args.fresh and out.exists():

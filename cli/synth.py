@@ -6,7 +6,7 @@ import argparse
 import json
 import time
 
-from bivo.data.synth.scales import DEFAULT_MAP_SCALE, MAP_SCALES
+from bivo.synth.scales import DEFAULT_MAP_SCALE, MAP_SCALES
 
 
 def positive_int(text: str) -> int:
@@ -44,8 +44,8 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     # Imported here: `bivo --help` and the other commands need no devkit.
-    from bivo.data.synth.dataset import SynthConfig, synthesize
-    from bivo.data.synth.scenarios import scenario_config
+    from bivo.synth.dataset import SynthConfig, synthesize
+    from bivo.synth.scenarios import scenario_config
 
     t0 = time.perf_counter()
     scenario = scenario_config(args.scenario)  # before anything is written

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from bivo.data.synth.dataset import SynthConfig, synthesize
+from bivo.synth.dataset import SynthConfig, synthesize
 
 
 @pytest.fixture(scope="session")
@@ -20,7 +20,7 @@ def nusc_maps(synth_root):
     """The four synthetic maps, loaded by the devkit's NuScenesMap."""
     from nuscenes.map_expansion.map_api import NuScenesMap
 
-    from bivo.data.synth.mapjson import MAP_NAMES
+    from bivo.synth.mapjson import MAP_NAMES
 
     return {name: NuScenesMap(dataroot=str(synth_root), map_name=name) for name in MAP_NAMES}
 

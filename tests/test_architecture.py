@@ -18,10 +18,11 @@ RULES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("bivo.plan", ("lightning", "pytorch_lightning", "zarr", "bivo.models", "bivo.evaluation", "bivo.data.cache",
                    "bivo.plot", "bivo.cli"),
      "the planner takes tensors and exported artifacts"),
-    ("bivo.data", ("bivo.models", "bivo.plan", "bivo.evaluation", "bivo.plot", "bivo.cli"),
-     "data is the bottom layer"),
-    ("bivo.data.synth", ("bivo.data.cache", "bivo.data.datamodules", "bivo.data.datasets", "bivo.data.preprocess"),
-     "the synthetic dataset produces the input; it reads no cache"),
+    ("bivo.data", ("bivo.synth", "bivo.models", "bivo.plan", "bivo.evaluation", "bivo.plot", "bivo.cli"),
+     "data is the bottom layer: it reads the input, real or synthetic, and does not make it"),
+    ("bivo.synth", ("bivo.data.cache", "bivo.data.datamodules", "bivo.data.datasets", "bivo.data.preprocess",
+                    "bivo.models", "bivo.plan", "bivo.evaluation", "bivo.plot", "bivo.cli"),
+     "the synthetic dataset produces the input; it reads no cache and knows no model"),
     ("bivo.models", ("bivo.evaluation", "bivo.plan", "bivo.plot", "bivo.cli"), "models build on data only"),
     ("bivo.plot", ("lightning", "bivo.models", "bivo.plan", "bivo.evaluation", "bivo.data.cache", "bivo.cli"),
      "drawing takes arrays"),
@@ -105,7 +106,7 @@ def test_every_rule_names_packages_that_exist() -> None:
         for f in forbidden:
             assert not f.startswith("bivo") or f in names, f
     assert {"bivo.plan.planner", "bivo.evaluation.table2", "bivo.models.generator", "bivo.data.cache.schema",
-            "bivo.data.synth.dataset", "bivo.cli.main"} <= names
+            "bivo.synth.dataset", "bivo.cli.main"} <= names
 
 
 def test_the_checker_sees_nested_relative_and_dynamic_imports() -> None:

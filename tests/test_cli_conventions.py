@@ -190,7 +190,7 @@ def test_predict_is_refused_in_one_line(cache_path, capsys):
 
 
 def test_synth_bar_reaches_100_percent_after_the_tables(tmp_path, capsys):
-    from bivo.data.synth.dataset import SynthConfig, synthesize
+    from bivo.synth.dataset import SynthConfig, synthesize
 
     synthesize(tmp_path / "s", SynthConfig(scenes=2, seed=3), workers=2, progress=True)
     states = [s for s in capsys.readouterr().err.replace("\r", "\n").splitlines() if s.startswith("bivo synth")]

@@ -466,7 +466,7 @@ def test_9_a_bad_scenario_override_is_one_line_and_writes_nothing(tmp_path, caps
         line = _error_line(_bivo_here(capsys, "synth", "--out", out, "--scenario", pair, "--quiet"))
         assert repr(pair) in line and want in line, line
     assert not out.exists()
-    from bivo.data.synth.scenarios import ScenarioConfig, scenario_config
+    from bivo.synth.scenarios import ScenarioConfig, scenario_config
 
     cfg = scenario_config(["hazard_fraction=0.5", "ego-speed=9,11", "hazard_tries=3"])
     assert cfg == ScenarioConfig(hazard_fraction=0.5, ego_speed=(9.0, 11.0), hazard_tries=3)

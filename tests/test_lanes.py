@@ -10,7 +10,7 @@ import pytest
 
 from bivo.data.geometry import to_local, transform_points, wrap_angle, yaw_from_quaternion
 from bivo.data.lanes import LaneGraph
-from bivo.data.synth.mapjson import MAP_NAMES
+from bivo.synth.mapjson import MAP_NAMES
 
 SPACING = 2.0
 N_POINTS = 40

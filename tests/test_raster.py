@@ -23,7 +23,7 @@ from bivo.data.raster import (
     devkit_patch,
     map_geometries,
 )
-from bivo.data.synth.mapjson import build_map
+from bivo.synth.mapjson import build_map
 
 EDGE_M = 1.5  # polygon-layer cells this close to an edge are not compared
 SEED = 0

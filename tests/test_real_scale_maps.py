@@ -14,9 +14,9 @@ import shapely
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.map_expansion.utils import get_disconnected_lanes
 
-from bivo.data.synth.dataset import SynthConfig
-from bivo.data.synth.grid import REAL_CANVAS, REAL_LAYER_COUNTS
-from bivo.data.synth.mapjson import DEFAULT_MAP_SCALE, MAP_SCALES, build_map, map_json
+from bivo.synth.dataset import SynthConfig
+from bivo.synth.grid import REAL_CANVAS, REAL_LAYER_COUNTS
+from bivo.synth.mapjson import DEFAULT_MAP_SCALE, MAP_SCALES, build_map, map_json
 
 NAME = "boston-seaport"
 # Relative tolerance on each layer count against the devkit's test_layer_stats figures

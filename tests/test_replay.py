@@ -632,7 +632,7 @@ def test_evaluate_plan_without_artifacts_is_one_line(tmp_path):
     import subprocess
     import sys
 
-    from bivo.data.synth.dataset import SynthConfig  # noqa: F401  (the CLI must fail before any work)
+    from bivo.synth.dataset import SynthConfig  # noqa: F401  (the CLI must fail before any work)
 
     r = subprocess.run([sys.executable, "-m", "bivo.cli.main", "evaluate", "plan", "--cache", str(tmp_path / "none"),
                         "--artifacts", str(tmp_path)], capture_output=True, text=True)

@@ -17,8 +17,8 @@ from nuscenes.prediction import PredictHelper
 from nuscenes.utils.splits import create_splits_scenes
 
 from bivo.data.geometry import yaw_from_quaternion
-from bivo.data.synth.dataset import SynthConfig, scene_names, synthesize
-from bivo.data.synth.mapjson import MAP_NAMES
+from bivo.synth.dataset import SynthConfig, scene_names, synthesize
+from bivo.synth.mapjson import MAP_NAMES
 
 TABLES = ["category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map"]

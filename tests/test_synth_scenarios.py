@@ -1,6 +1,6 @@
 """Statistics of the synthetic scenarios: occlusion is common, hazards are witnessed, the cue is real.
 
-The issue-13 statistics (`bivo.data.synth.statistics`) are asserted on 40 scenes of seed 0
+The issue-13 statistics (`bivo.synth.statistics`) are asserted on 40 scenes of seed 0
 written by `synthesize`, with tolerances for the smaller sample; docs/synthetic-data.md reports
 them on 100 scenes (benchmarks/synth_testbed.py).
 """
@@ -13,11 +13,11 @@ import pytest
 from bivo.data.geometry import rasterize_boxes, to_local
 from bivo.data.grid import driver_grid, ego_grid
 from bivo.data.occlusion import line_of_sight
-from bivo.data.synth.annotate import annotated_keyframes, sensor_view
-from bivo.data.synth.dataset import SynthConfig, _annotation, synthesize
-from bivo.data.synth.mapjson import MAP_NAMES, build_map
-from bivo.data.synth.scenarios import ScenarioConfig, simulate_scene
-from bivo.data.synth.statistics import dataset_statistics
+from bivo.synth.annotate import annotated_keyframes, sensor_view
+from bivo.synth.dataset import SynthConfig, _annotation, synthesize
+from bivo.synth.mapjson import MAP_NAMES, build_map
+from bivo.synth.scenarios import ScenarioConfig, simulate_scene
+from bivo.synth.statistics import dataset_statistics
 
 N_SCENES = 30
 N_STATS = 40
@@ -351,8 +351,8 @@ def test_annotation_spans_first_to_last_sighting(scenes):
 
 def test_reacting_traffic_stops_for_pedestrians_on_zebra_crossings():
     """Drivers hold before a zebra crossing while a pedestrian on it has yet to pass their lane."""
-    from bivo.data.synth.crossings import CrossingTable
-    from bivo.data.synth.routes import Routes
+    from bivo.synth.crossings import CrossingTable
+    from bivo.synth.routes import Routes
 
     site = build_map("boston-seaport", 0).sites[0]
     R = Routes(site.routes)

@@ -86,8 +86,8 @@ def _tracks(nusc, scene: dict) -> _Tracks:
 
 
 def tracks_from_scene(scene, keep: np.ndarray) -> _Tracks:
-    """The same arrays from a simulated :class:`~bivo.data.synth.scenarios.Scene` and its annotated
-    keyframes ``keep`` [A, K] (:func:`bivo.data.synth.annotate.annotated_keyframes`), agents only."""
+    """The same arrays from a simulated :class:`~bivo.synth.scenarios.Scene` and its annotated
+    keyframes ``keep`` [A, K] (:func:`bivo.synth.annotate.annotated_keyframes`), agents only."""
     rows = [i for i, a in enumerate(scene.agents) if a.category.startswith(AGENT_PREFIXES) and keep[i].any()]
     K = len(scene.times)
     pose = np.zeros((len(rows), K, 3))

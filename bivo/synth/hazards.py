@@ -54,7 +54,7 @@ HOLD_RUN_S = 0.6
 WITNESS_DROP_MPS = 1.0
 WITNESS_LOOKBACK_S = 1.5
 #: The statistics' hazard horizon (s): a keyframe counts only with this much future in the scene
-#: (`bivo.data.synth.statistics.StatsConfig.horizon_steps` keyframes), so a planted hazard is
+#: (`bivo.synth.statistics.StatsConfig.horizon_steps` keyframes), so a planted hazard is
 #: timed for the keyframes before the scene's last `HORIZON_S`.
 HORIZON_S = 5.0
 #: A planted pedestrian walks this far (m) along its walkway to its crossing point (a cyclist

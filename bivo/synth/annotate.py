@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bivo.data.synth.sight import clip_to_slab
+from bivo.synth.sight import clip_to_slab
 
 LIDAR_OFFSET_M = (0.943713, 1.84023)  # forward offset from the ego pose, height (the calibrated_sensor record)
 POINT_AREA_SR = np.deg2rad(0.33) * np.deg2rad(1.33)  # solid angle per lidar point (HDL-32E at 20 Hz)

@@ -1,6 +1,6 @@
 """The ordinary content of a scene: parked vehicles, through traffic, cyclists, pedestrians.
 
-Each function adds one kind of agent to a :class:`~bivo.data.synth.world.World` around the
+Each function adds one kind of agent to a :class:`~bivo.synth.world.World` around the
 ego's route (`near_ego(xy, d)` says whether a point is within d metres of it), drawing from
 the scene's random stream in a fixed order. World metres and radians.
 """
