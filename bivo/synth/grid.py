@@ -38,7 +38,8 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
-from .layout import ArmSpec, Lane, Site, SiteParams, _straight_arc, build_site
+from .arclines import straight_arc
+from .layout import ArmSpec, Lane, Site, SiteParams, build_site
 from .tokens import make_token
 
 #: The devkit's map sizes [width, height] (m), from the `NuScenesMap` docstring.
@@ -573,7 +574,7 @@ def _merged_records(m) -> tuple[dict[str, list[dict]], dict[str, list[dict]]]:
                              (find_lane(B, ab, False, k), find_lane(A, aa, True, k))):
                 u0 = up.arcline[0]
                 length = up.arcline[0]["segment_length"][1] + down.arcline[0]["segment_length"][1]
-                arc = _straight_arc(np.array(u0["start_pose"][:2]), u0["start_pose"][2], length)
+                arc = straight_arc(np.array(u0["start_pose"][:2]), u0["start_pose"][2], length)
                 left = np.array([up.left_edge[0], down.left_edge[1]])
                 right = np.array([up.right_edge[0], down.right_edge[1]])
                 poly = Polygon([left[0], left[1], right[1], right[0]])
