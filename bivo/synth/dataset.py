@@ -105,7 +105,7 @@ def _scene_sites(name: str, seed: int, scale: str):
     """The sites a scene of map `name` may take place at (only those are built at real scale)."""
     if scale == "small":
         return _map(name, seed).sites
-    from .grid import real_scene_sites
+    from .real_map import real_scene_sites
 
     return real_scene_sites(name, seed)
 

@@ -39,7 +39,7 @@ class SynthMap:
     sites: list[Site]
     canvas: tuple[float, float]  # width (x), height (y) in metres
     scale: str = DEFAULT_MAP_SCALE
-    extras: object = None  # real scale: the grid and its block car parks (grid.RealMapExtras)
+    extras: object = None  # real scale: the grid and its block car parks (real_map.RealMapExtras)
 
     @property
     def scene_sites(self) -> list[Site]:
@@ -97,12 +97,12 @@ def build_map(map_name: str, seed: int, scale: str = DEFAULT_MAP_SCALE) -> Synth
 
     Small: the sites sit end to end along one straight arterial (site half-length apart, so arm
     ends meet), rotated by the map's heading and shifted so that every coordinate is
-    positive, as on the real nuScenes canvases. Real: :func:`.grid.build_real_map`.
+    positive, as on the real nuScenes canvases. Real: :func:`.real_map.build_real_map`.
     """
     if scale not in MAP_SCALES:
         raise ValueError(f"unknown map scale {scale!r}; expected one of {', '.join(MAP_SCALES)}")
     if scale == "real":
-        from .grid import build_real_map
+        from .real_map import build_real_map
 
         plan, sites, extras = build_real_map(map_name, seed, scene_site_params(map_name, seed))
         return SynthMap(map_name, make_token(seed, "map-record", map_name), sites, plan.canvas, scale, extras)
@@ -267,7 +267,7 @@ def map_json(m: SynthMap, seed: int) -> dict:
         for site in m.sites:
             _write_records(W, layers, arcline, connectivity, site.polygons, site.lines)
     else:
-        from .grid import real_map_records
+        from .real_map import real_map_records
 
         _write_records(W, layers, arcline, connectivity, *real_map_records(m))
     obj = {"version": "1.3", "canvas_edge": [float(m.canvas[0]), float(m.canvas[1])],
@@ -287,7 +287,7 @@ def write_prior(m: SynthMap, path: str | Path) -> None:
     if m.scale == "small":
         cv2.imwrite(str(path), render_prior(m), [cv2.IMWRITE_PNG_COMPRESSION, 1])
         return
-    from .grid import real_map_records
+    from .real_map import real_map_records
 
     res = PRIOR_RESOLUTION_M
     H, W = int(round(m.canvas[1] / res)), int(round(m.canvas[0] / res))
