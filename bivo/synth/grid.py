@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -192,27 +192,87 @@ def _connected(edges: set, nodes: list) -> bool:
     return len(seen) == len(nodes)
 
 
-def grid_plan(map_name: str, seed: int, scene_params: list[SiteParams]) -> GridPlan:
-    """Lays out the street grid of `map_name` around its six scene sites (`scene_params`)."""
-    from .mapjson import MAP_NAMES
+#: Grid junction (column, row): the index of each street-grid line crossing.
+Node = tuple[int, int]
+#: A street piece between grid neighbours (west or south node first), or a stub (node, world arm).
+Piece = tuple
 
-    rng = np.random.default_rng([seed, MAP_NAMES.index(map_name), 7919, 2718])
-    canvas = REAL_CANVAS[map_name]
-    yaw = GRID_YAW[map_name]
-    span_x, span_y = _grid_span(canvas, yaw)
-    scene_step = 2 * SCENE_ARM_M
-    block = BLOCK_M[map_name]
-    cols, scene_cols = _lines(span_x, [0.0, scene_step, 2 * scene_step], block, rng)
-    rows, scene_rows = _lines(span_y, [0.0, scene_step], block, rng)
-    C, R = len(cols), len(rows)
 
-    # Scene sites: three columns of two (top, bottom); the two straight roads share a column, as a
-    # straight road has no side arm to meet the site above or below it.
+def _arms_of(n: Node, edges: set, stubs: set) -> set[str]:
+    """World arms of junction `n`: its street pieces to neighbours and its stubs."""
+    out = {d for (m, d) in stubs if m == n}
+    for a, b in edges:
+        if a == n:
+            out.add("E" if b[0] > a[0] else "N")
+        elif b == n:
+            out.add("W" if b[0] > a[0] else "S")
+    return out
+
+
+@dataclass
+class _StreetGrid:
+    """The street grid while it is planned (grid frame, metres): lines, scene sites, pieces, draws.
+
+    ``scene_at``: (col, row) -> (scene parameter index, world arms, quarter turns) of the scene
+    sites; ``columns``: the scene parameter indices (top, bottom) of each scene column;
+    ``arm_sets``: each junction's world arms; ``row_lanes`` / ``col_lanes``: lanes per
+    direction along each row and column; ``median`` / ``curb``: per piece, a road divider for the
+    centre line and lane dividers along the parking strips.
+    """
+
+    cols: np.ndarray  # x of the grid's columns (m)
+    rows: np.ndarray  # y of the grid's rows (m)
+    scene_cols: list[int]
+    scene_rows: list[int]
+    columns: list[list[int]]
+    scene_at: dict[Node, tuple[int, set[str], int]]
+    edges: set
+    stubs: set
+    arm_sets: dict[Node, set[str]] = field(default_factory=dict)
+    row_lanes: list[int] = field(default_factory=list)
+    col_lanes: list[int] = field(default_factory=list)
+    median: dict[Piece, bool] = field(default_factory=dict)
+    curb: dict[Piece, bool] = field(default_factory=dict)
+
+    @property
+    def nodes_ij(self) -> list[Node]:
+        """Every junction, row by row."""
+        return [(i, j) for j in range(len(self.rows)) for i in range(len(self.cols))]
+
+    def arm_length(self, n: Node, d: str) -> float:
+        """Length (m) of junction `n`'s world arm `d`: a stub, a scene site's arm, the rest of a
+        piece beyond a scene site's arm, or half the piece."""
+        if (n, d) in self.stubs:
+            return STUB_M
+        dx, dy = _DIRS[d]
+        m = (n[0] + dx, n[1] + dy)
+        span = abs(self.cols[m[0]] - self.cols[n[0]]) if dx else abs(self.rows[m[1]] - self.rows[n[1]])
+        if n in self.scene_at:
+            return SCENE_ARM_M
+        if m in self.scene_at:
+            return float(span - SCENE_ARM_M)
+        return float(span / 2)
+
+    def piece_of(self, n: Node, d: str) -> Piece:
+        """The street piece (or stub) on junction `n`'s world arm `d`."""
+        if (n, d) in self.stubs:
+            return (n, d)
+        dx, dy = _DIRS[d]
+        m = (n[0] + dx, n[1] + dy)
+        return (n, m) if d in "EN" else (m, n)
+
+
+def _scene_columns(scene_params: list[SiteParams], scene_cols: list[int], scene_rows: list[int],
+                   rng: np.random.Generator) -> tuple[list[list[int]], dict[Node, tuple[int, set[str], int]]]:
+    """Where the scene sites go: three columns of two (top, bottom), the two straight roads in
+    one column at a random place, as a straight road has no side arm to meet the site above or
+    below it. Returns the columns' parameter indices and (col, row) -> (parameter index, world
+    arms, quarter turns)."""
     straight = [i for i, p in enumerate(scene_params) if p.kind == "straight"]
     other = [i for i, p in enumerate(scene_params) if p.kind != "straight"]
     columns = [other[0:2], other[2:4]]
     columns.insert(int(rng.integers(3)), straight)
-    scene_at: dict[tuple[int, int], tuple[int, set[str], int]] = {}  # (col, row) -> (param index, world arms, turns)
+    scene_at: dict[Node, tuple[int, set[str], int]] = {}
     for ci, pair in zip(scene_cols, columns):
         top, bottom = pair
         for pi, r, mate in ((top, scene_rows[1], bottom), (bottom, scene_rows[0], top)):
@@ -227,8 +287,12 @@ def grid_plan(map_name: str, seed: int, scene_params: list[SiteParams]) -> GridP
                 stem = toward if mate_meets else _OPPOSITE[toward]
                 arms, turns = {"W", "E", stem}, (0 if stem == "N" else 2)
             scene_at[(ci, r)] = (pi, arms, turns)
+    return columns, scene_at
 
-    # Street pieces: every grid neighbour pair and a dead-end stub outward at the grid's edge.
+
+def _street_pieces(C: int, R: int, scene_at: dict[Node, tuple[int, set[str], int]]) -> tuple[set, set]:
+    """Every grid neighbour pair of a C x R grid, less the scene sites' missing arms, and a
+    dead-end stub outward at the grid's edge. Returns the pieces and the stubs (node, world arm)."""
     edges: set = set()
     for i in range(C):
         for j in range(R):
@@ -238,31 +302,21 @@ def grid_plan(map_name: str, seed: int, scene_params: list[SiteParams]) -> GridP
                 edges.add(((i, j), (i, j + 1)))
     stubs = {((i, j), d) for i in range(C) for j in range(R)
              for d, edge in (("W", i == 0), ("E", i == C - 1), ("S", j == 0), ("N", j == R - 1)) if edge}
-
-    def arms_of(n, es, ss) -> set[str]:
-        out = {d for (m, d) in ss if m == n}
-        for a, b in es:
-            if a == n:
-                out.add("E" if b[0] > a[0] else "N")
-            elif b == n:
-                out.add("W" if b[0] > a[0] else "S")
-        return out
-
-    # The scene sites' missing arms.
     for (ci, rj), (_, arms, _) in scene_at.items():
         for d in set(_DIRS) - arms:
             dx, dy = _DIRS[d]
             nb = (ci + dx, rj + dy)
             edges.discard(((ci, rj), nb) if (dx, dy) in ((1, 0), (0, 1)) else (nb, (ci, rj)))
-    nodes_ij = [(i, j) for j in range(R) for i in range(C)]
-    arm_sets = {n: arms_of(n, edges, stubs) for n in nodes_ij}
-    bad = [n for n in nodes_ij if not _valid(arm_sets[n])]
-    assert not bad, f"grid junctions without a site type: {bad}"
+    return edges, stubs
 
-    # Random street pieces left out, where both ends keep a site type and the grid stays connected.
-    fixed = set(scene_at)
-    cand = sorted(e for e in edges if e[0] not in fixed and e[1] not in fixed)
-    cand_stubs = sorted(s for s in stubs if s[0] not in fixed)
+
+def _leave_out_pieces(g: _StreetGrid, rng: np.random.Generator) -> None:
+    """Random street pieces and stubs left out (none at a scene site), where both ends keep a
+    site type and the grid stays connected."""
+    nodes_ij = g.nodes_ij
+    fixed = set(g.scene_at)
+    cand = sorted(e for e in g.edges if e[0] not in fixed and e[1] not in fixed)
+    cand_stubs = sorted(s for s in g.stubs if s[0] not in fixed)
     pieces = [("edge", e) for e in cand] + [("stub", s) for s in cand_stubs]
     for k in rng.permutation(len(pieces)):
         if rng.random() >= P_REMOVE:
@@ -271,112 +325,107 @@ def grid_plan(map_name: str, seed: int, scene_params: list[SiteParams]) -> GridP
         if what == "edge":
             a, b = piece
             da = "E" if b[0] > a[0] else "N"
-            if not (_valid(arm_sets[a] - {da}) and _valid(arm_sets[b] - {_OPPOSITE[da]})):
+            if not (_valid(g.arm_sets[a] - {da}) and _valid(g.arm_sets[b] - {_OPPOSITE[da]})):
                 continue
-            if not _connected(edges - {piece}, nodes_ij):
+            if not _connected(g.edges - {piece}, nodes_ij):
                 continue
-            edges.discard(piece)
-            arm_sets[a].discard(da)
-            arm_sets[b].discard(_OPPOSITE[da])
+            g.edges.discard(piece)
+            g.arm_sets[a].discard(da)
+            g.arm_sets[b].discard(_OPPOSITE[da])
         else:
             n, d = piece
-            if not _valid(arm_sets[n] - {d}):
+            if not _valid(g.arm_sets[n] - {d}):
                 continue
-            stubs.discard(piece)
-            arm_sets[n].discard(d)
+            g.stubs.discard(piece)
+            g.arm_sets[n].discard(d)
 
-    # Lanes per direction along each row and column: the scene rows carry the arterial's lanes,
-    # the scene columns their sites' side roads.
-    row_lanes = [1 + int(rng.random() < P_TWO_LANES) for _ in range(R)]
-    col_lanes = [1 + int(rng.random() < P_TWO_LANES) for _ in range(C)]
-    for rj in scene_rows:
-        row_lanes[rj] = scene_params[0].lanes_main
-    for ci, pair in zip(scene_cols, columns):
+
+def _draw_lane_counts(g: _StreetGrid, scene_params: list[SiteParams], rng: np.random.Generator) -> None:
+    """Lanes per direction along each row and column: the scene rows carry the arterial's lanes,
+    the scene columns their sites' side roads; the others one or two (`P_TWO_LANES`)."""
+    g.row_lanes = [1 + int(rng.random() < P_TWO_LANES) for _ in range(len(g.rows))]
+    g.col_lanes = [1 + int(rng.random() < P_TWO_LANES) for _ in range(len(g.cols))]
+    for rj in g.scene_rows:
+        g.row_lanes[rj] = scene_params[0].lanes_main
+    for ci, pair in zip(g.scene_cols, g.columns):
         side = [scene_params[p].lanes_side for p in pair if scene_params[p].kind != "straight"]
         if side:
-            col_lanes[ci] = side[0]
+            g.col_lanes[ci] = side[0]
 
-    # Arm lengths: a street piece is split halfway, or at a scene site's arm length.
-    def length(n, d) -> float:
-        if (n, d) in stubs:
-            return STUB_M
-        dx, dy = _DIRS[d]
-        m = (n[0] + dx, n[1] + dy)
-        span = abs(cols[m[0]] - cols[n[0]]) if dx else abs(rows[m[1]] - rows[n[1]])
-        if n in scene_at:
-            return SCENE_ARM_M
-        if m in scene_at:
-            return float(span - SCENE_ARM_M)
-        return float(span / 2)
 
-    # Per street piece: a road divider for a centre line (one-lane streets; multi-lane ones
-    # always), and lines along the parking strips.
-    # Pieces that end at a scene site follow its rule (the small maps': a road divider on
-    # multi-lane roads only, no curb lines).
-    median, curb = {}, {}
-    for e in sorted(edges):
-        lanes = row_lanes[e[0][1]] if e[0][1] == e[1][1] else col_lanes[e[0][0]]
+def _draw_dividers(g: _StreetGrid, rng: np.random.Generator) -> None:
+    """Per street piece: a road divider for a centre line (one-lane streets; multi-lane ones
+    always), and lines along the parking strips. Pieces that end at a scene site follow its rule
+    (the small maps': a road divider on multi-lane roads only, no curb lines)."""
+    for e in sorted(g.edges):
+        lanes = g.row_lanes[e[0][1]] if e[0][1] == e[1][1] else g.col_lanes[e[0][0]]
         m_draw, c_draw = rng.random() < P_MEDIAN, rng.random() < P_CURB_LINES
-        at_scene = e[0] in scene_at or e[1] in scene_at
-        median[e] = lanes > 1 or (bool(m_draw) and not at_scene)
-        curb[e] = bool(c_draw) and not at_scene
-    for s in sorted(stubs):
+        at_scene = e[0] in g.scene_at or e[1] in g.scene_at
+        g.median[e] = lanes > 1 or (bool(m_draw) and not at_scene)
+        g.curb[e] = bool(c_draw) and not at_scene
+    for s in sorted(g.stubs):
         n, d = s
-        lanes = row_lanes[n[1]] if d in "WE" else col_lanes[n[0]]
-        median[s] = lanes > 1 or bool(rng.random() < P_MEDIAN)
-        curb[s] = bool(rng.random() < P_CURB_LINES)
+        lanes = g.row_lanes[n[1]] if d in "WE" else g.col_lanes[n[0]]
+        g.median[s] = lanes > 1 or bool(rng.random() < P_MEDIAN)
+        g.curb[s] = bool(rng.random() < P_CURB_LINES)
 
-    def piece_of(n, d):
-        if (n, d) in stubs:
-            return (n, d)
-        dx, dy = _DIRS[d]
-        m = (n[0] + dx, n[1] + dy)
-        return (n, m) if d in "EN" else (m, n)
 
-    for n in nodes_ij:
-        for d in arm_sets[n]:
-            assert length(n, d) >= MIN_ARM_M, (map_name, n, d, length(n, d))
+def _filler_params(g: _StreetGrid, n: Node, base: SiteParams, rng: np.random.Generator) -> tuple[SiteParams, int]:
+    """Parameters of the junction at `n` that is not a scene site, and its quarter turns.
 
-    base = scene_params[0]
+    Its type follows its arms; each junction arm draws a stop line (`P_STOP`) and a marked
+    crossing, a four-way intersection traffic lights (`P_SIGNALS`).
+    """
+    i, j = n
+    arms = g.arm_sets[n]
+    if len(arms) == 4:
+        kind, turns = "cross", 0
+    elif len(arms) == 3:
+        kind, turns = "t_junction", _STEM_ROTATION[next(iter(set(_DIRS) - arms))]
+    else:
+        kind, turns = "straight", (0 if arms == {"W", "E"} else 1)
+    local_arms = {"straight": "WE", "t_junction": "WEN", "cross": "WENS"}[kind]
+    specs = {}
+    for a in local_arms:
+        d = _rotate_dir(a, turns)
+        assert d in arms
+        stop = kind != "straight" and bool(rng.random() < P_STOP)
+        crossing = stop and bool(rng.random() < P_CROSSING / P_STOP)
+        piece = g.piece_of(n, d)
+        specs[a] = ArmSpec(g.arm_length(n, d), crossing=crossing, stop_line=stop, road_divider=g.median[piece],
+                           curb_lines=g.curb[piece])
+    main, side = (g.row_lanes[j], g.col_lanes[i]) if turns % 2 == 0 else (g.col_lanes[i], g.row_lanes[j])
+    signals = kind == "cross" and bool(rng.random() < P_SIGNALS)
+    p = SiteParams(kind=kind, lanes_main=main, lanes_side=side, lane_width=base.lane_width,
+                   parking_width=base.parking_width, walkway_width=base.walkway_width,
+                   half_length=max(s.length for s in specs.values()), drive_side=base.drive_side,
+                   carpark=False, parking_curbs=(), arm_specs=specs, signals=signals)
+    return p, turns
+
+
+def _grid_nodes(g: _StreetGrid, scene_params: list[SiteParams], rng: np.random.Generator) -> list[GridNode]:
+    """Every junction as a node: the scene sites first (in their parameters' order, side-road
+    lanes set to their column's), then the others row by row."""
     nodes: list[GridNode] = []
-    scene_index = {n: v[0] for n, v in scene_at.items()}
-    order = sorted(scene_at, key=lambda n: scene_index[n]) + [n for n in nodes_ij if n not in scene_at]
+    scene_index = {n: v[0] for n, v in g.scene_at.items()}
+    order = sorted(g.scene_at, key=lambda n: scene_index[n]) + [n for n in g.nodes_ij if n not in g.scene_at]
     for idx, n in enumerate(order):
         i, j = n
-        xy = (float(cols[i]), float(rows[j]))
-        if n in scene_at:
-            pi, arms, turns = scene_at[n]
+        xy = (float(g.cols[i]), float(g.rows[j]))
+        if n in g.scene_at:
+            pi, arms, turns = g.scene_at[n]
             p = scene_params[pi]
-            if p.lanes_side != col_lanes[i]:
-                p = replace(p, lanes_side=col_lanes[i])
+            if p.lanes_side != g.col_lanes[i]:
+                p = replace(p, lanes_side=g.col_lanes[i])
             nodes.append(GridNode(idx, i, j, xy, p, turns, True))
             continue
-        arms = arm_sets[n]
-        if len(arms) == 4:
-            kind, turns = "cross", 0
-        elif len(arms) == 3:
-            kind, turns = "t_junction", _STEM_ROTATION[next(iter(set(_DIRS) - arms))]
-        else:
-            kind, turns = "straight", (0 if arms == {"W", "E"} else 1)
-        local_arms = {"straight": "WE", "t_junction": "WEN", "cross": "WENS"}[kind]
-        specs = {}
-        for a in local_arms:
-            d = _rotate_dir(a, turns)
-            assert d in arms
-            stop = kind != "straight" and bool(rng.random() < P_STOP)
-            crossing = stop and bool(rng.random() < P_CROSSING / P_STOP)
-            piece = piece_of(n, d)
-            specs[a] = ArmSpec(length(n, d), crossing=crossing, stop_line=stop, road_divider=median[piece],
-                               curb_lines=curb[piece])
-        main, side = (row_lanes[j], col_lanes[i]) if turns % 2 == 0 else (col_lanes[i], row_lanes[j])
-        signals = kind == "cross" and bool(rng.random() < P_SIGNALS)
-        p = SiteParams(kind=kind, lanes_main=main, lanes_side=side, lane_width=base.lane_width,
-                       parking_width=base.parking_width, walkway_width=base.walkway_width,
-                       half_length=max(s.length for s in specs.values()), drive_side=base.drive_side,
-                       carpark=False, parking_curbs=(), arm_specs=specs, signals=signals)
+        p, turns = _filler_params(g, n, scene_params[0], rng)
         nodes.append(GridNode(idx, i, j, xy, p, turns, False))
+    return nodes
 
-    # Which local arms meet across each street piece.
+
+def _joins(nodes: list[GridNode], edges: set) -> list[tuple[int, str, int, str]]:
+    """Which local arms meet across each street piece: (node a, arm of a, node b, arm of b)."""
     by_ij = {(nd.col, nd.row): nd for nd in nodes}
 
     def local_arm(nd: GridNode, d: str) -> str:
@@ -387,8 +436,12 @@ def grid_plan(map_name: str, seed: int, scene_params: list[SiteParams]) -> GridP
         d = "E" if b[0] > a[0] else "N"
         na, nb = by_ij[a], by_ij[b]
         joins.append((na.index, local_arm(na, d), nb.index, local_arm(nb, _OPPOSITE[d])))
+    return joins
 
-    # Grid frame -> world: the grid's bounding box (stubs included) centred on the canvas.
+
+def _grid_origin(cols: np.ndarray, rows: np.ndarray, canvas: tuple[float, float], yaw: float) -> np.ndarray:
+    """World xy (m) of the grid frame's origin: the grid's bounding box (stubs included), turned
+    by `yaw` (rad), centred on the canvas."""
     reach = STUB_M + OUTER_M
     lo = np.array([cols[0] - reach, rows[0] - reach])
     hi = np.array([cols[-1] + reach, rows[-1] + reach])
@@ -396,5 +449,34 @@ def grid_plan(map_name: str, seed: int, scene_params: list[SiteParams]) -> GridP
     rot = np.array([[c, -s], [s, c]])
     corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]) @ rot.T
     mid = 0.5 * (corners.min(axis=0) + corners.max(axis=0))
-    origin = np.array(canvas) / 2 - mid
-    return GridPlan(map_name, seed, canvas, yaw, origin, nodes, joins, cols, rows, edges)
+    return np.array(canvas) / 2 - mid
+
+
+def grid_plan(map_name: str, seed: int, scene_params: list[SiteParams]) -> GridPlan:
+    """Lays out the street grid of `map_name` around its six scene sites (`scene_params`)."""
+    from .mapjson import MAP_NAMES
+
+    rng = np.random.default_rng([seed, MAP_NAMES.index(map_name), 7919, 2718])
+    canvas = REAL_CANVAS[map_name]
+    yaw = GRID_YAW[map_name]
+    span_x, span_y = _grid_span(canvas, yaw)
+    scene_step = 2 * SCENE_ARM_M
+    block = BLOCK_M[map_name]
+    cols, scene_cols = _lines(span_x, [0.0, scene_step, 2 * scene_step], block, rng)
+    rows, scene_rows = _lines(span_y, [0.0, scene_step], block, rng)
+    columns, scene_at = _scene_columns(scene_params, scene_cols, scene_rows, rng)
+    edges, stubs = _street_pieces(len(cols), len(rows), scene_at)
+    g = _StreetGrid(cols, rows, scene_cols, scene_rows, columns, scene_at, edges, stubs)
+    g.arm_sets = {n: _arms_of(n, edges, stubs) for n in g.nodes_ij}
+    bad = [n for n in g.nodes_ij if not _valid(g.arm_sets[n])]
+    assert not bad, f"grid junctions without a site type: {bad}"
+    _leave_out_pieces(g, rng)
+    _draw_lane_counts(g, scene_params, rng)
+    _draw_dividers(g, rng)
+    for n in g.nodes_ij:
+        for d in g.arm_sets[n]:
+            assert g.arm_length(n, d) >= MIN_ARM_M, (map_name, n, d, g.arm_length(n, d))
+    nodes = _grid_nodes(g, scene_params, rng)
+    joins = _joins(nodes, g.edges)
+    origin = _grid_origin(cols, rows, canvas, yaw)
+    return GridPlan(map_name, seed, canvas, yaw, origin, nodes, joins, cols, rows, g.edges)
