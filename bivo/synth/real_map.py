@@ -12,7 +12,7 @@ World frame, metres and radians. Everything is deterministic for (map name, seed
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
@@ -155,90 +155,120 @@ def real_map_records(m) -> tuple[dict[str, list[dict]], dict[str, list[dict]]]:
     return m.extras.records
 
 
-def _merged_records(m) -> tuple[dict[str, list[dict]], dict[str, list[dict]]]:
-    plan: GridPlan = m.extras.plan
-    sites: list[Site] = m.sites
+@dataclass
+class _StreetMerge:
+    """The two halves of every street piece (one per junction site) merged into one.
+
+    ``by_token``: copies of every road_segment and road_block record, the kept half's geometry
+    the whole piece's; ``merged_lanes``: the kept half's lanes, running the whole piece;
+    ``remap``: the dropped half's token -> the kept half's; ``dropped``: the dropped halves.
+    """
+
+    by_token: dict[str, dict]
+    lanes: dict[str, Lane]  # every site's lanes and lane connectors, by token
+    merged_lanes: dict[str, Lane] = field(default_factory=dict)
+    remap: dict[str, str] = field(default_factory=dict)
+    dropped: set[str] = field(default_factory=set)
+
+    def rm(self, t: str) -> str:
+        """The token that stands for `t` in the merged records."""
+        return self.remap.get(t, t)
+
+    def drop(self, gone: str, kept: str) -> None:
+        """Record `gone` as merged into `kept`."""
+        self.remap[gone] = kept
+        self.dropped.add(gone)
+
+
+def _merged_lane(up: Lane, down: Lane) -> Lane:
+    """One lane along a whole street piece: `up`, the half it starts on, then `down`."""
+    u0 = up.arcline[0]
+    length = up.arcline[0]["segment_length"][1] + down.arcline[0]["segment_length"][1]
+    arc = straight_arc(np.array(u0["start_pose"][:2]), u0["start_pose"][2], length)
+    left = np.array([up.left_edge[0], down.left_edge[1]])
+    right = np.array([up.right_edge[0], down.right_edge[1]])
+    poly = Polygon([left[0], left[1], right[1], right[0]])
+    return Lane(up.token, "lane", [arc], poly, left, right, incoming=list(up.incoming),
+                outgoing=[t for t in down.outgoing if t != up.token], arm=up.arm, inbound=up.inbound,
+                index=up.index)
+
+
+def _merge_street_halves(plan: GridPlan, sites: list[Site]) -> _StreetMerge:
+    """Merges, across every street piece, site A's road segment, road blocks and lanes with
+    site B's: A's segment and blocks are kept, and each lane is kept where it starts."""
     tok = plan.token
-    polygons: dict[str, list[dict]] = {k: [] for k in ("drivable_area", "road_segment", "road_block", "lane",
-                                                       "ped_crossing", "walkway", "stop_line", "carpark_area",
-                                                       "lane_connector")}
-    lines: dict[str, list[dict]] = {k: [] for k in ("road_divider", "lane_divider", "traffic_light")}
     by_token: dict[str, dict] = {}
     for st in sites:
         for layer in ("road_segment", "road_block"):
             for rec in st.polygons[layer]:
                 by_token[rec["token"]] = dict(rec)
-    lanes: dict[str, Lane] = {t: ln for st in sites for t, ln in st.lanes.items()}
-    remap: dict[str, str] = {}
-    dropped: set[str] = set()
-    merged_lanes: dict[str, Lane] = {}
-
-    def stok(site: Site, *parts) -> str:
-        return tok(site.name, *parts)
-
+    merge = _StreetMerge(by_token, {t: ln for st in sites for t, ln in st.lanes.items()})
     for ia, aa, ib, ab in plan.joins:
         A, B = sites[ia], sites[ib]
-        sa, sb = stok(A, "road_segment", aa), stok(B, "road_segment", ab)
+        sa, sb = tok(A.name, "road_segment", aa), tok(B.name, "road_segment", ab)
         by_token[sa]["geom"] = _rect_union(by_token[sa]["geom"], by_token[sb]["geom"])
-        remap[sb] = sa
-        dropped.add(sb)
+        merge.drop(sb, sa)
         for ina in (True, False):
-            ba, bb = stok(A, "road_block", aa, ina), stok(B, "road_block", ab, not ina)
+            ba, bb = tok(A.name, "road_block", aa, ina), tok(B.name, "road_block", ab, not ina)
             by_token[ba]["geom"] = _rect_union(by_token[ba]["geom"], by_token[bb]["geom"])
-            remap[bb] = ba
-            dropped.add(bb)
+            merge.drop(bb, ba)
         n = A.params.lanes_main if aa in "WE" else A.params.lanes_side
         for k in range(n):
             for up, down in ((find_lane(A, aa, False, k), find_lane(B, ab, True, k)),
                              (find_lane(B, ab, False, k), find_lane(A, aa, True, k))):
-                u0 = up.arcline[0]
-                length = up.arcline[0]["segment_length"][1] + down.arcline[0]["segment_length"][1]
-                arc = straight_arc(np.array(u0["start_pose"][:2]), u0["start_pose"][2], length)
-                left = np.array([up.left_edge[0], down.left_edge[1]])
-                right = np.array([up.right_edge[0], down.right_edge[1]])
-                poly = Polygon([left[0], left[1], right[1], right[0]])
-                merged_lanes[up.token] = Lane(up.token, "lane", [arc], poly, left, right,
-                                              incoming=list(up.incoming),
-                                              outgoing=[t for t in down.outgoing if t != up.token],
-                                              arm=up.arm, inbound=up.inbound, index=up.index)
-                remap[down.token] = up.token
-                dropped.add(down.token)
+                merge.merged_lanes[up.token] = _merged_lane(up, down)
+                merge.drop(down.token, up.token)
+    return merge
 
-    def rm(t: str) -> str:
-        return remap.get(t, t)
 
-    da_token = tok("drivable_area")
-    # Drivable area: one record, the union of every site's road and the car parks' driveways.
+def _road_records(m, merge: _StreetMerge, polygons: dict[str, list[dict]]) -> None:
+    """The drivable area (one record: every site's road and the car parks' driveways, united),
+    and the kept road segments and road blocks."""
+    sites: list[Site] = m.sites
+    da_token = m.extras.plan.token("drivable_area")
     roads = [rec["geom"] for st in sites for rec in st.polygons["drivable_area"]]
     roads += [cp["driveway"] for cp in m.extras.carparks]
     polygons["drivable_area"].append({"token": da_token, "geom": _union_parts(roads)})
     for st in sites:
         for rec in st.polygons["road_segment"]:
-            if rec["token"] in dropped:
+            if rec["token"] in merge.dropped:
                 continue
-            polygons["road_segment"].append({**by_token[rec["token"]], "drivable_area_token": da_token})
+            polygons["road_segment"].append({**merge.by_token[rec["token"]], "drivable_area_token": da_token})
     for st in sites:
         for rec in st.polygons["road_block"]:
-            if rec["token"] in dropped:
+            if rec["token"] in merge.dropped:
                 continue
-            r = by_token[rec["token"]]
-            polygons["road_block"].append({**r, "road_segment_token": rm(r["road_segment_token"])})
+            r = merge.by_token[rec["token"]]
+            polygons["road_block"].append({**r, "road_segment_token": merge.rm(r["road_segment_token"])})
+
+
+def _lane_records(sites: list[Site], merge: _StreetMerge, polygons: dict[str, list[dict]]) -> None:
+    """The kept lanes (merged along their street piece) and the lane connectors, their
+    connectivity remapped to the kept tokens."""
+    rm = merge.rm
     for st in sites:
         for layer in ("lane", "lane_connector"):
             for rec in st.polygons[layer]:
                 t = rec["token"]
-                if t in dropped:
+                if t in merge.dropped:
                     continue
-                ln = merged_lanes.get(t, lanes[t])
+                ln = merge.merged_lanes.get(t, merge.lanes[t])
                 ln = replace(ln, incoming=[rm(x) for x in ln.incoming if rm(x) != t],
                              outgoing=[rm(x) for x in ln.outgoing if rm(x) != t])
                 polygons[layer].append({"token": t, "geom": ln.polygon, "lane": ln})
+
+
+def _crossing_walkway_carpark_records(m, merge: _StreetMerge, polygons: dict[str, list[dict]]) -> None:
+    """Ped crossings, walkways (united around each block), stop lines, and car parks: the sites'
+    and the blocks' (each on the road block nearest its driveway)."""
+    sites: list[Site] = m.sites
+    rm = merge.rm
     for st in sites:
         for rec in st.polygons["ped_crossing"]:
             polygons["ped_crossing"].append({**rec, "road_segment_token": rm(rec["road_segment_token"])})
     walks = [rec["geom"] for st in sites for rec in st.polygons["walkway"]]
     for i, g in enumerate(_union_parts(walks)):
-        polygons["walkway"].append({"token": tok("walkway", i), "geom": g})
+        polygons["walkway"].append({"token": m.extras.plan.token("walkway", i), "geom": g})
     for st in sites:
         for rec in st.polygons["stop_line"]:
             polygons["stop_line"].append({**rec, "road_block_token": rm(rec["road_block_token"])})
@@ -254,7 +284,11 @@ def _merged_records(m) -> tuple[dict[str, list[dict]], dict[str, list[dict]]]:
                                              "orientation": cp["orientation"],
                                              "road_block_token": blocks[near]["token"]})
 
-    # Centre and lane dividers: the two halves of a street piece end at the same point.
+
+def _line_records(sites: list[Site], merge: _StreetMerge) -> dict[str, list[dict]]:
+    """Road and lane dividers, the two halves of a street piece's divider (which end at the same
+    point) joined into one line; and the traffic lights."""
+    lines: dict[str, list[dict]] = {k: [] for k in ("road_divider", "lane_divider", "traffic_light")}
     ends: dict[tuple, list[tuple[int, str, dict]]] = {}
     for si, st in enumerate(sites):
         for layer in ("road_divider", "lane_divider"):
@@ -278,9 +312,20 @@ def _merged_records(m) -> tuple[dict[str, list[dict]], dict[str, list[dict]]]:
                     continue
                 r = partner.get(rec["token"], rec)
                 if layer == "road_divider":
-                    r = {**r, "road_segment_token": rm(r["road_segment_token"])}
+                    r = {**r, "road_segment_token": merge.rm(r["road_segment_token"])}
                 lines[layer].append(r)
         for rec in st.lines["traffic_light"]:
-            lines["traffic_light"].append({**rec, "from_road_block_token": rm(rec["from_road_block_token"])})
-    return polygons, lines
+            lines["traffic_light"].append({**rec, "from_road_block_token": merge.rm(rec["from_road_block_token"])})
+    return lines
 
+
+def _merged_records(m) -> tuple[dict[str, list[dict]], dict[str, list[dict]]]:
+    """Every layer of the real-scale map `m` (a `mapjson.SynthMap`), street halves merged."""
+    merge = _merge_street_halves(m.extras.plan, m.sites)
+    polygons: dict[str, list[dict]] = {k: [] for k in ("drivable_area", "road_segment", "road_block", "lane",
+                                                       "ped_crossing", "walkway", "stop_line", "carpark_area",
+                                                       "lane_connector")}
+    _road_records(m, merge, polygons)
+    _lane_records(m.sites, merge, polygons)
+    _crossing_walkway_carpark_records(m, merge, polygons)
+    return polygons, _line_records(m.sites, merge)
