@@ -15,18 +15,21 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: (importer package, forbidden modules, why). A name matches a module and everything under it.
 RULES: tuple[tuple[str, tuple[str, ...], str], ...] = (
-    ("bivo.plan", ("lightning", "pytorch_lightning", "zarr", "bivo.models", "bivo.evaluation", "bivo.data.cache",
-                   "bivo.plot", "bivo.cli"),
+    ("bivo.plan", ("lightning", "pytorch_lightning", "zarr", "bivo.models", "bivo.evaluation", "bivo.demo",
+                   "bivo.data.cache", "bivo.plot", "bivo.cli"),
      "the planner takes tensors and exported artifacts"),
-    ("bivo.data", ("bivo.synth", "bivo.models", "bivo.plan", "bivo.evaluation", "bivo.plot", "bivo.cli"),
+    ("bivo.data", ("bivo.synth", "bivo.demo", "bivo.models", "bivo.plan", "bivo.evaluation", "bivo.plot", "bivo.cli"),
      "data is the bottom layer: it reads the input, real or synthetic, and does not make it"),
     ("bivo.synth", ("bivo.data.cache", "bivo.data.datamodules", "bivo.data.datasets", "bivo.data.preprocess",
-                    "bivo.models", "bivo.plan", "bivo.evaluation", "bivo.plot", "bivo.cli"),
+                    "bivo.models", "bivo.plan", "bivo.evaluation", "bivo.plot", "bivo.demo", "bivo.cli"),
      "the synthetic dataset produces the input; it reads no cache and knows no model"),
-    ("bivo.models", ("bivo.evaluation", "bivo.plan", "bivo.plot", "bivo.cli"), "models build on data only"),
-    ("bivo.plot", ("lightning", "bivo.models", "bivo.plan", "bivo.evaluation", "bivo.data.cache", "bivo.cli"),
+    ("bivo.models", ("bivo.evaluation", "bivo.plan", "bivo.plot", "bivo.demo", "bivo.cli"),
+     "models build on data only"),
+    ("bivo.plot", ("lightning", "bivo.models", "bivo.plan", "bivo.evaluation", "bivo.demo", "bivo.data.cache",
+                   "bivo.cli"),
      "drawing takes arrays"),
-    ("bivo.evaluation", ("bivo.cli",), "nothing imports the command line"),
+    ("bivo.evaluation", ("bivo.demo", "bivo.cli"), "nothing imports the command line or the demo's pipeline"),
+    ("bivo.demo", ("bivo.cli",), "the demo's pipeline is called by the command line, not the other way"),
     ("bivo.errors", ("bivo",), "a leaf"),
 )
 #: Outside these, nothing of bivo may import the command line.
