@@ -61,13 +61,7 @@ def evaluate(
     planner = Planner(planner_config)
     methods = ordered_methods(methods)
     names = [m.name for m in methods]
-    scenes = split_scene_rows(cache.scene_splits, config.split_policy)
-    if split not in scenes:
-        raise ValueError(f"unknown split {split!r} (choose {', '.join(scenes)})")
-    rows = scenes[split][config.skip_scenes:]
-    if config.max_scenes is not None:
-        rows = rows[: config.max_scenes]
-    require_rows(rows, split, str(getattr(cache, "location", cache_path)))
+    rows = _scene_rows(cache, split, config, str(getattr(cache, "location", cache_path)))
     needs_fused = any(m.needs_fused for m in methods)
     t0 = time.perf_counter()
     torch.manual_seed(config.seed)
@@ -106,15 +100,36 @@ def evaluate(
         **summary,
         "timing_s": {"read": t_read, "open_loop": t_open, "closed_loop": t_closed},
     }
+    results["figures"] = _critical_figures(out, ol, cache) if config.figures else []
+    return _write_results(out, jsonable(results), ol, names, cache)
+
+
+def _scene_rows(cache: Any, split: str, config: ReplayConfig, where: str) -> np.ndarray:
+    """The scene rows of ``split`` (``config.split_policy``), less ``skip_scenes``, at most
+    ``max_scenes``; BivoError when none is left."""
+    scenes = split_scene_rows(cache.scene_splits, config.split_policy)
+    if split not in scenes:
+        raise ValueError(f"unknown split {split!r} (choose {', '.join(scenes)})")
+    rows = scenes[split][config.skip_scenes:]
+    if config.max_scenes is not None:
+        rows = rows[: config.max_scenes]
+    require_rows(rows, split, where)
+    return rows
+
+
+def _critical_figures(out: Path, ol: Any, cache: Any) -> list[str]:
+    """``figures/critical_<scene>.png`` for each scene's figure frame of the open loop; their paths."""
     figures = []
-    if config.figures:
-        for s, data in sorted(ol.figure_frames.items()):
-            path = path_under(out, "figures", safe_name(f"critical_{cache.scene_names[s]}") + ".png")
-            ego_size = tuple(cache.attrs["config"].get("ego_size_m", (1.73, 4.084)))
-            report.plot_critical_frame(path, data, cache, ego_size_m=ego_size)
-            figures.append(str(path))
-    results["figures"] = figures
-    results = jsonable(results)
+    ego_size = tuple(cache.attrs["config"].get("ego_size_m", (1.73, 4.084)))
+    for s, data in sorted(ol.figure_frames.items()):
+        path = path_under(out, "figures", safe_name(f"critical_{cache.scene_names[s]}") + ".png")
+        report.plot_critical_frame(path, data, cache, ego_size_m=ego_size)
+        figures.append(str(path))
+    return figures
+
+
+def _write_results(out: Path, results: dict[str, Any], ol: Any, names: list[str], cache: Any) -> dict[str, Any]:
+    """plan_results.json / .csv, plan_frames.csv and plan_text.txt in ``out``; the results plus ``text``."""
     text = report.format_table(results)
     write_text_atomic(out / "plan_results.json", json.dumps(results, indent=2))
     report.write_table_csv(out / "plan_results.csv", results)
