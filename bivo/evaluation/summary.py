@@ -66,47 +66,60 @@ def summarize(
         terms[m] = {"open_loop_all": {n: mean_or_nan(t[:, i]) for i, n in enumerate(TERMS)},
                     "open_loop_critical": {n: mean_or_nan(t[in_crit, i]) for i, n in enumerate(TERMS)}}
         if closed and m in closed:
-            c = closed[m]
-            row["closed_loop_all"] = c.mean_window_cost
-            row["closed_loop_all_pct"] = _pct(c.mean_window_cost, ref["closed_loop_all"])
-            row["collisions"] = c.n_collisions
-            row["collision_scenes"] = int(sum(1 for x in c.collisions if x))
-            finite = c.min_distance_m[np.isfinite(c.min_distance_m)]
-            row["min_distance_m"] = mean_or_nan(finite)
-            row["min_distance_min_m"] = float(finite.min()) if len(finite) else math.nan
-            wt = np.concatenate(c.window_terms) if c.window_terms else np.zeros((0, len(TERMS)))
+            row.update(_closed_loop_cells(closed[m], ref["closed_loop_all"]))
+            wt = np.concatenate(closed[m].window_terms) if closed[m].window_terms else np.zeros((0, len(TERMS)))
             terms[m]["closed_loop_all"] = {n: mean_or_nan(wt[:, i]) for i, n in enumerate(TERMS)}
         rows.append(row)
-    scenes = np.unique(open_loop.scenes)
     return {
         "table": rows,
         "terms": terms,
-        "counts": {
-            "scenes": int(len(scenes)),
-            "open_loop_frames": int(len(open_loop.frames)),
-            "critical_scenes": int(len(crit_s)),
-            "critical_frames": int(crit_f.sum()),
-            "critical_scene_frames": int(in_crit.sum()),
-            "scenes_identical_fraction": float(1 - len(crit_s) / len(scenes)) if len(scenes) else math.nan,
-            "frames_with_hidden_agents": int((open_loop.n_hidden > 0).sum()),
-            "mean_agents": mean_or_nan(open_loop.n_agents),
-            "mean_visible": mean_or_nan(open_loop.n_visible),
-            "mean_hidden": mean_or_nan(open_loop.n_hidden),
-            **(
-                {"mean_truth_agents": mean_or_nan(next(iter(open_loop.sample_quality.values()))["truth_agents"])}
-                if open_loop.sample_quality
-                else {}
-            ),
-            **(
-                {
-                    "closed_loop_scenes": int(len(next(iter(closed.values())).scenes)),
-                    "closed_loop_windows": int(next(iter(closed.values())).n_windows),
-                }
-                if closed
-                else {}
-            ),
-        },
+        "counts": _counts(open_loop, closed, crit_f, crit_s, in_crit),
         "critical_scenes": [int(s) for s in crit_s],
         "critical_scene_names": [str(scene_names[s]) for s in crit_s],
         "critical_tol": tol,
+    }
+
+
+def _closed_loop_cells(c: ClosedLoopResult, oracle_cost: float) -> dict[str, Any]:
+    """One method's closed-loop cells of Table II: mean window cost (and % over the Oracle's),
+    collisions, distances (m)."""
+    finite = c.min_distance_m[np.isfinite(c.min_distance_m)]
+    return {
+        "closed_loop_all": c.mean_window_cost,
+        "closed_loop_all_pct": _pct(c.mean_window_cost, oracle_cost),
+        "collisions": c.n_collisions,
+        "collision_scenes": int(sum(1 for x in c.collisions if x)),
+        "min_distance_m": mean_or_nan(finite),
+        "min_distance_min_m": float(finite.min()) if len(finite) else math.nan,
+    }
+
+
+def _counts(open_loop: OpenLoopResult, closed: dict[str, ClosedLoopResult] | None, crit_f: np.ndarray,
+            crit_s: np.ndarray, in_crit: np.ndarray) -> dict[str, Any]:
+    """Scene, frame and agent counts of the run (Table II's ``counts``)."""
+    scenes = np.unique(open_loop.scenes)
+    return {
+        "scenes": int(len(scenes)),
+        "open_loop_frames": int(len(open_loop.frames)),
+        "critical_scenes": int(len(crit_s)),
+        "critical_frames": int(crit_f.sum()),
+        "critical_scene_frames": int(in_crit.sum()),
+        "scenes_identical_fraction": float(1 - len(crit_s) / len(scenes)) if len(scenes) else math.nan,
+        "frames_with_hidden_agents": int((open_loop.n_hidden > 0).sum()),
+        "mean_agents": mean_or_nan(open_loop.n_agents),
+        "mean_visible": mean_or_nan(open_loop.n_visible),
+        "mean_hidden": mean_or_nan(open_loop.n_hidden),
+        **(
+            {"mean_truth_agents": mean_or_nan(next(iter(open_loop.sample_quality.values()))["truth_agents"])}
+            if open_loop.sample_quality
+            else {}
+        ),
+        **(
+            {
+                "closed_loop_scenes": int(len(next(iter(closed.values())).scenes)),
+                "closed_loop_windows": int(next(iter(closed.values())).n_windows),
+            }
+            if closed
+            else {}
+        ),
     }
