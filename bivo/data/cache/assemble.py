@@ -5,12 +5,13 @@ The parent creates the store's metadata (every group and array, the coordinate a
 rows it needs straight from the staged `.npz` files (scene order, index offsets added), and
 writes its chunks; no two tasks write the same chunk, so any number of worker processes give
 the same bytes. Each staged scene is read once per array, plus once more where it straddles
-two tasks.
+two tasks. The root attrs, consolidated metadata, fsync and `complete: true` come last.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -19,12 +20,14 @@ from typing import Any
 
 import numpy as np
 import zarr
+from tqdm import tqdm
 from zarr.codecs import BloscCodec, Crc32cCodec
 
 from bivo.data.splits import split_scenes
 from bivo.errors import BivoError
 
-from .schema import BUILT_ARRAYS, COORD_SPECS, COORDS, GROUP_DIMS, ArraySpec, coordinate_values
+from .publish import fsync_tree
+from .schema import BUILT_ARRAYS, COORD_SPECS, COORDS, COUNT_ATTRS, GROUP_DIMS, ArraySpec, coordinate_values
 
 #: Arrays the builder computes over all scenes (never staged per scene).
 GLOBAL_ARRAYS = ("scenes/bivo_split",)
@@ -191,5 +194,74 @@ def run_tasks(tmp: Path, tasks: Iterable[Task], submit: Callable[..., Any] | Non
             done(fut.result())
 
 
-__all__ = ["GLOBAL_ARRAYS", "COORDS", "Piece", "Task", "codecs", "create_store", "plan_tasks", "run_tasks",
-           "write_task"]
+def totals_and_sizes(
+    keys: Sequence[str], metas: Sequence[dict], expect: dict
+) -> tuple[dict[str, int], dict[str, int]]:
+    """Total rows per group and the size of every dim, checked consistent across the scenes `keys`."""
+    totals = {g: 0 for g in GROUP_DIMS}
+    sizes: dict[str, int] = dict(expect["sizes"])
+    owner: dict[str, str] = {}
+    for key, meta in zip(keys, metas, strict=True):
+        for g in GROUP_DIMS:
+            totals[g] += int(meta["counts"][g])
+        for spec in BUILT_ARRAYS:
+            if spec.path in GLOBAL_ARRAYS:
+                continue
+            shape = meta["shapes"][spec.path]
+            if shape[0] == 0:
+                continue
+            for d, size in zip(spec.dims[1:], shape[1:], strict=True):
+                ref = sizes.setdefault(d, size)
+                owner.setdefault(d, key)
+                if size != ref:
+                    raise BivoError(
+                        f"scene {key!r}: {spec.path} dim {d} has size {size}, but "
+                        f"{owner.get(d, 'the attrs')!r} has {ref}; all scenes must agree"
+                    )
+    for spec in BUILT_ARRAYS:  # dims seen in no scene at all (every such array empty)
+        if spec.path in GLOBAL_ARRAYS:
+            continue
+        for d in spec.dims[1:]:
+            sizes.setdefault(d, 0)
+    return totals, sizes
+
+
+def assemble_store(
+    tmp: Path,
+    keys: Sequence[str],
+    stages: Sequence[str],
+    metas: Sequence[dict],
+    expect: dict,
+    root_attrs: dict,
+    progress: bool,
+    submit: Callable[..., Any] | None,
+) -> None:
+    """Write the store at `tmp` from the staged scenes (`stages`: their files, in scene order),
+    in tasks run in the pool when `submit` is given, then finish it (`finish_store`)."""
+    totals, sizes = totals_and_sizes(keys, metas, expect)
+    if totals["frames"] == 0:
+        raise BivoError("no frames: every scene is empty")
+    create_store(tmp, totals, sizes, root_attrs, [m.get("split", "") for m in metas])
+    tasks = plan_tasks(totals, sizes, stages, [m["counts"] for m in metas])
+    total = sum(t.nbytes for t in tasks)
+    with tqdm(total=total, desc="assemble", unit="B", unit_scale=True, disable=not progress) as bar:
+        run_tasks(tmp, tasks, submit, bar.update)
+    finish_store(tmp, root_attrs, totals)
+
+
+def finish_store(tmp: Path, root_attrs: Mapping, totals: Mapping[str, int]) -> None:
+    """Root attrs and row counts, consolidated metadata, fsync of every file; `complete: true` last."""
+    root = zarr.open_group(str(tmp), mode="r+", zarr_format=3)
+    root.update_attributes({**root_attrs, **{COUNT_ATTRS[g]: totals[g] for g in GROUP_DIMS}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "consolidated metadata is not in the v3 spec yet"
+        zarr.consolidate_metadata(str(tmp))
+    fsync_tree(tmp)
+    final = zarr.open_group(str(tmp), mode="r+", zarr_format=3)
+    final.update_attributes({"complete": True})
+    with open(tmp / "zarr.json", "rb+") as fh:
+        os.fsync(fh.fileno())
+
+
+__all__ = ["GLOBAL_ARRAYS", "COORDS", "Piece", "Task", "assemble_store", "codecs", "create_store", "finish_store",
+           "plan_tasks", "run_tasks", "totals_and_sizes", "write_task"]
