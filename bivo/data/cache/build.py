@@ -12,7 +12,8 @@ import glob
 import os
 import shutil
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -56,10 +57,47 @@ def build_cache(
     `initializer(*initargs)` once each (e.g. to load the devkit tables once per worker).
     Resumes from staged scenes of an interrupted run with the same config. Returns `out`.
     """
+    # Everything cheap is checked first, so that a bad call fails before any work.
+    out = _local_output(out)
+    jobs = _checked_jobs(jobs)
+    root_attrs, shash = _root_attrs(attrs, config)
+    _check_output_folder(out, overwrite)
+
+    with build_lock(sibling(out, ".lock")):
+        recover_swap(out)
+        _check_replaceable(out, overwrite)
+        stage_dir = _open_stage_dir(out, shash)
+        expect = scene_expectations(attrs)
+        metas = _resumable_metas(jobs, stage_dir, shash)
+        todo = [job for job in jobs if job.key not in metas]
+        tmp = sibling(out, f".assembling-{shash}")
+        remove_path(tmp)
+        with worker_pool(workers, start_method, initializer, initargs, stage_dir) as submit:
+            with tqdm(
+                total=len(jobs), initial=len(metas), desc="preprocess", unit="scene", disable=not progress
+            ) as bar:
+                stage_jobs(todo, process_fn, stage_dir, shash, expect, bar, submit)
+            metas.update(_new_metas(todo, stage_dir))
+            with _removed_on_failure(tmp):
+                assemble_store(tmp, [j.key for j in jobs], [str(stage_dir / stage_name(j.key)) for j in jobs],
+                               [metas[j.key] for j in jobs], expect, root_attrs, progress, submit)
+        with _removed_on_failure(tmp):
+            publish(tmp, out, overwrite)
+        shutil.rmtree(stage_dir, ignore_errors=True)
+    _note_stale_stages(out, progress)
+    return out
+
+
+def _local_output(out: str | Path) -> Path:
+    """`out` as an absolute local path (a cache is never built straight onto remote storage)."""
     out = Path(out)
     if "://" in str(out):
         raise BivoError(f"{out}: a cache is built on a local path (copy it to remote storage afterwards)")
-    out = out.absolute()
+    return out.absolute()
+
+
+def _checked_jobs(jobs: Sequence[Any]) -> list[Any]:
+    """`jobs` as a list, checked to be non-empty with unique non-empty str keys."""
     jobs = list(jobs)
     keys = [getattr(job, "key", None) for job in jobs]
     if not keys:
@@ -69,6 +107,12 @@ def build_cache(
     dup = sorted({k for k in keys if keys.count(k) > 1}) if len(set(keys)) != len(keys) else []
     if dup:
         raise BivoError(f"duplicate scene keys: {', '.join(dup[:5])}")
+    return jobs
+
+
+def _root_attrs(attrs: Mapping, config: Mapping) -> tuple[dict, str]:
+    """The store's root attrs (the caller's, checked, plus schema version, config and its hash),
+    and the stage hash of this build."""
     check_attrs(attrs)
     try:
         chash = config_hash(config)
@@ -83,7 +127,11 @@ def build_cache(
         "config": jsonable(config),
         "config_hash": chash,
     }
+    return root_attrs, shash
 
+
+def _check_output_folder(out: Path, overwrite: bool) -> None:
+    """Create the folder of `out`, check that it is writable and that `out` may be written."""
     parent = out.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -94,57 +142,65 @@ def build_cache(
     if (out.exists() or out.is_symlink()) and not overwrite:
         raise BivoError(f"{out} exists; pass --overwrite to replace it")
 
-    with build_lock(sibling(out, ".lock")):
-        recover_swap(out)
-        if out.exists() or out.is_symlink():
-            if not overwrite:
-                raise BivoError(f"{out} exists; pass --overwrite to replace it")
-            if not is_bivo_store(out):
-                raise BivoError(
-                    f"{out} exists and is not a bivo cache; not replacing it (remove it yourself)"
-                )
-        stage_dir = sibling(out, f".staging-{shash}")
-        try:
-            stage_dir.mkdir(exist_ok=True)
-        except OSError as err:
-            raise BivoError(f"cannot write in {parent}: {err.strerror or err}") from None
-        for leftover in stage_dir.glob("*.tmp"):  # temp files of a run killed mid-write
-            leftover.unlink()
-        expect = scene_expectations(attrs)
 
-        metas: dict[str, dict] = {}
-        for job in jobs:
-            meta = valid_stage_meta(stage_dir / stage_name(job.key), job.key, shash)
-            if meta is not None:
-                metas[job.key] = meta
-        todo = [job for job in jobs if job.key not in metas]
-        tmp = sibling(out, f".assembling-{shash}")
-        remove_path(tmp)
-        with worker_pool(workers, start_method, initializer, initargs, stage_dir) as submit:
-            with tqdm(
-                total=len(jobs), initial=len(metas), desc="preprocess", unit="scene", disable=not progress
-            ) as bar:
-                stage_jobs(todo, process_fn, stage_dir, shash, expect, bar, submit)
-            for job in todo:
-                meta = read_stage_meta(stage_dir / stage_name(job.key), full_check=False)
-                if meta is None:
-                    raise BivoError(f"staged scene {job.key!r} vanished from {stage_dir}; rerun")
-                metas[job.key] = meta
-            try:
-                assemble_store(tmp, [j.key for j in jobs], [str(stage_dir / stage_name(j.key)) for j in jobs],
-                               [metas[j.key] for j in jobs], expect, root_attrs, progress, submit)
-            except BaseException:
-                remove_path(tmp)
-                raise
-        try:
-            publish(tmp, out, overwrite)
-        except BaseException:
-            remove_path(tmp)
-            raise
-        shutil.rmtree(stage_dir, ignore_errors=True)
-    stale = sorted(p.name for p in parent.glob(f"{glob.escape(out.name)}.staging-*"))
+def _check_replaceable(out: Path, overwrite: bool) -> None:
+    """An existing `out` is replaced only with `overwrite`, and only when it is a bivo cache (under the lock)."""
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise BivoError(f"{out} exists; pass --overwrite to replace it")
+        if not is_bivo_store(out):
+            raise BivoError(
+                f"{out} exists and is not a bivo cache; not replacing it (remove it yourself)"
+            )
+
+
+def _open_stage_dir(out: Path, shash: str) -> Path:
+    """The staging folder of this build, created if new, without the temp files of a killed run."""
+    stage_dir = sibling(out, f".staging-{shash}")
+    try:
+        stage_dir.mkdir(exist_ok=True)
+    except OSError as err:
+        raise BivoError(f"cannot write in {out.parent}: {err.strerror or err}") from None
+    for leftover in stage_dir.glob("*.tmp"):  # temp files of a run killed mid-write
+        leftover.unlink()
+    return stage_dir
+
+
+def _resumable_metas(jobs: Sequence[Any], stage_dir: Path, shash: str) -> dict[str, dict]:
+    """Job key -> stage metadata, for the jobs an earlier run staged whole (every CRC checked)."""
+    metas: dict[str, dict] = {}
+    for job in jobs:
+        meta = valid_stage_meta(stage_dir / stage_name(job.key), job.key, shash)
+        if meta is not None:
+            metas[job.key] = meta
+    return metas
+
+
+def _new_metas(todo: Sequence[Any], stage_dir: Path) -> dict[str, dict]:
+    """Job key -> stage metadata, for the jobs this run just staged."""
+    metas: dict[str, dict] = {}
+    for job in todo:
+        meta = read_stage_meta(stage_dir / stage_name(job.key), full_check=False)
+        if meta is None:
+            raise BivoError(f"staged scene {job.key!r} vanished from {stage_dir}; rerun")
+        metas[job.key] = meta
+    return metas
+
+
+@contextmanager
+def _removed_on_failure(path: Path) -> Iterator[None]:
+    """Remove `path` when the block raises anything (Ctrl-C included), then re-raise."""
+    try:
+        yield
+    except BaseException:
+        remove_path(path)
+        raise
+
+
+def _note_stale_stages(out: Path, progress: bool) -> None:
+    """Name, on stderr, the staging folders of other configs left beside `out` (when `progress`)."""
+    stale = sorted(p.name for p in out.parent.glob(f"{glob.escape(out.name)}.staging-*"))
     if stale and progress:
         print(
             f"note: staging folders of other configs remain beside {out}: {', '.join(stale)}", file=sys.stderr
         )
-    return out
