@@ -106,6 +106,25 @@ def _in_range(name: str, values: np.ndarray, n: int, target: str) -> list[str]:
     return [f"{name}: values outside [0, {n}) of {target} at rows {_first(bad)}"] if len(bad) else []
 
 
+#: Group -> the array of `index_faults`' input whose length is the group's row count.
+_ROW_COUNT_ARRAYS: tuple[tuple[str, str], ...] = (
+    ("scenes", "scenes/frame_start"),
+    ("frames", "frames/agent_start"),
+    ("instances", "instances/token"),
+    ("agents", "agents/frame"),
+    ("occluded", "occluded/agent"),
+    ("drivers", "drivers/agent"),
+)
+
+#: The CSR interval pairs: (name in faults, target group, start array, stop array).
+_CSR_PAIRS: tuple[tuple[str, str, str, str], ...] = (
+    ("scenes/frame_start..frame_stop", "frames", "scenes/frame_start", "scenes/frame_stop"),
+    ("frames/agent_start..agent_stop", "agents", "frames/agent_start", "frames/agent_stop"),
+    ("frames/occluded_start..occluded_stop", "occluded", "frames/occluded_start", "frames/occluded_stop"),
+    ("frames/driver_start..driver_stop", "drivers", "frames/driver_start", "frames/driver_stop"),
+)
+
+
 def index_faults(arr: Mapping[str, np.ndarray], n_categories: int | None = None) -> list[str]:
     """Check the index structure of a cache (or of one scene, with local indices).
 
@@ -114,45 +133,47 @@ def index_faults(arr: Mapping[str, np.ndarray], n_categories: int | None = None)
     occluded, occluded/agent, drivers/agent and drivers/frame; `instances/token` (any array
     of the instances table) gives the instance count.
     """
-    n = {
-        g: len(arr[p])
-        for g, p in [
-            ("scenes", "scenes/frame_start"),
-            ("frames", "frames/agent_start"),
-            ("instances", "instances/token"),
-            ("agents", "agents/frame"),
-            ("occluded", "occluded/agent"),
-            ("drivers", "drivers/agent"),
-        ]
-    }
+    n = {g: len(arr[p]) for g, p in _ROW_COUNT_ARRAYS}
     faults: list[str] = []
     csr_ok: dict[str, bool] = {}
-    for name, target, start, stop in [
-        ("scenes/frame_start..frame_stop", "frames", "scenes/frame_start", "scenes/frame_stop"),
-        ("frames/agent_start..agent_stop", "agents", "frames/agent_start", "frames/agent_stop"),
-        ("frames/occluded_start..occluded_stop", "occluded", "frames/occluded_start", "frames/occluded_stop"),
-        ("frames/driver_start..driver_stop", "drivers", "frames/driver_start", "frames/driver_stop"),
-    ]:
+    for name, target, start, stop in _CSR_PAIRS:
         f = csr_faults(name, arr[start], arr[stop], n[target])
         csr_ok[target] = not f
         faults += f
-
     if csr_ok["frames"]:
-        scene_of = _owner(arr["scenes/frame_start"], arr["scenes/frame_stop"])
-        bad = np.flatnonzero(arr["frames/scene"] != scene_of)
-        if len(bad):
-            faults.append(
-                f"frames/scene: disagrees with scenes/frame_start..frame_stop at frames {_first(bad)}"
-            )
-        ts = np.asarray(arr["frames/timestamp_us"])
-        same_scene = scene_of[1:] == scene_of[:-1]
-        bad = np.flatnonzero(same_scene & (ts[1:] <= ts[:-1]))
-        if len(bad):
-            faults.append(f"frames/timestamp_us: not increasing within a scene after frames {_first(bad)}")
+        faults += _frame_faults(arr)
+    faults += _agent_faults(arr, n, csr_ok["agents"], n_categories)
+    faults += _occluded_faults(arr, n, csr_ok["occluded"])
+    faults += _driver_faults(arr, n, csr_ok["drivers"])
+    return faults
 
+
+def _frame_faults(arr: Mapping[str, np.ndarray]) -> list[str]:
+    """frames/scene against the scenes' CSR intervals (known to tile the frames); timestamps increasing per scene."""
+    faults: list[str] = []
+    scene_of = _owner(arr["scenes/frame_start"], arr["scenes/frame_stop"])
+    bad = np.flatnonzero(arr["frames/scene"] != scene_of)
+    if len(bad):
+        faults.append(
+            f"frames/scene: disagrees with scenes/frame_start..frame_stop at frames {_first(bad)}"
+        )
+    ts = np.asarray(arr["frames/timestamp_us"])
+    same_scene = scene_of[1:] == scene_of[:-1]
+    bad = np.flatnonzero(same_scene & (ts[1:] <= ts[:-1]))
+    if len(bad):
+        faults.append(f"frames/timestamp_us: not increasing within a scene after frames {_first(bad)}")
+    return faults
+
+
+def _agent_faults(
+    arr: Mapping[str, np.ndarray], n: Mapping[str, int], csr_ok: bool, n_categories: int | None
+) -> list[str]:
+    """agents/frame in range and against the frames' CSR intervals (when `csr_ok`), instance in range,
+    category codes below `n_categories` (when given)."""
+    faults: list[str] = []
     agent_frame = np.asarray(arr["agents/frame"])
     faults += _in_range("agents/frame", agent_frame, n["frames"], "frames")
-    if csr_ok["agents"]:
+    if csr_ok:
         bad = np.flatnonzero(agent_frame != _owner(arr["frames/agent_start"], arr["frames/agent_stop"]))
         if len(bad):
             faults.append(
@@ -165,7 +186,14 @@ def index_faults(arr: Mapping[str, np.ndarray], n_categories: int | None = None)
             faults.append(
                 f"agents/category: codes >= {n_categories} (len of category_names) at agents {_first(bad)}"
             )
+    return faults
 
+
+def _occluded_faults(arr: Mapping[str, np.ndarray], n: Mapping[str, int], csr_ok: bool) -> list[str]:
+    """occluded/agent in range, pointing to occluded agents of the frame whose interval holds the row
+    (that last check when `csr_ok`)."""
+    faults: list[str] = []
+    agent_frame = np.asarray(arr["agents/frame"])
     occ = np.asarray(arr["occluded/agent"])
     f = _in_range("occluded/agent", occ, n["agents"], "agents")
     faults += f
@@ -175,7 +203,7 @@ def index_faults(arr: Mapping[str, np.ndarray], n_categories: int | None = None)
             faults.append(
                 f"occluded/agent: points to agents with agents/occluded false at rows {_first(bad)}"
             )
-        if csr_ok["occluded"]:
+        if csr_ok:
             own = _owner(arr["frames/occluded_start"], arr["frames/occluded_stop"])
             bad = np.flatnonzero(agent_frame[occ] != own)
             if len(bad):
@@ -183,7 +211,14 @@ def index_faults(arr: Mapping[str, np.ndarray], n_categories: int | None = None)
                     "occluded/agent: agent of another frame than frames/occluded_start..stop "
                     f"at rows {_first(bad)}"
                 )
+    return faults
 
+
+def _driver_faults(arr: Mapping[str, np.ndarray], n: Mapping[str, int], csr_ok: bool) -> list[str]:
+    """drivers/agent and drivers/frame in range and of one length, the agent of the sample's frame,
+    drivers/frame against the frames' CSR intervals (when `csr_ok`)."""
+    faults: list[str] = []
+    agent_frame = np.asarray(arr["agents/frame"])
     drv_agent, drv_frame = np.asarray(arr["drivers/agent"]), np.asarray(arr["drivers/frame"])
     f = _in_range("drivers/agent", drv_agent, n["agents"], "agents")
     f += _in_range("drivers/frame", drv_frame, n["frames"], "frames")
@@ -194,7 +229,7 @@ def index_faults(arr: Mapping[str, np.ndarray], n_categories: int | None = None)
         bad = np.flatnonzero(agent_frame[drv_agent] != drv_frame)
         if len(bad):
             faults.append(f"drivers/agent: agent of another frame than drivers/frame at rows {_first(bad)}")
-        if csr_ok["drivers"]:
+        if csr_ok:
             bad = np.flatnonzero(drv_frame != _owner(arr["frames/driver_start"], arr["frames/driver_stop"]))
             if len(bad):
                 faults.append(
