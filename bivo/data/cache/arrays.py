@@ -46,10 +46,12 @@ class ArraySpec:
 
     @property
     def path(self) -> str:
+        """"group/name", the array's path in the store."""
         return f"{self.group}/{self.name}"
 
     @property
     def is_str(self) -> bool:
+        """Text, stored as Zarr v3 `string`."""
         return self.dtype == "str"
 
     @property
@@ -59,6 +61,7 @@ class ArraySpec:
 
     @property
     def is_csr_bound(self) -> bool:
+        """A CSR bound: row numbers of another group, named `*_start` or `*_stop`."""
         return self.points_into is not None and self.name.endswith(("_start", "_stop"))
 
     @property

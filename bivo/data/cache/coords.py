@@ -28,10 +28,12 @@ class CoordSpec:
 
     @property
     def path(self) -> str:
+        """"group/name", the array's path in the store."""
         return f"{self.group}/{self.name}"
 
     @property
     def is_str(self) -> bool:
+        """Text, stored as Zarr v3 `string`."""
         return self.dtype == "str"
 
 

@@ -66,6 +66,7 @@ def build_lock(lock: Path) -> Iterator[None]:
 
 
 def is_bivo_store(path: Path) -> bool:
+    """Whether `path` is a Zarr group whose root attrs carry a `schema_version` (a store bivo may replace)."""
     try:
         meta = json.loads((path / "zarr.json").read_text())
     except (OSError, ValueError):

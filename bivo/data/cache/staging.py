@@ -95,6 +95,7 @@ def stage_job(
 
 
 def valid_stage_meta(path: Path, key: str, stage_hash: str) -> dict | None:
+    """The metadata of the stage file of `key`, if it is whole (every CRC checked) and of this `stage_hash`."""
     meta = read_stage_meta(path, full_check=True)
     if meta is None or meta.get("key") != key or meta.get("stage_hash") != stage_hash:
         return None
