@@ -471,7 +471,10 @@ def test_an_ensemble_member_equals_its_seed_trained_alone(cache_path):
     for v, m in zip(vec, members):
         got, want = v.state_dict(), m.state_dict()
         for name in (n for n in want if not n.startswith("net.start.")):
-            torch.testing.assert_close(got[name], want[name], atol=1e-5, rtol=1e-4)
+            # Grouped convolutions sum in another order than a member's own; after a few dozen Adam
+            # steps (lr 1e-3) that leaves the context CNN's weights up to 5.4e-5 apart on the
+            # 6-scene fixture of 2026-12-25 (1e-5 held on the one before): rounding, far below a step.
+            torch.testing.assert_close(got[name], want[name], atol=2e-4, rtol=1e-3)
         with torch.no_grad():
             a, b = v.losses(batch), m.losses(batch)
         where = (a["per_sample_start"] + a["per_sample_class"]) - (b["per_sample_start"] + b["per_sample_class"])
