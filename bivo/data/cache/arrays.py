@@ -14,11 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .chunking import CHUNK_POLICIES, STRING_ROW_BYTES
-from .dims import GROUP_DIMS, STATE_UNITS
+from .dims import GROUP_DIMS, STATE_UNITS, StoredArrayName
 
 
 @dataclass(frozen=True)
-class ArraySpec:
+class ArraySpec(StoredArrayName):
     """One array of the cache.
 
     `dtype` is a numpy dtype string, or "str" for text (stored as Zarr v3 `string`,
@@ -43,16 +43,6 @@ class ArraySpec:
     builder_fills: bool = False
     index: bool = False
     coordinates: str = ""  # names of this group's coordinate arrays along its grid dims (xarray/CF)
-
-    @property
-    def path(self) -> str:
-        """"group/name", the array's path in the store."""
-        return f"{self.group}/{self.name}"
-
-    @property
-    def is_str(self) -> bool:
-        """Text, stored as Zarr v3 `string`."""
-        return self.dtype == "str"
 
     @property
     def np_dtype(self) -> np.dtype:

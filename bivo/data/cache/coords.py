@@ -9,9 +9,11 @@ import numpy as np
 
 from bivo.data.grid import GridSpec
 
+from .dims import StoredArrayName
+
 
 @dataclass(frozen=True)
-class CoordSpec:
+class CoordSpec(StoredArrayName):
     """A coordinate array: one-dimensional, written by the builder from the root attrs.
 
     It labels a dimension of its group for xarray: named like the dimension (`channel`,
@@ -25,16 +27,6 @@ class CoordSpec:
     dtype: str
     description: str
     units: str = ""
-
-    @property
-    def path(self) -> str:
-        """"group/name", the array's path in the store."""
-        return f"{self.group}/{self.name}"
-
-    @property
-    def is_str(self) -> bool:
-        """Text, stored as Zarr v3 `string`."""
-        return self.dtype == "str"
 
 
 _POSE_NAMES = ("x", "y", "yaw")

@@ -71,3 +71,22 @@ DIMS: dict[str, Dim] = {
         Dim("driver_col", "driver grid columns (col 0 = x_min)", attr="driver_grid.shape[1]"),
     ]
 }
+
+
+class StoredArrayName:
+    """What an array's and a coordinate's spec share: its path in the store and whether it is
+    text (the spec dataclasses have ``group``, ``name`` and ``dtype`` fields)."""
+
+    group: str
+    name: str
+    dtype: str
+
+    @property
+    def path(self) -> str:
+        """"group/name", the array's path in the store."""
+        return f"{self.group}/{self.name}"
+
+    @property
+    def is_str(self) -> bool:
+        """Text, stored as Zarr v3 `string`."""
+        return self.dtype == "str"
