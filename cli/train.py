@@ -164,6 +164,9 @@ def _follows_root(save_dir: Any, default: Any) -> bool:
 
 
 def _cli_class():
+    """bivo's LightningCLI subclass. Defined in a function so that Lightning is imported only
+    when a training command runs (`bivo --help` and the other commands never load it); the
+    function's length is the class body's, whose methods are short."""
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.cli import LightningCLI
 
