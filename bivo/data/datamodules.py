@@ -4,6 +4,8 @@ Both read the cache in chunk-aligned blocks and shuffle within a buffer of block
 (`bivo.data.blocks`), open the cache lazily in every worker process, and are rank-aware
 under DDP (rank and world size come from the Lightning trainer), so multi-GPU and
 multi-node training need no extra code. `cache` is a path or any fsspec URL Zarr opens.
+The generator's block source, `OccludedSource`, is in `bivo.data.occluded_source` (imported
+here too); the split policy below is `bivo.data.splits`.
 
 ## Split policy (`split_policy`)
 
@@ -58,26 +60,19 @@ import lightning as L
 import numpy as np
 import torch
 
-from bivo.data.blocks import (
-    ArraySource,
-    Batch,
-    Block,
-    BlockDataset,
-    BlockSource,
-    Empty,
-    EpochLoader,
-    Parts,
-    as_float32,
-    empty_like_on,
-    read_all,
-    take,
-)
+from bivo.data.blocks import ArraySource, Batch, BlockDataset, BlockSource, EpochLoader
 from bivo.data.cache import Cache, open_cache
-from bivo.data.encoding import Conditioning, conditioning_grid, obs_probability, road_input
+from bivo.data.encoding import Conditioning
 from bivo.data.grid import GridSpec
+from bivo.data.occluded_source import OccludedSource
 from bivo.data.splits import require_rows, split_scenes
 from bivo.data.trajectories import ROAD_USER_CLASSES, class_codes, road_user_categories, road_user_class
 from bivo.errors import BivoError
+
+__all__ = [
+    "DriverSensorDataModule", "GeneratorDataModule", "OccludedSource", "SplitPolicy", "scene_rows",
+    "split_scenes", "vehicle_categories",
+]
 
 SplitPolicy = Literal["official", "holdout"]
 
@@ -306,136 +301,6 @@ def vehicle_categories(names: Sequence[str]) -> list[str]:
 
 def _frame_chunk(arrays: Sequence[Any]) -> int:
     return max(int(a.chunks[0]) for a in arrays)
-
-
-class OccludedSource(BlockSource):
-    """Occluded trajectories with the grids of their frames (see `GeneratorDataModule`).
-
-    A block is the occluded rows of a chunk-aligned run of frames (as many frames as the
-    largest frame chunk of the grids read), so one read of each frame grid serves all the
-    rows of that frame. Per-row data that is small (agent, frame, category, state at t) is
-    held in memory from setup; futures and frame grids are read per shuffle window
-    (`read_window`: the window's blocks into one array each, so a batch gathers in one pass).
-    """
-
-    def __init__(
-        self,
-        location: str,
-        occ_agent: np.ndarray,
-        occ_frame: np.ndarray,
-        occ_category: np.ndarray,
-        occ_state: np.ndarray,
-        frame_bounds: np.ndarray,
-        conditioning: str,
-        storage_options: dict[str, Any] | None = None,
-        occ_class: np.ndarray | None = None,
-    ) -> None:
-        super().__init__(location, storage_options)
-        self.occ_agent, self.occ_frame = occ_agent, occ_frame
-        self.occ_category, self.occ_state = occ_category, occ_state
-        #: Road-user class code of each row (`ROAD_USER_CLASSES`; -1: not a road user).
-        self.occ_class = np.zeros(len(occ_agent), np.int64) if occ_class is None else occ_class
-        self._bounds = frame_bounds
-        self.conditioning = conditioning
-
-    @property
-    def n_rows(self) -> int:
-        return len(self.occ_agent)
-
-    def bounds(self) -> np.ndarray:
-        return self._bounds
-
-    def read(self, start: int, stop: int) -> Block:
-        return self.read_window([(start, stop)])
-
-    def read_window(self, spans: Sequence[tuple[int, int]], empty: Empty = np.empty) -> Block:
-        """The occluded rows of `spans` with the grids of their frames, each frame read once.
-
-        Grids stay as stored (road codes, obs_ogm codes); `finish` turns them into
-        probabilities on the batch's device.
-        """
-        frames = [(int(self.occ_frame[s]), int(self.occ_frame[e - 1]) + 1) for s, e in spans]
-        f_off = np.cumsum([0] + [f1 - f0 for f0, f1 in frames])
-        future = self.array("agents/future")
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("row", "agent", "frame", "frame_local", "future")}
-        for (s, e), (f0, _), off in zip(spans, frames, f_off):
-            agent, frame = self.occ_agent[s:e], self.occ_frame[s:e]
-            a0, a1 = int(agent[0]), int(agent[-1]) + 1  # occluded rows are in agent order
-            parts["row"].append(np.arange(s, e, dtype=np.int64))
-            parts["agent"].append(agent)
-            parts["frame"].append(frame)
-            parts["frame_local"].append(frame - f0 + off)
-            parts["future"].append(future[a0:a1][agent - a0])
-        rows = {k: np.concatenate(v) for k, v in parts.items()}
-        rows["category"] = np.concatenate([self.occ_category[s:e] for s, e in spans])
-        rows["cls"] = np.concatenate([self.occ_class[s:e] for s, e in spans])
-        rows["state"] = np.concatenate([self.occ_state[s:e] for s, e in spans])
-        names = {"road": "frames/road", "obs_ogm": "frames/obs_ogm"}
-        if self.conditioning == "fused":
-            names["ego_ogm"] = "fused/ego_ogm"
-        shared, jobs = {}, []
-        for name, path in names.items():
-            array = self.array(path)
-            out = empty((int(f_off[-1]), *array.shape[1:]), array.dtype)
-            jobs += [(array, f0, f1, out[off : off + f1 - f0]) for (f0, f1), off in zip(frames, f_off)]
-            shared[name] = out
-        read_all(jobs)
-        return Block(rows, shared)  # rows["frame_local"] indexes the shared frame grids
-
-    def row_nbytes(self) -> int:
-        # An upper bound: it counts a frame's grids for every row, while a collated batch holds
-        # them once per frame, so worker messages carry a few batches fewer than PACK_BYTES allows.
-        arrays = [self.array("agents/future"), self.array("frames/road"), self.array("frames/obs_ogm")]
-        if self.conditioning == "fused":
-            arrays.append(self.array("fused/ego_ogm"))
-        per = sum(int(np.prod(a.shape[1:], dtype=np.int64)) * a.dtype.itemsize for a in arrays)
-        return per + self.occ_state.itemsize * self.occ_state.shape[1] + 4 * 8 + 1
-
-    def collate(self, parts: Parts) -> Batch:
-        def rows(name: str) -> torch.Tensor:
-            return torch.from_numpy(take([(b.rows[name], i) for b, i in parts]))
-
-        # Each frame's grids once per batch (a frame has several rows), with each row's index into
-        # them: the loader moves the bytes it decoded, not one copy per row; `finish` expands.
-        frames, index, n = [], [], 0
-        for b, i in parts:
-            local, inverse = np.unique(b.rows["frame_local"][i], return_inverse=True)
-            frames.append((b, local))
-            index.append(inverse + n)
-            n += len(local)
-
-        def grids(name: str) -> torch.Tensor:
-            return torch.from_numpy(take([(b.shared[name], local) for b, local in frames]))
-
-        batch = {k: rows(k) for k in ("state", "future", "category", "cls", "frame", "row", "agent")}
-        batch["grid_index"] = torch.from_numpy(np.concatenate(index).astype(np.int64))
-        batch["road_grids"], batch["obs_grids"] = grids("road"), grids("obs_ogm")  # stored uint8 codes
-        if self.conditioning == "fused":
-            batch["cond_grids"] = grids("ego_ogm")
-        return batch
-
-    def finish(self, batch: Batch) -> Batch:
-        """Final tensors on the batch's device: per-row float32 grids from the batch's frames."""
-        state, future = batch.pop("state"), batch.pop("future")
-        traj_state = torch.cat([state[:, None], future], dim=1)
-        index = batch.pop("grid_index")
-
-        def per_row(grids: torch.Tensor) -> torch.Tensor:  # the batch's frames [F, ...] -> float32 [B, ...]
-            out = empty_like_on(grids, (len(index), *grids.shape[1:]))
-            return torch.index_select(as_float32(grids), 0, index, out=out)
-
-        # The one encoding (bivo.data.encoding), per frame, then gathered per row.
-        obs = per_row(obs_probability(batch.pop("obs_grids")))
-        fused = per_row(batch.pop("cond_grids")) if self.conditioning == "fused" else None
-        batch["cond"] = conditioning_grid(self.conditioning, obs, fused)
-        batch.update(
-            traj=traj_state[..., :2].contiguous(),
-            traj_state=traj_state,
-            category=batch["category"].long(),
-            road=per_row(road_input(batch.pop("road_grids"))),
-            obs=obs,
-        )
-        return batch
 
 
 class GeneratorDataModule(_BlockDataModule):
