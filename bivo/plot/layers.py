@@ -1,201 +1,41 @@
-"""bivo's figure style and the layers of a frame figure, drawn into matplotlib axes.
+"""The layers of a frame figure, each drawn into matplotlib axes, and `draw_frame`, which composes them.
 
-Everything is in the **ego frame at t** (metres, +x along the ego heading, +y to the left;
-grids row 0 = y_max, column 0 = x_min). The one home of the frame-drawing layers used by
-`bivo render`, `bivo evaluate plan` and `bivo evaluate driver-sensor`:
-
-- style: road layers in the devkit's map colours (`ROAD_STYLE`), hidden space (obs_ogm == 2)
-  shaded and outlined, M_ego in purple over it, visible agents blue, hidden agents (truth)
-  red dashed, occupied cells in the same two colours, the ego a white box with a black edge
-  and a heading tick, samples thin green, plans by method (`PLAN_STYLE`), the goal a gold
-  star, a 10 m scale bar, frame ids in every panel's title (`frame_title`), `FONT_PT` sizes;
-- layers: `draw_road`, `draw_lanes`, `draw_hidden`, `draw_fused`, `draw_occupied`,
-  `draw_agents`, `draw_samples`, `draw_plans`, `draw_goal`, `draw_ego`, `add_scale_bar`,
-  `frame_axes`, composed by `draw_frame`; `fused_colourbar`; `save_figure` writes atomically;
-- dataset items: `draw_item` (an item of `bivo.data.datasets.FrameDataset`), `item_figure`.
-
-matplotlib is imported when something is drawn (Agg backend), not at import time; this module
-imports only numpy, matplotlib and `bivo.data.geometry` / `bivo.data.grid` (`bivo.plan` uses it).
+Road, lanes, hidden space, M_ego, occupied cells, agents, samples, plans, the goal, the ego,
+the scale bar, the axes (`frame_axes`) and M_ego's colour bar (`fused_colourbar`); each
+returns the legend handles of what it drew.
 """
 
 from __future__ import annotations
 
-import os
-import uuid
-from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from bivo.data.geometry import box_corners
 from bivo.data.grid import GridSpec
-
-#: nuscenes-devkit's map colours (NuScenesMapExplorer's default `color_map`), by layer.
-DEVKIT_MAP_COLOURS: dict[str, str] = {
-    "drivable_area": "#a6cee3", "road_segment": "#1f78b4", "road_block": "#b2df8a", "lane": "#33a02c",
-    "ped_crossing": "#fb9a99", "walkway": "#e31a1c", "stop_line": "#fdbf6f", "carpark_area": "#ff7f00",
-    "road_divider": "#cab2d6", "lane_divider": "#6a3d9a", "traffic_light": "#7e772e",
-}
-#: Road channels drawn, in painting order, with their legend labels (other channels are not drawn).
-ROAD_LABELS: dict[str, str] = {
-    "drivable_area": "drivable area", "carpark_area": "car park", "walkway": "walkway", "lane": "lane",
-    "ped_crossing": "pedestrian crossing", "road_divider": "road divider", "lane_divider": "lane divider",
-    "stop_line": "stop line",
-}
-#: How far each devkit colour is blended towards white, so that the hidden-space shade, M_ego and
-#: the agents stay readable on top (0 = the devkit's colour). Area layers are pale; the small
-#: ones (crossings, stop lines) keep more of their colour, so that the walkway (devkit red) and
-#: the crossing (devkit pink) differ in strength, and the lane divider (devkit dark purple, a
-#: wide band in the raster) does not cover the lanes.
-ROAD_LIGHTEN: dict[str, float] = {
-    "drivable_area": 0.6, "carpark_area": 0.7, "walkway": 0.8, "lane": 0.7, "ped_crossing": 0.25,
-    "road_divider": 0.35, "lane_divider": 0.55, "stop_line": 0.15,
-}
-
-
-def _lighten(colour: str, f: float) -> str:
-    rgb = [int(colour[i : i + 2], 16) for i in (1, 3, 5)]
-    return "#" + "".join(f"{round(c + (255 - c) * f):02x}" for c in rgb)
-
-
-#: (fill colour, legend label) of each road channel drawn, in painting order.
-ROAD_STYLE: dict[str, tuple[str, str]] = {
-    name: (_lighten(DEVKIT_MAP_COLOURS[name], ROAD_LIGHTEN[name]), label) for name, label in ROAD_LABELS.items()
-}
-HIDDEN_RGBA = (0.16, 0.18, 0.28, 0.28)  # shade of obs_ogm == 2 cells (the road shows through)
-HIDDEN_EDGE = "#3a3f5c"  # their outline, along the cell edges
-VISIBLE_COLOUR = "#1f5fbf"
-VISIBLE_EDGE = "#0f2f60"
-HIDDEN_COLOUR = "#d0202a"
-HIDDEN_FILL = (0.82, 0.13, 0.16, 0.25)  # inside a hidden agent's dashed outline
-EGO_COLOUR = "#000000"
-SAMPLE_COLOUR = "#1b9e77"
-FUSED_CMAP = "Purples"
-GOAL_COLOUR = "gold"
-#: Ego footprint (width, length, m): the nuScenes ego (Renault Zoe).
-EGO_SIZE_M = (1.73, 4.084)
-#: Plan colours and line styles by method name (other methods cycle through EXTRA_COLOURS).
-PLAN_STYLE: dict[str, tuple[str, str]] = {
-    "Oracle": ("#000000", "-"),
-    "Occlusion agnostic": ("#8a8a8a", "--"),
-    "BiVO": ("#1b9e77", "-"),
-    "Trajectory CVAE": ("#d95f02", "-."),
-    "DriverSensor": ("#a6761d", ":"),
-}
-EXTRA_COLOURS = ("#e7298a", "#66a61e", "#e6ab02", "#7570b3")
-#: The layers of a frame figure that can be chosen (the ego and the scale bar are always drawn).
-FRAME_LAYERS = ("road", "lanes", "hidden", "fused", "agents", "samples", "plans", "goal")
-#: Font sizes (points) of frame figures: titles, axis labels, ticks, legends. At 100 dpi (the
-#: default of every frame figure, GIFs included) the smallest, 8 pt, is 11 px.
-FONT_PT = {"title": 10, "label": 9, "tick": 8, "legend": 8}
-HIDDEN_SPACE_LABEL = "hidden space (not in the ego's line of sight)"
-HIDDEN_AGENT_LABEL = "hidden agent (truth) + true future"
-VISIBLE_AGENT_LABEL = "visible agent + true future"
-EGO_LABEL = "ego at t"
-OCCUPIED_VISIBLE_LABEL = "occupied, in line of sight"
-OCCUPIED_HIDDEN_LABEL = "occupied, hidden (truth)"
-
-
-def plt():
-    """matplotlib.pyplot with the Agg backend (no screen needed)."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as pyplot
-
-    return pyplot
-
-
-def plan_style(names: Sequence[str]) -> dict[str, tuple[str, str]]:
-    """Colour and line style of each method's plan (`PLAN_STYLE`, else the next of `EXTRA_COLOURS`)."""
-    out, k = {}, 0
-    for n in names:
-        if n in PLAN_STYLE:
-            out[n] = PLAN_STYLE[n]
-        else:
-            out[n] = (EXTRA_COLOURS[k % len(EXTRA_COLOURS)], "-")
-            k += 1
-    return out
-
-
-def frame_title(scene_name: str, keyframe: int | None = None, keyframes: int | None = None,
-                frame_row: int | None = None, time_s: float | None = None, sample_token: str | None = None) -> str:
-    """A frame's id for a panel title: 'scene-0014, keyframe 13/40 (6.0 s), frame row 772'.
-
-    `keyframe` is 0-based (shown 1-based, "of `keyframes`"); `frame_row` the cache's global
-    frame row; `time_s` seconds since the scene's first keyframe; a `sample_token` (the
-    nuScenes sample) goes on a second line. Missing parts are left out.
-    """
-    parts = [str(scene_name)]
-    if keyframe is not None:
-        k = f"keyframe {keyframe + 1}" + (f"/{keyframes}" if keyframes is not None else "")
-        parts.append(k + (f" ({time_s:.1f} s)" if time_s is not None else ""))
-    if frame_row is not None:
-        parts.append(f"frame row {frame_row}")
-    out = ", ".join(parts)
-    return out + (f"\nsample {sample_token}" if sample_token else "")
-
-
-# --------------------------------------------------------------------------------------------
-# Images of the grids
-
-
-def road_rgb(road: np.ndarray, channels: Sequence[str]) -> tuple[np.ndarray, list[str]]:
-    """The road raster [C, H, W] as an RGB image [H, W, 3] (white off-road) and the labels drawn, in order."""
-    from matplotlib.colors import to_rgb
-
-    h, w = road.shape[-2:]
-    img = np.ones((h, w, 3))
-    drawn: list[str] = []
-    channels = list(channels)
-    for name, (colour, label) in ROAD_STYLE.items():
-        if name not in channels:
-            continue
-        m = np.asarray(road[channels.index(name)]) > 0
-        if m.any():
-            img[m] = to_rgb(colour)
-            drawn.append(label)
-    return img, drawn
-
-
-def hidden_rgba(obs_ogm: np.ndarray) -> np.ndarray:
-    """[H, W, 4]: `HIDDEN_RGBA` on cells with obs_ogm == 2 (occluded), transparent elsewhere."""
-    out = np.zeros((*np.shape(obs_ogm), 4))
-    out[np.asarray(obs_ogm) == 2] = HIDDEN_RGBA
-    return out
-
-
-def hidden_outline(obs_ogm: np.ndarray, grid: GridSpec) -> list[np.ndarray]:
-    """Segments [2, 2] (ego-frame metres) along the cell edges between hidden and other cells."""
-    hid = np.asarray(obs_ogm) == 2
-    res, x0, y1 = grid.resolution_m, grid.x_min, grid.y_max
-    segs = []
-    r, c = np.nonzero(hid[:-1] != hid[1:])  # edge below row r
-    y = y1 - (r + 1) * res
-    segs += [np.array([[x0 + cc * res, yy], [x0 + (cc + 1) * res, yy]]) for cc, yy in zip(c, y, strict=True)]
-    r, c = np.nonzero(hid[:, :-1] != hid[:, 1:])  # edge right of column c
-    x = x0 + (c + 1) * res
-    segs += [np.array([[xx, y1 - rr * res], [xx, y1 - (rr + 1) * res]]) for rr, xx in zip(r, x, strict=True)]
-    return segs
-
-
-def fused_rgba(fused: np.ndarray, obs_ogm: np.ndarray, max_alpha: float = 0.8) -> np.ndarray:
-    """[H, W, 4]: M_ego on the hidden cells, colour `FUSED_CMAP`(p) and opacity `max_alpha * p`.
-
-    p = P(occupied): cells the drivers' evidence clears (p near 0) stay transparent, showing the
-    hidden-space shade; "no evidence" (0.5) is half strength; occupied evidence is the darkest.
-    """
-    import matplotlib
-
-    p = np.clip(np.asarray(fused, np.float64), 0.0, 1.0)
-    out = matplotlib.colormaps[FUSED_CMAP](0.25 + 0.75 * p)
-    out[..., 3] = np.where(np.asarray(obs_ogm) == 2, max_alpha * p, 0.0)
-    return out
-
-
-# --------------------------------------------------------------------------------------------
-# Layers
+from bivo.plot.images import fused_rgba, hidden_outline, hidden_rgba, road_rgb
+from bivo.plot.style import (
+    EGO_COLOUR,
+    EGO_LABEL,
+    EGO_SIZE_M,
+    FONT_PT,
+    GOAL_COLOUR,
+    HIDDEN_AGENT_LABEL,
+    HIDDEN_COLOUR,
+    HIDDEN_EDGE,
+    HIDDEN_FILL,
+    HIDDEN_RGBA,
+    HIDDEN_SPACE_LABEL,
+    OCCUPIED_HIDDEN_LABEL,
+    OCCUPIED_VISIBLE_LABEL,
+    ROAD_STYLE,
+    SAMPLE_COLOUR,
+    VISIBLE_AGENT_LABEL,
+    VISIBLE_COLOUR,
+    VISIBLE_EDGE,
+    plan_style,
+)
 
 
 def _extent(grid: GridSpec) -> tuple[float, float, float, float]:
@@ -443,92 +283,3 @@ def draw_frame(ax: Any, grid: GridSpec, road: np.ndarray | None = None, road_cha
     frame_axes(ax, grid, title, labels)
     return {"handles": handles, "plan_handles": plan_handles, "road_layers": layers, "fused_image": fused_image,
             "scale_bar": bar}
-
-
-# --------------------------------------------------------------------------------------------
-# Files
-
-
-def atomic_save(path: str | Path, save: Callable[[Path], Any]) -> Path:
-    """Calls `save(tmp)` for a temporary sibling of `path`, then renames it to `path` (no partial file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        save(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
-def save_figure(fig: Any, path: str | Path, dpi: int = 100, close: bool = True) -> Path:
-    """`fig` as a PNG at `dpi` (fixed size: no tight bounding box), written atomically; closes it."""
-    try:
-        return atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
-    finally:
-        if close:
-            plt().close(fig)
-
-
-# --------------------------------------------------------------------------------------------
-# Dataset items
-
-
-def _np(x: Any) -> Any:
-    return x.detach().cpu().numpy() if hasattr(x, "detach") else x
-
-
-def item_title(item: Mapping[str, Any]) -> str | None:
-    """`frame_title` of an item with ids (scene name, frame row, sample token), else None."""
-    if "scene_name" in item and "frame" in item:
-        return frame_title(item["scene_name"], frame_row=int(item["frame"]), sample_token=item.get("sample_token"))
-    return None
-
-
-def draw_item(item: Mapping[str, Any], grid: GridSpec, road_channels: Sequence[str], ax: Any = None,
-              title: str | None = None, **layers: Any) -> dict[str, Any]:
-    """Draw a `FrameDataset` item (one frame, not a batch) with `draw_frame`; returns its dict.
-
-    Uses whatever fields the item has: road, obs_ogm, m_ego, agents (boxes at t, true futures
-    from t on), lanes. `grid` and `road_channels` come from the dataset (`ds.ego_grid`,
-    `ds.road_channels`). The title defaults to the scene name and frame row when the item has ids;
-    `layers` go to `draw_frame` (e.g. `fused=None` to leave M_ego out, `samples_xy=...`).
-    """
-    if ax is None:
-        ax = plt().gca()
-    kw: dict[str, Any] = {}
-    for key in ("road", "obs_ogm", "lanes", "lanes_mask"):
-        if key in item:
-            kw[key] = _np(item[key])
-    if "m_ego" in item:
-        kw["fused"] = _np(item["m_ego"])
-    if "agents_state" in item:
-        st = _np(item["agents_state"])
-        fut, fm = _np(item["agents_future"]), _np(item["agents_future_mask"])
-        kw.update(agents_state=st, agents_size=_np(item["agents_size"]), agents_visible=_np(item["agents_visible"]),
-                  agents_xy=np.concatenate([st[:, None, :2], fut[..., :2]], 1),
-                  agents_mask=np.concatenate([np.ones((len(st), 1), bool), fm], 1))
-    kw.update(layers)
-    return draw_frame(ax, grid, road_channels=road_channels, title=title or item_title(item), **kw)
-
-
-def item_figure(item: Mapping[str, Any], grid: GridSpec, road_channels: Sequence[str], dpi: int = 100,
-                **layers: Any) -> Any:
-    """A figure (9.6 x 6 in) of one dataset item, its legend on the right; the caller saves and closes it.
-
-    `layers` go to `draw_frame` through `draw_item` (samples, plans with their costs, a goal...).
-    """
-    w_in, h_in = 9.6, 6.0
-    fig = plt().figure(figsize=(w_in, h_in), dpi=dpi)
-    side = 0.84 * h_in  # the map is a square of this many inches
-    ax = fig.add_axes((0.07, 0.08, side / w_in, side / h_in))
-    info = draw_item(item, grid, road_channels, ax=ax, **layers)
-    x0, top = 0.07 + side / w_in + 0.05, 0.92
-    if info["fused_image"] is not None:
-        fused_colourbar(fig, fig.add_axes((x0, top - 0.2, 0.02, 0.2)), "M_ego P(occupied)")
-        top -= 0.27
-    fig.legend(handles=info["handles"] + info["plan_handles"], loc="upper left", bbox_to_anchor=(x0 - 0.01, top),
-               fontsize=FONT_PT["legend"], frameon=False, borderaxespad=0.0)
-    return fig
