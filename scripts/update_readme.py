@@ -23,6 +23,7 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from bivo.data.paths import write_text_atomic
@@ -108,7 +109,7 @@ def block(figure_rel: str, caption: str, t1: str, ds: str, t2: str, more: str) -
     ])
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--demo", type=Path, default=ROOT / "runs" / "demo", help="the bivo demo --out folder")
     p.add_argument("--figure", type=Path, help="figure to use instead of the demo's rendered frame")
@@ -121,41 +122,67 @@ def main(argv: list[str] | None = None) -> int:
                    help="README markers <!-- SECTION:start --> ... <!-- SECTION:end --> to rewrite")
     p.add_argument("--title", default="Demo results", help="heading of the --results page")
     p.add_argument("--run-commit", help="the bivo commit the run was made with (default: this checkout's)")
-    args = p.parse_args(argv)
-    START, END = f"<!-- {args.section}:start -->", f"<!-- {args.section}:end -->"
-    try:
-        t1, ds, t2, summary, plan = tables(args.demo)
-        render = summary.get("render") or {}
-        if args.figure is not None:
-            render = {"path": str(args.figure), "frame": args.figure_frame, "command": args.figure_command,
-                      "why": _why(args.demo, summary, args.figure_frame)}
-        figure = args.figure or (Path(render["path"]) if "path" in render else None)
-        if figure is None or not figure.is_file():
-            raise InputError(f"no rendered frame ({figure or args.demo / 'demo.json: render.path'}); rerun bivo demo "
-                             "or pass --figure")
-        if figure.stat().st_size > MAX_FIGURE_BYTES:
-            raise InputError(f"{figure}: {figure.stat().st_size / 1024:.0f} KiB, over the README's "
-                             f"{MAX_FIGURE_BYTES // 1024} KiB budget (render it with a lower --dpi)")
-        readme = args.readme.read_text() if args.readme.is_file() else ""
-        if readme.count(START) != 1 or readme.count(END) != 1 or readme.index(START) > readme.index(END):
-            raise InputError(f"{args.readme}: needs one {START} ... {END} section")
-    except InputError as err:
-        print(f"update_readme: error: {err}", file=sys.stderr)
-        return 2
-    args.figure_out.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(figure, args.figure_out)
-    counts = plan.get("counts", {})
+    return p.parse_args(argv)
+
+
+def markers(section: str) -> tuple[str, str]:
+    """The README's start and end markers of `section`."""
+    return f"<!-- {section}:start -->", f"<!-- {section}:end -->"
+
+
+@dataclass
+class DemoRun:
+    """What a demo run wrote, read and checked: the tables, the JSONs, the figure, and the README's text."""
+
+    t1: str
+    ds: str
+    t2: str
+    summary: dict
+    plan: dict
+    render: dict  # path, frame, why and command of the figure
+    figure: Path
+    readme: str
+
+
+def read_run(args: argparse.Namespace) -> DemoRun:
+    """Every input, checked before anything is written; raises InputError."""
+    start, end = markers(args.section)
+    t1, ds, t2, summary, plan = tables(args.demo)
+    render = summary.get("render") or {}
+    if args.figure is not None:
+        render = {"path": str(args.figure), "frame": args.figure_frame, "command": args.figure_command,
+                  "why": _why(args.demo, summary, args.figure_frame)}
+    figure = args.figure or (Path(render["path"]) if "path" in render else None)
+    if figure is None or not figure.is_file():
+        raise InputError(f"no rendered frame ({figure or args.demo / 'demo.json: render.path'}); rerun bivo demo "
+                         "or pass --figure")
+    if figure.stat().st_size > MAX_FIGURE_BYTES:
+        raise InputError(f"{figure}: {figure.stat().st_size / 1024:.0f} KiB, over the README's "
+                         f"{MAX_FIGURE_BYTES // 1024} KiB budget (render it with a lower --dpi)")
+    readme = args.readme.read_text() if args.readme.is_file() else ""
+    if readme.count(start) != 1 or readme.count(end) != 1 or readme.index(start) > readme.index(end):
+        raise InputError(f"{args.readme}: needs one {start} ... {end} section")
+    return DemoRun(t1, ds, t2, summary, plan, render, figure, readme)
+
+
+def caption(render: dict) -> str:
+    """The figure's caption: which frame, why, and what is drawn."""
     why = render.get("why") or "chosen with --figure"
-    caption = (f"Frame {render.get('frame', '?')} of the demo's test split ({why}), in the ego frame at t: the "
-               "space hidden from the ego shaded, M_ego over it, hidden agents (truth) dashed red; the legend names "
-               "the samples and plans drawn, with each plan's hindsight cost.")
+    return (f"Frame {render.get('frame', '?')} of the demo's test split ({why}), in the ego frame at t: the "
+            "space hidden from the ego shaded, M_ego over it, hidden agents (truth) dashed red; the legend names "
+            "the samples and plans drawn, with each plan's hindsight cost.")
+
+
+def provenance(args: argparse.Namespace, run: DemoRun) -> str:
+    """Where the numbers come from: the run, this page's commit, the cache, the figure's command, the data."""
+    plan, elbo = run.plan, run.summary["elbo"]
+    counts = plan.get("counts", {})
     when = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     run_time = dt.datetime.fromtimestamp((args.demo / "demo.json").stat().st_mtime, dt.timezone.utc).strftime(
         "%Y-%m-%d %H:%M UTC")
-    elbo = summary["elbo"]
     synth = args.demo / "nuscenes" / "bivo_synth.json"
     n_scenes = json.loads(synth.read_text()).get("scenes", "?") if synth.is_file() else "?"
-    provenance = "\n".join([
+    return "\n".join([
         f"- the demo run in `{args.demo}` (its demo.json written {run_time}"
         + (f", made with bivo commit {args.run_commit}" if args.run_commit else "")
         + f"); this page written {when} at bivo commit {_git_commit()} by `python scripts/update_readme.py --demo "
@@ -164,32 +191,55 @@ def main(argv: list[str] | None = None) -> int:
         f"- cache {plan.get('cache')} (config hash {plan.get('config_hash')}); Table I over seeds "
         f"{elbo.get('seeds')}, {elbo.get('max_epochs')} epochs each; Table II on split {plan.get('split')}: "
         f"{counts.get('scenes')} scenes, {counts.get('open_loop_frames')} open-loop frames;",
-        f"- the figure: `{render.get('command') or 'bivo render ...'}`;",
+        f"- the figure: `{run.render.get('command') or 'bivo render ...'}`;",
         f"- a synthetic dataset of {n_scenes} scenes and models trained on a CPU: these numbers "
         "show how the method does on bivo's synthetic test bed, not on nuScenes.",
     ])
-    fig_rel_readme = os.path.relpath(args.figure_out, args.readme.parent)
+
+
+def results_page(args: argparse.Namespace, run: DemoRun, text: str, where: str) -> str:
+    """The --results page: title, provenance `where`, the figure (caption `text`), the tables, the other figures."""
     fig_rel_docs = os.path.relpath(args.figure_out, args.results.parent)
-    res_rel = os.path.relpath(args.results, args.readme.parent)
-    readme_block = block(fig_rel_readme, caption, t1, ds, t2,
-                         f"Where these numbers come from, and the other figures: [{res_rel}]({res_rel}).")
+    summary = run.summary
     others = [str(f) for f in summary.get("elbo", {}).get("files", []) + summary.get("driver_sensor", {}).get(
-        "files", []) if str(f).endswith(".png")] + list(plan.get("figures", []))
-    docs = "\n".join([
+        "files", []) if str(f).endswith(".png")] + list(run.plan.get("figures", []))
+    return "\n".join([
         f"# {args.title}",
         "",
         "Generated by `scripts/update_readme.py` (for the demo's run: `make readme-figures`); do not edit by hand.",
         "",
-        provenance,
+        where,
         "",
-        block(fig_rel_docs, caption, t1, ds, t2, "Other figures of the run (under its --out folder): "
+        block(fig_rel_docs, text, run.t1, run.ds, run.t2, "Other figures of the run (under its --out folder): "
               + ", ".join(f"`{f}`" for f in others) + "." if others else ""),
         "",
     ])
-    write_text_atomic(args.results, docs)
-    head, rest = readme.split(START)
-    _, tail = rest.split(END)
-    write_text_atomic(args.readme, f"{head}{START}\n{readme_block}\n{END}{tail}")
+
+
+def readme_with_section(args: argparse.Namespace, run: DemoRun, text: str) -> str:
+    """The README with its section between the markers replaced by the figure (caption `text`) and the tables."""
+    start, end = markers(args.section)
+    fig_rel_readme = os.path.relpath(args.figure_out, args.readme.parent)
+    res_rel = os.path.relpath(args.results, args.readme.parent)
+    section = block(fig_rel_readme, text, run.t1, run.ds, run.t2,
+                    f"Where these numbers come from, and the other figures: [{res_rel}]({res_rel}).")
+    head, rest = run.readme.split(start)
+    _, tail = rest.split(end)
+    return f"{head}{start}\n{section}\n{end}{tail}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        run = read_run(args)
+    except InputError as err:
+        print(f"update_readme: error: {err}", file=sys.stderr)
+        return 2
+    args.figure_out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(run.figure, args.figure_out)  # before provenance: its commit says whether the checkout changed
+    text = caption(run.render)
+    write_text_atomic(args.results, results_page(args, run, text, provenance(args, run)))
+    write_text_atomic(args.readme, readme_with_section(args, run, text))
     print(f"wrote {args.figure_out} ({args.figure_out.stat().st_size / 1024:.0f} KiB), {args.results}, and the "
           f"demo results section of {args.readme}")
     return 0
