@@ -233,8 +233,17 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
     ep = trace_program(spec)
     if spec.check:
         check_program(ep, spec)
-    inputs, outputs = describe_program(ep, spec)
+    meta = _artifact_meta(path, ckpt, kind, spec, ep, found, cache_attrs, cache_entry)
+    _write_artifact(where, ep, meta)
+    return out
 
+
+def _artifact_meta(path: Path, ckpt: Mapping[str, Any], kind: ModelKind, spec: ExportSpec,
+                   ep: torch.export.ExportedProgram, found: str, cache_attrs: Mapping[str, Any] | None,
+                   cache_entry: dict | None) -> dict[str, Any]:
+    """model.json's content (`export_checkpoint`); refuses a kind's metadata that sets a reserved key
+    or disagrees with the cache's geometry."""
+    inputs, outputs = describe_program(ep, spec)
     geometry = {k: (jsonable(cache_attrs[k], unknown_as_str=True) if cache_attrs is not None else None)
                 for k in GEOMETRY_KEYS}
     extra = jsonable(spec.meta, unknown_as_str=True)
@@ -262,7 +271,11 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
         "hyperparameters": jsonable(hp, unknown_as_str=True),
         "datamodule_hyperparameters": jsonable(ckpt.get("datamodule_hyper_parameters"), unknown_as_str=True),
     }
+    return meta
 
+
+def _write_artifact(where: Path, ep: torch.export.ExportedProgram, meta: Mapping[str, Any]) -> None:
+    """Writes the program and meta into a temporary sibling of `where` and renames it into place."""
     where.parent.mkdir(parents=True, exist_ok=True)
     tmp = where.with_name(f".{where.name}.tmp-{uuid.uuid4().hex[:8]}")
     tmp.mkdir()
@@ -275,4 +288,3 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, cache: str | 
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    return out
