@@ -81,6 +81,10 @@ def scenario_config(pairs: list[str]) -> ScenarioConfig:
                 value = tuple(item(v) for v in text.split(","))
                 if len(value) != len(getattr(defaults, name)):
                     raise ValueError
+            elif kind is bool:  # bool("false") is True: spell the two values out
+                if text.lower() not in ("true", "false"):
+                    raise ValueError
+                value = text.lower() == "true"
             else:
                 value = kind(text)
         except ValueError:
