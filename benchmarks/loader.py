@@ -15,7 +15,7 @@ training rows (`--only driver` or `--only generator` to run one), it measures:
     `fused/ego_ogm` when conditioning on it) over its frames. The small per-row arrays the
     DataModules hold from setup (DriverSensor: `past_mask`, `pose_in_ego`, `frame`; generator:
     agent, frame, category, state) are not read by either side per epoch.
-(a') for reference, the same reads a window's worth at once (`bivo.data.blocks.read_all`, as
+(a') for reference, the same reads a window's worth at once (`bivo.data.block_rows.read_all`, as
     the loader issues them): the speed of the reading alone, with zarr decoding the chunks of
     several reads concurrently;
 (b) the DataModule's train loader, as the Trainer gets it (shuffled compact batches: stored
@@ -29,7 +29,7 @@ training rows (`--only driver` or `--only generator` to run one), it measures:
 
 (a), (a') and (b) run whole epochs in interleaved rounds (one epoch of each per round, after a
 warm-up round that also starts the persistent workers) and report the median epoch, so that
-other load on the machine hits them alike. The target is a loader rate of at least 80% of
+other load on the machine hits them alike. The target is a loader rate of at least 90% of
 the raw rate (a). A cache whose training rows fit in one shuffle window (a few blocks) cannot
 overlap reading with batching, nor split reading between workers.
 """
@@ -48,7 +48,7 @@ import numpy as np
 import torch
 import zarr
 
-from bivo.data.blocks import read_all
+from bivo.data.block_rows import read_all
 from bivo.data.datamodules import DriverSensorDataModule, GeneratorDataModule
 
 Reads = list[tuple[zarr.Array, int, int]]
@@ -114,7 +114,7 @@ def loader_epoch(dm: DriverSensorDataModule | GeneratorDataModule, finished: boo
     loader = dm.loader("train") if finished else dm.train_dataloader()
 
     def run(e: int) -> int:
-        loader.dataset.set_epoch(e)
+        loader.sampler.set_epoch(e)
         return sum(len(b["row"]) for b in loader)
 
     return run
@@ -134,9 +134,9 @@ def rounds(runs: dict[str, Callable[[int], int]], n: int) -> dict[str, tuple[flo
 
 def report(result: dict[str, tuple[float, float]]) -> None:
     raw = next(v[0] for k, v in result.items() if k.startswith("(a)"))
-    print(f"{'read (median epoch)':<32}{'samples/s':>12}{'/ raw':>8}{'warm-up epoch':>15}   target >= 80%")
+    print(f"{'read (median epoch)':<32}{'samples/s':>12}{'/ raw':>8}{'warm-up epoch':>15}   target >= 90%")
     for name, (rate, warm) in result.items():
-        verdict = "" if name.startswith(("(a", "(b')")) else ("met" if rate >= 0.8 * raw else "not met")
+        verdict = "" if name.startswith(("(a", "(b')")) else ("met" if rate >= 0.9 * raw else "not met")
         print(f"{name:<32}{rate:>12,.0f}{rate / raw:>8.0%}{warm:>14.2f}s   {verdict}")
 
 
@@ -171,7 +171,7 @@ def train_rate(epochs: Callable[[int], Iterable[dict[str, torch.Tensor]]], tp: i
 
 def fed(loader) -> Callable[[int], Iterable[dict[str, torch.Tensor]]]:
     def epoch(e: int):
-        loader.dataset.set_epoch(e)
+        loader.sampler.set_epoch(e)
         return loader
 
     return epoch

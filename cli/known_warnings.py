@@ -15,10 +15,6 @@ from contextlib import contextmanager
 WARNINGS: tuple[tuple[str, str], ...] = (
     ("LightningCLI's args parameter is intended",
      "bivo passes args= itself (the rewritten --model); sys.argv holds the same command"),
-    (r"Your `IterableDataset` has `__len__` defined",
-     "Lightning says this of every IterableDataset with a length; bivo's BlockDataset splits its batches between "
-     "loader workers itself (bivo.data.blocks), so its length is exact with any num_workers, the case the warning "
-     "asks for"),
     (r"`isinstance\(treespec, LeafSpec\)` is deprecated",
      "Lightning's own pytree helper (lightning/pytorch/utilities/_pytree.py) uses a torch API that this torch "
      "deprecates; nothing bivo calls"),

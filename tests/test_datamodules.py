@@ -1,8 +1,8 @@
-"""DataModules and the block sampler: contents against raw zarr, splits, order, workers, DDP."""
+"""DataModules, their block datasets and the chunk sampler: contents against raw zarr, splits, order,
+workers, DDP."""
 
 from __future__ import annotations
 
-import os
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -13,13 +13,14 @@ import pytest
 import torch
 import zarr
 
-from bivo.data.blocks import SAMPLE_CHUNK, ArraySource, BlockDataset, EpochLoader, pack, unpack
+from bivo.data.block_rows import ArraySource, BlockRows, keep_batch
 from bivo.data.datamodules import (
     DriverSensorDataModule,
     GeneratorDataModule,
     split_scenes,
     vehicle_categories,
 )
+from bivo.data.sampler import ChunkBlockSampler
 from bivo.errors import BivoError
 
 # Small blocks, so that the 6-scene cache has several blocks and shuffle windows.
@@ -219,7 +220,7 @@ def test_unknown_category_is_a_clear_error(cache_path):
 def test_deterministic_per_seed_and_epoch(cache_path):
     def order(seed: int, epoch: int) -> np.ndarray:
         loader = DriverSensorDataModule(str(cache_path), seed=seed, **SMALL).train_dataloader()
-        loader.dataset.set_epoch(epoch)
+        loader.sampler.set_epoch(epoch)
         return rows_of(loader)
 
     e0 = order(0, 0)
@@ -249,24 +250,27 @@ def test_workers_see_the_same_rows(cache_path):
                 torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
 
 
-def test_messages_of_several_batches_keep_order_and_contents(cache_path, monkeypatch):
-    import bivo.data.blocks as blocks
-
-    small = dict(SMALL, batch_size=32)  # enough batches for several messages per worker
-    serial = DriverSensorDataModule(str(cache_path), **small)
-    ds = serial.dataset("predict")
-    ds.pack_batches = True
-    monkeypatch.setattr(blocks, "PACK_BYTES", 3 * ds.source.row_nbytes() * small["batch_size"])
-    assert ds.group_size() == 3  # workers (forked) see the same message size
-    workers = DriverSensorDataModule(str(cache_path), num_workers=2, **small)
-    got, want = list(workers.predict_dataloader()), list(serial.predict_dataloader())
-    assert len(got) == len(want) == len(workers.predict_dataloader()) > 4 * 3  # several messages per worker
-    for x, y in zip(got, want, strict=True):  # in row order, as without workers
-        for k in y:
-            torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
-    shuffled = [b["row"] for b in workers.train_dataloader()]
-    assert len(shuffled) == len(workers.train_dataloader())
-    np.testing.assert_array_equal(np.sort(torch.cat(shuffled).numpy()), workers.split_rows["train"])
+def test_each_worker_fetches_a_contiguous_share_of_the_batches(drivers_dm):
+    """DataLoader hands batch i to worker i mod n: the sampler interleaves the workers' contiguous
+    shares of the serial batch order, so a worker decodes only the blocks of its share."""
+    ds = drivers_dm.dataset("train")
+    bs = 50
+    serial = ChunkBlockSampler(ds.block_ids(), seed=4, window=2, batch_size=bs).indices()
+    batches = [serial[i : i + bs] for i in range(0, len(serial), bs)]
+    uneven = [n for n in (2, 3, 4, 5, 6, 7) if len(batches) % n][:2]  # shares of different lengths
+    assert uneven
+    for n in uneven:
+        got = ChunkBlockSampler(ds.block_ids(), seed=4, window=2, batch_size=bs, num_workers=n).indices()
+        got = [got[i : i + bs] for i in range(0, len(got), bs)]
+        assert len(got) == len(batches) and len(got[-1]) == len(batches[-1])  # the short batch stays last
+        shares = [batches[w * len(batches) // n : (w + 1) * len(batches) // n] for w in range(n)]
+        merged = [sh[k] for k in range(max(map(len, shares))) for sh in shares if k < len(sh)]  # round robin
+        assert all(np.array_equal(x, y) for x, y in zip(got, merged, strict=True))
+        for i in range(n * min(map(len, shares))):  # while every share lasts, worker i mod n gets its own
+            assert np.array_equal(got[i], shares[i % n][i // n])
+    # without shuffling, row order whatever the workers
+    plain = ChunkBlockSampler(ds.block_ids(), shuffle=False, batch_size=bs, num_workers=2).indices()
+    np.testing.assert_array_equal(plain, np.arange(len(ds)))
 
 
 def test_persistent_workers_follow_the_epoch(cache_path):
@@ -274,8 +278,8 @@ def test_persistent_workers_follow_the_epoch(cache_path):
     workers = DriverSensorDataModule(str(cache_path), num_workers=2, **SMALL).train_dataloader()
     assert workers.persistent_workers
     for epoch in (0, 1, 2):
-        serial.dataset.set_epoch(epoch)
-        workers.dataset.set_epoch(epoch)
+        serial.sampler.set_epoch(epoch)
+        workers.sampler.set_epoch(epoch)
         # the same batches, whatever the workers (they only change the order batches come in)
         assert batch_sets(serial) == batch_sets(workers)
 
@@ -295,87 +299,52 @@ def test_in_memory_equals_streaming(cache_path):
                     torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
 
 
-def test_samples_mode_and_rank_shares(cache_path, drivers_dm):
-    source = ArraySource(str(cache_path), "drivers", ["frame"], block_rows=128)
+def loader_of(source, rows, batch_size, window=3, seed=5, **sampler_kwargs) -> torch.utils.data.DataLoader:
+    ds = BlockRows(source, rows, keep_blocks=2 * window)
+    sampler = ChunkBlockSampler(ds.block_ids(), seed=seed, window=window, batch_size=batch_size, **sampler_kwargs)
+    return torch.utils.data.DataLoader(ds, batch_size=batch_size, sampler=sampler, collate_fn=keep_batch)
+
+
+def test_items_batches_and_rank_shares(cache_path, drivers_dm):
+    source = ArraySource(str(cache_path), "drivers", ["frame", "past"], block_rows=128, hold=["frame"])
     rows = drivers_dm.split_rows["train"]
-    batched = BlockDataset(source, rows, batch_size=SAMPLE_CHUNK, buffer_blocks=3, seed=5)
-    single = BlockDataset(source, rows, batch_size=None, buffer_blocks=3, seed=5)
-    np.testing.assert_array_equal(rows_of(batched), np.array([s["row"].item() for s in single]))
-    loader = torch.utils.data.DataLoader(single, batch_size=64, num_workers=2)
-    assert sorted(rows_of(loader).tolist()) == rows.tolist()
+    ds = BlockRows(source, rows, keep_blocks=2)
+    past = raw(cache_path, "drivers/past")
+    # single items, and a batch in any order (here: not block by block), equal the raw rows
+    assert len(ds) == len(rows) and int(ds[3]["row"]) == rows[3] and ds[3]["past"].shape == past.shape[1:]
+    np.testing.assert_array_equal(ds[-1]["past"].numpy(), past[rows[-1]])
+    idx = np.random.default_rng(0).permutation(len(rows))[:300]
+    batch = ds.__getitems__(idx.tolist())
+    np.testing.assert_array_equal(batch["row"].numpy(), rows[idx])
+    np.testing.assert_array_equal(batch["past"].numpy(), past[rows[idx]])
+    assert len(ds._decoded) == len(np.unique(ds.block_ids()[idx]))  # kept only while a batch needs them
+    ds.__getitems__([0])
+    assert len(ds._decoded) == 2  # keep_blocks
+    with pytest.raises(IndexError):
+        ds[len(rows)]
 
     world = 4  # 1698 training rows: 2 are dropped per epoch
     for epoch in (0, 1):
         shares = []
         for r in range(world):
-            ds = BlockDataset(source, rows, batch_size=50, buffer_blocks=3, seed=5, rank=r, world_size=world)
-            ds.set_epoch(epoch)
-            shares.append(rows_of(ds))
-            assert len(ds) == len(EpochLoader(ds)) == -(-(len(rows) // world) // 50)
+            loader = loader_of(source, rows, 50, num_replicas=world, rank=r)
+            loader.sampler.set_epoch(epoch)
+            shares.append(rows_of(loader))
+            assert len(loader) == -(-(len(rows) // world) // 50)
         assert {len(s) for s in shares} == {len(rows) // world}
-        dropped = ds.dropped(epoch)
+        dropped = rows[loader.sampler.dropped()]
         assert len(dropped) == len(rows) % world
         seen = np.concatenate(shares + [dropped])
         np.testing.assert_array_equal(np.sort(seen), rows)  # disjoint, and nothing else missing
 
 
-def test_the_next_epochs_first_window_read_ahead_changes_no_batch(cache_path, drivers_dm):
-    rows = drivers_dm.split_rows["train"]
-
-    def make(shuffle=True):
-        source = ArraySource(str(cache_path), "drivers", ["frame", "past", "gt_ogm"], block_rows=128, hold=["frame"])
-        return BlockDataset(source, rows, batch_size=40, buffer_blocks=3, seed=2, shuffle=shuffle)
-
-    def batches(ds, epoch):
-        ds.set_epoch(epoch)
-        return list(ds)
-
-    for shuffle in (True, False):
-        ds = make(shuffle)
-        batches(ds, 0)  # ends by reading the first window of epoch 1
-        assert ds._ahead is not None and ds._ahead[0][0] == (1 if shuffle else None)
-        first = tuple(ds._ahead[1].windows[ds._ahead[2]])
-        reads, read = [], ds._read
-        ds._read = lambda lay, u, reads=reads, read=read: reads.append(tuple(lay.windows[u])) or read(lay, u)
-        assert batches(ds, 1)
-        ds._ahead[3].result()  # epoch 2's first window, read in the background
-        assert first not in reads[:-1]  # taken up, not read again
-        assert len(reads) == len(ds.layout(1).windows)  # the others, then epoch 2's first one
-        for epoch in (1, 4):  # 1 takes the window read ahead; 4 (not the one read ahead) drops it
-            got, want = batches(ds, epoch), batches(make(shuffle), epoch)
-            assert len(got) == len(want)
-            for x, y in zip(got, want):
-                assert x.keys() == y.keys()
-                for k in x:
-                    torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
-
-
-def test_pack_round_trip():
-    batch = {
-        "a": torch.arange(6, dtype=torch.float32).view(2, 3),
-        "m": torch.tensor([[True, False, True]]),
-        "r": torch.tensor([7, 8, 9], dtype=torch.int64),
-        "g": torch.ones((2, 1, 5), dtype=torch.uint8),
-    }
-    second = {k: v[:1] + 1 for k, v in batch.items()}
-    packed = pack([batch, second])
-    assert packed[0].dtype == torch.uint8 and packed[0].dim() == 1  # one buffer for the message
-    out = unpack([packed[0], [list(e) for e in packed[1]]])  # as the DataLoader hands it back
-    assert len(out) == 2
-    for got, want in zip(out, (batch, second)):
-        assert got.keys() == want.keys()
-        for k in want:
-            assert got[k].dtype == want[k].dtype
-            torch.testing.assert_close(got[k], want[k], rtol=0, atol=0)
-
-
 def _rank_rows(rank: int, world: int, cache: str, rows: np.ndarray, out: str) -> None:
-    """One process of a gloo group: the rows a BlockDataset gives this rank, from torch.distributed."""
+    """One process of a gloo group: the rows a ChunkBlockSampler gives this rank, from torch.distributed."""
     torch.distributed.init_process_group("gloo", init_method=f"file://{out}/store", rank=rank, world_size=world)
     try:
-        ds = BlockDataset(ArraySource(cache, "drivers", ["frame"], block_rows=128), rows, batch_size=40)
-        ds.set_epoch(3)
-        np.save(f"{out}/rank{rank}.npy", rows_of(ds))
+        loader = loader_of(ArraySource(cache, "drivers", ["frame"], block_rows=128), rows, 40)
+        loader.sampler.set_epoch(3)
+        np.save(f"{out}/rank{rank}.npy", rows_of(loader))
     finally:
         torch.distributed.destroy_process_group()
 
@@ -388,10 +357,10 @@ def test_rank_from_torch_distributed(cache_path, drivers_dm, tmp_path):
     )
     shares = [np.load(tmp_path / f"rank{r}.npy") for r in (0, 1)]
     assert len(shares[0]) == len(shares[1]) == len(rows) // 2
-    dropped = BlockDataset(
-        ArraySource(str(cache_path), "drivers", ["frame"], block_rows=128), rows, world_size=2, rank=0
-    )
-    np.testing.assert_array_equal(np.sort(np.concatenate(shares + [dropped.dropped(3)])), rows)
+    dropped = loader_of(ArraySource(str(cache_path), "drivers", ["frame"], block_rows=128), rows, 40,
+                        num_replicas=2, rank=0).sampler
+    dropped.set_epoch(3)
+    np.testing.assert_array_equal(np.sort(np.concatenate(shares + [rows[dropped.dropped()]])), rows)
 
 
 # --- DDP ------------------------------------------------------------------------------------
@@ -441,15 +410,16 @@ def test_ddp_fit_sees_every_training_sample_once_per_epoch(cache_path, tmp_path)
         per_rank = [np.load(tmp_path / f"rank{r}_epoch{epoch}.npy") for r in (0, 1)]
         assert len(per_rank[0]) == len(per_rank[1]) == len(train) // 2
         ds = dm.dataset("train")
-        ds.set_distributed(0, 2)
-        dropped = ds.dropped(epoch)
+        samplers = [ChunkBlockSampler(ds.block_ids(), seed=dm.seed, window=dm.shuffle_buffer_blocks, num_replicas=2,
+                                      rank=r, batch_size=dm.batch_size) for r in (0, 1)]
+        for s in samplers:
+            s.set_epoch(epoch)
+        dropped = ds.rows[samplers[0].dropped()]
         assert len(dropped) == len(train) % 2
         seen = np.concatenate(per_rank)
         assert Counter(seen.tolist()) == Counter(np.setdiff1d(train, dropped).tolist())  # exactly once
-        for r in (0, 1):  # each rank saw its share of this epoch's order (the epoch reached it)
-            ds.set_distributed(r, 2)
-            ds.set_epoch(epoch)
-            np.testing.assert_array_equal(per_rank[r], rows_of(ds))
+        for r in (0, 1):  # each rank saw its share of this epoch's order (Lightning set the epoch and kept our sampler)
+            np.testing.assert_array_equal(per_rank[r], ds.rows[samplers[r].indices()])
         orders.append(seen)
     assert not np.array_equal(orders[0], orders[1])
 
@@ -462,32 +432,11 @@ def test_held_arrays_give_the_same_batches_and_blocks_of_the_streamed_chunks(cac
         group[a].chunks[0] for a in streamed)
     assert ArraySource(str(cache_path), "drivers", arrays).block_rows == max(group[a].chunks[0] for a in arrays)
     rows = np.arange(group["frame"].shape[0])
-    plain, holding = (BlockDataset(ArraySource(str(cache_path), "drivers", arrays, block_rows=256, hold=h), rows,
-                                   batch_size=100, buffer_blocks=2, seed=3) for h in ((), held))
+    plain, holding = (loader_of(ArraySource(str(cache_path), "drivers", arrays, block_rows=256, hold=h), rows, 100,
+                                window=2, seed=3) for h in ((), held))
     for x, y in zip(plain, holding, strict=True):
         assert x.keys() == y.keys()
         for k in x:
             torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
     with pytest.raises(ValueError, match="hold"):
         ArraySource(str(cache_path), "drivers", ["frame"], hold=["past"])
-
-
-def test_a_fork_waits_for_the_background_reads():
-    # A thread inside zarr at the moment of a fork leaves its locks held in the child (a
-    # DataLoader worker), which hangs: the fork hook lets tracked background reads finish first.
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
-    from bivo.data import blocks
-
-    release = threading.Event()
-    pool = ThreadPoolExecutor(1)
-    fut = blocks._submit(pool, release.wait)
-    threading.Timer(0.2, release.set).start()  # lets the read end; nothing here is timed
-    pid = os.fork()
-    if pid == 0:
-        os._exit(0)
-    done_at_fork = fut.done()
-    os.waitpid(pid, 0)
-    pool.shutdown()
-    assert done_at_fork and not blocks._in_flight

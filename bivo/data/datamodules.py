@@ -1,11 +1,12 @@
 """LightningDataModules over a bivo cache: DriverSensor samples and occluded trajectories.
 
-Both read the cache in chunk-aligned blocks and shuffle within a buffer of blocks
-(`bivo.data.blocks`), open the cache lazily in every worker process, and are rank-aware
-under DDP (rank and world size come from the Lightning trainer), so multi-GPU and
-multi-node training need no extra code. `cache` is a path or any fsspec URL Zarr opens.
-The generator's block source, `OccludedSource`, is in `bivo.data.occluded_source` (imported
-here too); the split policy below is `bivo.data.splits`.
+Both are a map-style dataset over the rows of a split (`bivo.data.block_rows.BlockRows`, which
+reads chunk-aligned blocks whole) fed by torch's `DataLoader` with
+`bivo.data.sampler.ChunkBlockSampler` (chunk-local shuffling, rank shares): the cache is
+opened lazily in every worker process, and rank and world size come from the Lightning
+trainer, so multi-GPU and multi-node training need no extra code. `cache` is a path or any
+fsspec URL Zarr opens. The generator's block source, `OccludedSource`, is in
+`bivo.data.occluded_source` (imported here too); the split policy below is `bivo.data.splits`.
 
 ## Split policy (`split_policy`)
 
@@ -26,16 +27,20 @@ result in `.scenes` and the sample rows of each set in `.split_rows`.
 
 ## Batches and DDP
 
-Training batches are reshuffled every epoch from `(seed, epoch)`; under W ranks each epoch
-drops `N mod W` (< W) random training samples so that every rank gets `N // W` samples and
-the same number of batches, and every kept sample is seen exactly once per epoch across
-ranks (see `bivo.data.blocks`). `val`, `test` and `predict` keep every row, in row order;
-ranks then get `N // W` or `N // W + 1` rows, so one rank may run one evaluation batch more:
-metrics logged per epoch (Lightning's default in evaluation) are fine, a collective
-operation in every evaluation step is not. Loader workers are persistent; they learn each
-epoch from shared memory. Within a batch, rows come grouped by block (their order inside a
-batch carries no meaning). `in_memory=True` reads the group (and, for the generator, every
-frame's grids) into RAM once in `setup`, for small caches; batches are the same.
+Training batches are reshuffled every epoch from `(seed, epoch)` (Lightning calls the
+sampler's `set_epoch`; outside a Trainer call `loader.sampler.set_epoch(e)` yourself): the
+blocks are permuted, and the rows of each window of `shuffle_buffer_blocks` blocks are
+permuted together. Under W ranks each epoch drops `N mod W` (< W) random training samples so
+that every rank gets `N // W` samples and the same number of batches, and every kept sample
+is seen exactly once per epoch across ranks. `val`, `test` and `predict` keep every row, in
+row order; ranks then get `N // W` or `N // W + 1` rows, so one rank may run one evaluation
+batch more: metrics logged per epoch (Lightning's default in evaluation) are fine, a
+collective operation in every evaluation step is not. Within a batch, rows come grouped by
+block (their order inside a batch carries no meaning). With loader workers, worker w fetches
+the w-th contiguous share of an epoch's batches (so it decodes only its own blocks): the
+batches are the same for any `num_workers`, their order is not. `in_memory=True` reads the
+group (and, for the generator, every frame's grids) into RAM once in `setup`, for small
+caches; batches are the same.
 
 ## Compact batches, finished on the device
 
@@ -59,12 +64,14 @@ from typing import Any, Literal
 import lightning as L
 import numpy as np
 import torch
+from torch.utils.data import DataLoader
 
-from bivo.data.blocks import ArraySource, Batch, BlockDataset, BlockSource, EpochLoader
+from bivo.data.block_rows import ArraySource, Batch, BlockRows, BlockSource, FinishBatch, keep_batch
 from bivo.data.cache import Cache, open_cache
 from bivo.data.encoding import Conditioning
 from bivo.data.grid import GridSpec
 from bivo.data.occluded_source import OccludedSource
+from bivo.data.sampler import ChunkBlockSampler
 from bivo.data.splits import require_rows, split_scenes
 from bivo.data.trajectories import ROAD_USER_CLASSES, class_codes, road_user_categories, road_user_class
 from bivo.errors import BivoError
@@ -153,11 +160,8 @@ class _BlockDataModule(L.LightningDataModule, ABC):
             return None, None
         return trainer.global_rank, trainer.world_size
 
-    def _epoch(self) -> int | None:
-        return None if self.trainer is None else self.trainer.current_epoch
-
-    def dataset(self, split: str) -> BlockDataset:
-        """The dataset of `train`, `val`, `test` or `predict` (all rows of the group, in order)."""
+    def dataset(self, split: str) -> BlockRows:
+        """The map-style dataset of `train`, `val`, `test` or `predict` (all rows of the group)."""
         self.setup()
         assert self.source is not None
         if split == "predict":
@@ -168,30 +172,34 @@ class _BlockDataModule(L.LightningDataModule, ABC):
             raise BivoError(f"unknown split {split!r} (train, val, test or predict)")
         if split == "train" and not len(rows):
             raise BivoError(f"{self.cache}: no training samples (split_policy {self.split_policy!r})")
+        # Two shuffle windows: a batch at a window's end touches the next window's blocks too.
+        return BlockRows(self.source, rows, keep_blocks=2 * self.shuffle_buffer_blocks)
+
+    def sampler(self, split: str, dataset: BlockRows | None = None) -> ChunkBlockSampler:
+        """The sampler of a split's loader: shuffled for `train`, row order otherwise; this rank's share."""
         rank, world = self._distributed()
-        return BlockDataset(
-            self.source,
-            rows,
-            batch_size=self.batch_size,
-            shuffle=split == "train",
-            buffer_blocks=self.shuffle_buffer_blocks,
-            seed=self.seed,
-            rank=rank,
-            world_size=world,
+        ds = self.dataset(split) if dataset is None else dataset
+        return ChunkBlockSampler(
+            ds.block_ids(), shuffle=split == "train", seed=self.seed, window=self.shuffle_buffer_blocks,
+            num_replicas=world, rank=rank, batch_size=self.batch_size, num_workers=self.num_workers,
         )
 
-    def loader(self, split: str) -> EpochLoader:
+    def loader(self, split: str) -> DataLoader:
         """A loader of any split outside a Trainer (train is shuffled, the rest in row order):
-        its batches are final (the dtypes and shapes documented on the class)."""
+        its batches are final (the dtypes and shapes documented on the class), finished in the
+        loader. Set a training epoch with `loader.sampler.set_epoch(e)`."""
         return self._loader(split, finish=True)
 
-    def _loader(self, split: str, finish: bool = False) -> EpochLoader:
-        return EpochLoader(
-            self.dataset(split),
-            epoch_fn=self._epoch if split == "train" else None,
-            finish=finish,
+    def _loader(self, split: str, finish: bool = False) -> DataLoader:
+        ds = self.dataset(split)
+        assert self.source is not None
+        return DataLoader(
+            ds,
+            batch_size=self.batch_size,
+            sampler=self.sampler(split, ds),
+            collate_fn=FinishBatch(self.source) if finish else keep_batch,
             num_workers=self.num_workers,
-            persistent_workers=self.num_workers > 0,  # the epoch reaches them through shared memory
+            persistent_workers=self.num_workers > 0,
             pin_memory=torch.cuda.is_available(),
         )
 
@@ -206,13 +214,13 @@ class _BlockDataModule(L.LightningDataModule, ABC):
         # per frame); they are widened here, after the copy to the device (Lightning's hook).
         return self.finish(batch)
 
-    def train_dataloader(self) -> EpochLoader:
+    def train_dataloader(self) -> DataLoader:
         return self._loader("train")
 
-    def val_dataloader(self) -> EpochLoader:
+    def val_dataloader(self) -> DataLoader:
         return self._loader("val")
 
-    def test_dataloader(self) -> EpochLoader:
+    def test_dataloader(self) -> DataLoader:
         self.setup()
         require_rows(self.split_rows["test"], "test", self.cache, unit="samples")  # else bivo test exits 0, no metrics
         return self._loader("test")
@@ -238,10 +246,9 @@ class DriverSensorDataModule(_BlockDataModule):
     The small arrays `HELD` (`past_mask`, `pose_in_ego`, `frame`: 24 bytes per row) are read
     into RAM in setup (72 MB for 3 million rows); `past` and `gt_ogm` are read per block.
     Blocks are `block_rows` rows (default: the longest chunk of `past` and `gt_ogm`, 8192 rows
-    in bivo's caches, chunk-aligned; see `ArraySource`); the shuffle buffer holds
-    `shuffle_buffer_blocks` of them, so an epoch of several buffers reads the next one while
-    it batches the current one. Memory per loader worker: about two buffers (kept for reuse),
-    e.g. 2 x 4 x 8192 rows x ~0.7 kB = 46 MB.
+    in bivo's caches, chunk-aligned; see `ArraySource`); a shuffle window holds
+    `shuffle_buffer_blocks` of them. Memory per loader process: the decoded blocks of two
+    windows, e.g. 2 x 4 x 8192 rows x ~0.7 kB = 46 MB.
     """
 
     interval = "driver"
@@ -290,7 +297,7 @@ class DriverSensorDataModule(_BlockDataModule):
         self.stats["slow_dropped"] = int((~keep).sum())
         return source, keep
 
-    def predict_dataloader(self) -> EpochLoader:
+    def predict_dataloader(self) -> DataLoader:
         return self._loader("predict")
 
 
@@ -326,9 +333,9 @@ class GeneratorDataModule(_BlockDataModule):
     - `frame` int64, `row` int64 (occluded row), `agent` int64 (agents row).
 
     A block is the occluded rows of `frames_per_block` frames (default: the largest chunk of
-    the frame grids read, so each grid chunk is decoded once per epoch); the buffer holds
-    `shuffle_buffer_blocks` blocks. Memory per loader worker: about two buffers of frame
-    grids, e.g. 2 x 16 x 64 frames x ~83 kB (road, obs, fused at 80 x 80) = 170 MB.
+    the frame grids read, so each grid chunk is decoded once per epoch); a shuffle window holds
+    `shuffle_buffer_blocks` blocks. Memory per loader process: the decoded blocks of two
+    windows, e.g. 2 x 16 x 64 frames x ~83 kB (road, obs, fused at 80 x 80) = 170 MB.
     """
 
     interval = "occluded"

@@ -4,7 +4,7 @@
 (ego past/future, observed and true OGMs, road raster, lanes, M_ego when fused, every annotated
 agent with its visibility, the occluded-start trajectories, ids); `OccludedAgentDataset` has
 one item per occluded-start trajectory with its frame's grids. `collate` pads the ragged agent
-sets of a batch (with masks), and `ChunkBlockSampler` shuffles chunk-aligned blocks of items,
+sets of a batch (with masks), and `ChunkBlockSampler` (`bivo.data.sampler`) shuffles chunk-aligned blocks of items,
 then the items within them, so a shuffled epoch decodes each chunk about once (`ChunkedArray`
 keeps the last decoded chunks of every array). Everything is in the cache's own frames and
 units: ego frame at t (metres, radians), ego grid cells (row 0 = y_max), see
@@ -15,15 +15,16 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, Sampler
+from torch.utils.data import Dataset
 
 from bivo.data.cache import open_cache
 from bivo.data.cache.reader import Cache
+from bivo.data.sampler import ChunkBlockSampler
 from bivo.data.splits import split_frame_rows
 from bivo.errors import BivoError
 
@@ -55,6 +56,9 @@ _AGENT_ARRAYS = ("state", "past", "past_mask", "future", "future_mask", "size", 
 _OCCLUDED_ARRAYS = ("state", "future", "future_mask", "size", "category")
 #: Prefixes of the ragged keys that `collate` pads (each gets a `<prefix>_mask` [B, N]).
 RAGGED = ("agents", "occluded")
+
+
+__all__ = ["ChunkBlockSampler", "ChunkedArray", "FrameDataset", "OccludedAgentDataset", "collate"]
 
 
 class ChunkedArray:
@@ -302,54 +306,3 @@ def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
         vals = [it[k] for it in items]
         out[k] = torch.stack(vals) if isinstance(v, torch.Tensor) else vals
     return out
-
-
-class ChunkBlockSampler(Sampler[int]):
-    """Shuffled epochs that read chunk by chunk: the order of chunk blocks is shuffled, then
-    the items inside each window of `window` consecutive blocks (of the shuffled order).
-
-    `blocks` int [N] is the block of each item (`dataset.block_ids()`). Seeded by `seed` and
-    the epoch (`set_epoch`, as `DistributedSampler`); with `num_replicas` > 1 each rank takes
-    every num_replicas-th item of the epoch's order, `N // num_replicas` of them (the rest,
-    which changes every epoch, is dropped), so the ranks' items are disjoint.
-    `shuffle=False` keeps the dataset order.
-    """
-
-    def __init__(self, blocks: np.ndarray | Sequence[int], shuffle: bool = True, seed: int = 0, window: int = 1,
-                 num_replicas: int = 1, rank: int = 0) -> None:
-        self.blocks = np.asarray(blocks, np.int64)
-        if window < 1:
-            raise ValueError(f"window must be >= 1, got {window}")
-        if not 0 <= rank < num_replicas:
-            raise ValueError(f"rank {rank} out of range for {num_replicas} replicas")
-        self.shuffle, self.seed, self.window = shuffle, int(seed), int(window)
-        self.num_replicas, self.rank = int(num_replicas), int(rank)
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
-    def order(self) -> np.ndarray:
-        """The whole epoch's item order (before the rank's share is taken)."""
-        n = len(self.blocks)
-        if not self.shuffle:
-            return np.arange(n, dtype=np.int64)
-        rng = np.random.default_rng([self.seed, self.epoch])
-        ids = np.unique(self.blocks)
-        perm = rng.permutation(len(ids))
-        # Items grouped by block in the shuffled block order, then shuffled within each window.
-        rank_of_block = np.empty(len(ids), np.int64)
-        rank_of_block[perm] = np.arange(len(ids))
-        pos = rank_of_block[np.searchsorted(ids, self.blocks)]
-        window = pos // self.window
-        return np.lexsort((rng.random(n), window)).astype(np.int64)
-
-    def __iter__(self) -> Iterator[int]:
-        order = self.order()
-        if self.num_replicas > 1:
-            keep = len(order) // self.num_replicas
-            order = order[self.rank : keep * self.num_replicas : self.num_replicas]
-        return iter(order.tolist())
-
-    def __len__(self) -> int:
-        return len(self.blocks) // self.num_replicas if self.num_replicas > 1 else len(self.blocks)

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bivo.data.blocks import Batch, Block, BlockSource, Empty, Parts, as_float32, empty_like_on, read_all, take
+from bivo.data.block_rows import Batch, Block, BlockSource, Parts, as_float32, empty_like_on, read_all, take
 from bivo.data.encoding import conditioning_grid, obs_probability, road_input
 
 
@@ -23,8 +23,7 @@ class OccludedSource(BlockSource):
     A block is the occluded rows of a chunk-aligned run of frames (as many frames as the
     largest frame chunk of the grids read), so one read of each frame grid serves all the
     rows of that frame. Per-row data that is small (agent, frame, category, state at t) is
-    held in memory from setup; futures and frame grids are read per shuffle window
-    (`read_window`: the window's blocks into one array each, so a batch gathers in one pass).
+    held in memory from setup; futures and frame grids are read per block (`read_blocks`).
     """
 
     def __init__(
@@ -54,51 +53,33 @@ class OccludedSource(BlockSource):
     def bounds(self) -> np.ndarray:
         return self._bounds
 
-    def read(self, start: int, stop: int) -> Block:
-        return self.read_window([(start, stop)])
-
-    def read_window(self, spans: Sequence[tuple[int, int]], empty: Empty = np.empty) -> Block:
-        """The occluded rows of `spans` with the grids of their frames, each frame read once.
+    def read_blocks(self, spans: Sequence[tuple[int, int]]) -> list[Block]:
+        """The occluded rows of each span with the grids of their frames, each frame read once;
+        `rows["frame_local"]` indexes a block's `shared` frame grids.
 
         Grids stay as stored (road codes, obs_ogm codes); `finish` turns them into
         probabilities on the batch's device.
         """
-        frames = [(int(self.occ_frame[s]), int(self.occ_frame[e - 1]) + 1) for s, e in spans]
-        f_off = np.cumsum([0] + [f1 - f0 for f0, f1 in frames])
         future = self.array("agents/future")
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("row", "agent", "frame", "frame_local", "future")}
-        for (s, e), (f0, _), off in zip(spans, frames, f_off):
-            agent, frame = self.occ_agent[s:e], self.occ_frame[s:e]
-            a0, a1 = int(agent[0]), int(agent[-1]) + 1  # occluded rows are in agent order
-            parts["row"].append(np.arange(s, e, dtype=np.int64))
-            parts["agent"].append(agent)
-            parts["frame"].append(frame)
-            parts["frame_local"].append(frame - f0 + off)
-            parts["future"].append(future[a0:a1][agent - a0])
-        rows = {k: np.concatenate(v) for k, v in parts.items()}
-        rows["category"] = np.concatenate([self.occ_category[s:e] for s, e in spans])
-        rows["cls"] = np.concatenate([self.occ_class[s:e] for s, e in spans])
-        rows["state"] = np.concatenate([self.occ_state[s:e] for s, e in spans])
         names = {"road": "frames/road", "obs_ogm": "frames/obs_ogm"}
         if self.conditioning == "fused":
             names["ego_ogm"] = "fused/ego_ogm"
-        shared, jobs = {}, []
-        for name, path in names.items():
-            array = self.array(path)
-            out = empty((int(f_off[-1]), *array.shape[1:]), array.dtype)
-            jobs += [(array, f0, f1, out[off : off + f1 - f0]) for (f0, f1), off in zip(frames, f_off)]
-            shared[name] = out
+        blocks, jobs = [], []
+        for s, e in spans:
+            agent, frame = self.occ_agent[s:e], self.occ_frame[s:e]
+            f0, f1 = int(frame[0]), int(frame[-1]) + 1
+            a0, a1 = int(agent[0]), int(agent[-1]) + 1  # occluded rows are in agent order
+            rows = {"row": np.arange(s, e, dtype=np.int64), "agent": agent, "frame": frame,
+                    "frame_local": frame - f0, "future": future[a0:a1][agent - a0],
+                    "category": self.occ_category[s:e], "cls": self.occ_class[s:e], "state": self.occ_state[s:e]}
+            shared = {}
+            for name, path in names.items():
+                array = self.array(path)
+                shared[name] = out = np.empty((f1 - f0, *array.shape[1:]), array.dtype)
+                jobs.append((array, f0, f1, out))
+            blocks.append(Block(rows, shared))
         read_all(jobs)
-        return Block(rows, shared)  # rows["frame_local"] indexes the shared frame grids
-
-    def row_nbytes(self) -> int:
-        # An upper bound: it counts a frame's grids for every row, while a collated batch holds
-        # them once per frame, so worker messages carry a few batches fewer than PACK_BYTES allows.
-        arrays = [self.array("agents/future"), self.array("frames/road"), self.array("frames/obs_ogm")]
-        if self.conditioning == "fused":
-            arrays.append(self.array("fused/ego_ogm"))
-        per = sum(int(np.prod(a.shape[1:], dtype=np.int64)) * a.dtype.itemsize for a in arrays)
-        return per + self.occ_state.itemsize * self.occ_state.shape[1] + 4 * 8 + 1
+        return blocks
 
     def collate(self, parts: Parts) -> Batch:
         def rows(name: str) -> torch.Tensor:

@@ -172,7 +172,7 @@ def _train_epoch(epoch: int, loaders: Sequence[Any], stacked: _StackedMembers, o
     sums = torch.zeros(len(stacked.members), len(LOGGED), dtype=torch.float64)
     n = 0
     for ld in loaders:
-        ld.dataset.set_epoch(epoch)  # as Lightning sets it from trainer.current_epoch
+        ld.sampler.set_epoch(epoch)  # as Lightning does every epoch
     for i, batches in enumerate(zip(*loaders, strict=True)):
         out = stacked.losses(batches, vectorize)
         if i == 0:  # as TrajectoryGenerator.training_step: before the backward pass, per member
