@@ -307,3 +307,65 @@ def test_a_bivo_fit_checkpoint_with_its_cache(cache_path, tmp_path):
     torch.save({**ck, "hyper_parameters": hp}, bare)
     meta = json.loads((E.export_checkpoint(bare, tmp_path / "art2", cache=cache_path) / "model.json").read_text())
     assert meta["checkpoint"]["class_found_by"] == "config.yaml" and meta["cache"]["source"] == "argument"
+
+
+def _straightforward_samples(net, road: torch.Tensor, cond: torch.Tensor, u: torch.Tensor):
+    """`GeneratorSampler` written out directly, for comparison: the start drawn by counting CDF
+    entries at or below u_0 (not searchsorted), feature maps read by indexing, and the code prior
+    and decoder evaluated on every sample's row. Returns (traj [B, N, 11, 2], log_prob, cls)."""
+    from torch.nn import functional as F
+
+    g, (h, w) = net.grid, net.grid.shape
+    c, maps, logits = net.features(road, cond)
+    log_start = F.log_softmax(logits, -1)
+    cdf = torch.cumsum(log_start.exp(), -1)
+    idx = (cdf[:, None, :] <= (u[..., 0] * cdf[:, -1:])[..., None]).sum(-1).clamp(max=logits.shape[-1] - 1)
+    cls, cell = idx // (h * w), idx % (h * w)
+    row, col = cell // w, cell % w
+    start = torch.stack([g.x_min + (col.float() + u[..., 1]) * g.resolution_m,
+                         g.y_max - (row.float() + u[..., 2]) * g.resolution_m], -1)
+    b = torch.arange(len(road))[:, None]
+    hs = torch.cat([maps[0][b, :, row // 2, col // 2], maps[1][b, :, row // 4, col // 4]], -1)
+    local = torch.cat([hs, start / 20.0, F.one_hot(cls, net.classes).float()], -1)
+    log_code = F.log_softmax(net.prior(local, c), -1)
+    cdf_k = torch.cumsum(log_code.exp(), -1)
+    k = (cdf_k <= u[..., 3:4] * cdf_k[..., -1:]).sum(-1).clamp(max=log_code.shape[-1] - 1)
+    mu, _ = net.decode(net.codebook[k], local, c, start)
+    log_prob = log_start.gather(1, idx) + log_code.gather(2, k[..., None])[..., 0]
+    return mu, log_prob, cls
+
+
+def test_exported_sampler_is_bit_identical_to_a_straightforward_evaluation(generator_artifacts,
+                                                                           stand_in_fused_path, tmp_path):
+    """The exported BiVO sampler (`bivo export`) on frames of the fixture cache, 1000 samples each
+    from fixed seeds, equals (torch.equal) the sampler written out directly: the bar for any speed
+    work on it (docs/models.md, "Sampling speed"), which must leave Tables I and II unchanged."""
+    import zarr
+
+    from bivo.evaluation.generator_model import generator_grids
+    from bivo.models.generator import TrajectoryGenerator
+
+    ckpt = torch.load(generator_artifacts.parent / "generator.ckpt", map_location="cpu", weights_only=False)
+    for name, p in ckpt["state_dict"].items():  # a start head that reads the map (the untrained one is uniform)
+        if name.startswith("net.start."):
+            p.copy_(torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())) * 0.05)
+    torch.save(ckpt, tmp_path / "generator.ckpt")
+    model = TrajectoryGenerator.load_from_checkpoint(tmp_path / "generator.ckpt", map_location="cpu").eval()
+    art = A.load_artifact(E.export_checkpoint(tmp_path / "generator.ckpt", tmp_path / "generator",
+                                              cache=stand_in_fused_path))
+    root = zarr.open_group(str(stand_in_fused_path), mode="r")
+    n_frames = root["frames/road"].shape[0]
+    for seed, frames in enumerate(([0], [n_frames // 2, n_frames - 1])):
+        fb = {"road": torch.from_numpy(root["frames/road"][frames]),
+              "obs_ogm": torch.from_numpy(root["frames/obs_ogm"][frames]),
+              "fused": torch.from_numpy(root["fused/ego_ogm"][frames])}
+        grids = generator_grids(fb, "fused")
+        u = torch.rand(len(frames), 1000, 4, generator=torch.Generator().manual_seed(seed))
+        with torch.no_grad():
+            want = _straightforward_samples(model.net, grids["road"], grids["cond"], u)
+            eager = model.sampler()(grids["road"], grids["cond"], u)
+        got = art(grids["road"], grids["cond"], u)
+        assert len(torch.unique(want[2])) > 1  # more than one class drawn
+        for name, w_, e_, g_ in zip(("traj", "log_prob", "cls"), want, eager, got):
+            assert torch.equal(e_, w_), f"{name}: the LightningModule's sampler differs from the straightforward one"
+            assert torch.equal(g_, w_), f"{name}: the artifact differs from the straightforward sampler"
