@@ -9,6 +9,12 @@ weights; the first width is the default model's, the baseline). Prints the media
 each part and of the whole per width, with the ratio to the baseline measured in the same
 run, and the eager LightningModule's sampler of the baseline for the same frame. The filters
 hold each sample to its own class's limits (`bivo.data.trajectories.accept`).
+
+Then the baseline's parts, eager, in the same run (per-frame features, start draw, cell
+features, code prior, decoder) and the matrix products of the prior's and decoder's linear
+layers alone: every sample's row is distinct (the in-cell start position is an input of both,
+so no two samples share a decoding, printed), so any path whose samples equal these
+bit-for-bit computes at least these products, the floor of the 2 ms target (issue 18).
 """
 
 from __future__ import annotations
@@ -16,11 +22,13 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Callable
 
 import torch
 
 from bivo.data.grid import ego_grid
 from bivo.data.trajectories import accept, sample, uniforms
+from bivo.models.generator_networks import GeneratorNet, _inverse_cdf
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -31,6 +39,20 @@ def _median_ms(fn, repeats: int) -> float:
         fn()
         ts.append((time.perf_counter() - t) * 1e3)
     return statistics.median(ts)
+
+
+def _interleaved_ms(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median ms of each function, timed in turn within each repeat (so a shared machine's load
+    weighs on all alike)."""
+    for fn in fns.values():
+        fn()
+    ts: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            ts[name].append((time.perf_counter() - t) * 1e3)
+    return {name: statistics.median(v) for name, v in ts.items()}
 
 
 def _exported(eager):
@@ -47,6 +69,42 @@ def _measure(run, road, cond, obs, c2f, u, g, n: int, repeats: int) -> tuple[flo
     t_filter = _median_ms(lambda: accept(traj, obs, c2f, cls=cls), repeats)
     t_all = _median_ms(lambda: sample(run, road, cond, obs, c2f, n, generator=g), repeats)
     return t_net, t_filter, t_all, accept(traj, obs, c2f, cls=cls)[2]
+
+
+def _linears(mlp: torch.nn.Module) -> list[torch.nn.Linear]:
+    """The per-sample linear layers of a `SplitMLP` (its context layer runs once per frame)."""
+    return [mlp.local] + [m for m in mlp.rest if isinstance(m, torch.nn.Linear)]
+
+
+def _parts(net: GeneratorNet, road, cond, u, repeats: int) -> None:
+    """Prints the eager sampler's parts (ms, median of `repeats`) as `GeneratorSampler` runs them."""
+    g, (h, w) = net.grid, net.grid.shape
+    c, maps, logits = net.features(road, cond)
+    log_start = torch.log_softmax(logits, -1)
+    idx = _inverse_cdf(log_start, u[..., 0])
+    cls, cells = idx // (h * w), idx % (h * w)
+    start = torch.stack([g.x_min + (cells % w + u[..., 1]) * g.resolution_m,
+                         g.y_max - (cells // w + u[..., 2]) * g.resolution_m], -1)
+    local = net.local(net.cell_features(maps, cells), start, cls)
+    log_code = torch.log_softmax(net.prior(local, c), -1)
+    k = _inverse_cdf(log_code, u[..., 3:4])
+    z = net.codebook[k[..., 0]]
+    rows = {m: torch.rand(u.shape[1], m.in_features) for m in _linears(net.prior) + _linears(net.decoder)}
+    parts = {
+        "per-frame features (context CNN, start head)": lambda: net.features(road, cond),
+        "start draw (softmax, inverse CDF over (class, cell))": lambda: _inverse_cdf(torch.log_softmax(logits, -1),
+                                                                                    u[..., 0]),
+        "cell features and per-sample inputs": lambda: net.local(net.cell_features(maps, cells), start, cls),
+        "code prior and its draw": lambda: _inverse_cdf(torch.log_softmax(net.prior(local, c), -1), u[..., 3:4]),
+        "decoder": lambda: net.decode(z, local, c, start),
+        "floor: the prior's and decoder's matrix products": lambda: [m(x) for m, x in rows.items()],
+    }
+    for name, t in _interleaved_ms(parts, repeats).items():
+        print(f"  {name:52s} {t:8.2f} ms")
+    n_tuples = len(torch.unique(torch.stack([cls[0], cells[0], k[0, :, 0]], -1), dim=0))
+    n_rows = len(torch.unique(torch.cat([z, local], -1)[0], dim=0))
+    print(f"  distinct (class, cell, code) {n_tuples}, distinct decoder input rows {n_rows}, of {u.shape[1]} "
+          "samples (this frame)")
 
 
 def main() -> None:
@@ -94,6 +152,8 @@ def main() -> None:
             t_eager = _median_ms(lambda: sample(eager, road, cond, obs, c2f, args.samples, generator=g), args.repeats)
             print(f"eager LightningModule ({runs[0][0]}): total {t_eager:8.2f} ms   ratio exported/eager "
                   f"{base / t_eager:.2f}")
+            print(f"parts of the eager sampler ({runs[0][0]}; exact, so every row is evaluated):")
+            _parts(eager.net, road, cond, u, args.repeats)
 
 
 if __name__ == "__main__":
