@@ -41,9 +41,9 @@ def _median_ms(fn, repeats: int) -> float:
     return statistics.median(ts)
 
 
-def _interleaved_ms(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
-    """Median ms of each function, timed in turn within each repeat (so a shared machine's load
-    weighs on all alike)."""
+def _interleaved_ms(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, tuple[float, float]]:
+    """(median, min) ms of each function, timed in turn within each repeat (so a shared machine's
+    load weighs on all alike; the min is the least disturbed run)."""
     for fn in fns.values():
         fn()
     ts: dict[str, list[float]] = {name: [] for name in fns}
@@ -52,7 +52,7 @@ def _interleaved_ms(fns: dict[str, Callable[[], object]], repeats: int) -> dict[
             t = time.perf_counter()
             fn()
             ts[name].append((time.perf_counter() - t) * 1e3)
-    return {name: statistics.median(v) for name, v in ts.items()}
+    return {name: (statistics.median(v), min(v)) for name, v in ts.items()}
 
 
 def _exported(eager):
@@ -76,8 +76,15 @@ def _linears(mlp: torch.nn.Module) -> list[torch.nn.Linear]:
     return [mlp.local] + [m for m in mlp.rest if isinstance(m, torch.nn.Linear)]
 
 
+def _chain(layers: list[torch.nn.Linear], x: torch.Tensor) -> torch.Tensor:
+    """The linear layers applied in turn, without the activations between them."""
+    for m in layers:
+        x = m(x)
+    return x
+
+
 def _parts(net: GeneratorNet, road, cond, u, repeats: int) -> None:
-    """Prints the eager sampler's parts (ms, median of `repeats`) as `GeneratorSampler` runs them."""
+    """Prints the eager sampler's parts (ms, median and min of `repeats`) as `GeneratorSampler` runs them."""
     g, (h, w) = net.grid, net.grid.shape
     c, maps, logits = net.features(road, cond)
     log_start = torch.log_softmax(logits, -1)
@@ -89,7 +96,7 @@ def _parts(net: GeneratorNet, road, cond, u, repeats: int) -> None:
     log_code = torch.log_softmax(net.prior(local, c), -1)
     k = _inverse_cdf(log_code, u[..., 3:4])
     z = net.codebook[k[..., 0]]
-    rows = {m: torch.rand(u.shape[1], m.in_features) for m in _linears(net.prior) + _linears(net.decoder)}
+    chains = [(_linears(net.prior), local), (_linears(net.decoder), torch.cat([z, local], -1))]
     parts = {
         "per-frame features (context CNN, start head)": lambda: net.features(road, cond),
         "start draw (softmax, inverse CDF over (class, cell))": lambda: _inverse_cdf(torch.log_softmax(logits, -1),
@@ -97,10 +104,10 @@ def _parts(net: GeneratorNet, road, cond, u, repeats: int) -> None:
         "cell features and per-sample inputs": lambda: net.local(net.cell_features(maps, cells), start, cls),
         "code prior and its draw": lambda: _inverse_cdf(torch.log_softmax(net.prior(local, c), -1), u[..., 3:4]),
         "decoder": lambda: net.decode(z, local, c, start),
-        "floor: the prior's and decoder's matrix products": lambda: [m(x) for m, x in rows.items()],
+        "floor: the prior's and decoder's matrix products": lambda: [_chain(ms, x) for ms, x in chains],
     }
-    for name, t in _interleaved_ms(parts, repeats).items():
-        print(f"  {name:52s} {t:8.2f} ms")
+    for name, (t, t_min) in _interleaved_ms(parts, repeats).items():
+        print(f"  {name:52s} {t:8.2f} ms   (min {t_min:.2f})")
     n_tuples = len(torch.unique(torch.stack([cls[0], cells[0], k[0, :, 0]], -1), dim=0))
     n_rows = len(torch.unique(torch.cat([z, local], -1)[0], dim=0))
     print(f"  distinct (class, cell, code) {n_tuples}, distinct decoder input rows {n_rows}, of {u.shape[1]} "
