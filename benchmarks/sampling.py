@@ -12,9 +12,9 @@ hold each sample to its own class's limits (`bivo.data.trajectories.accept`).
 
 Then the baseline's parts, eager, in the same run (per-frame features, start draw, cell
 features, code prior, decoder) and the matrix products of the prior's and decoder's linear
-layers alone: every sample's row is distinct (the in-cell start position is an input of both,
-so no two samples share a decoding, printed), so any path whose samples equal these
-bit-for-bit computes at least these products, the floor of the 2 ms target (issue 18).
+layers alone. Every sample's prior and decoder row is distinct (the start's position inside
+its cell is an input of both; the count is printed), so any path whose samples equal these
+bit for bit computes at least these products: the floor under the 2 ms target (issue 18).
 """
 
 from __future__ import annotations
