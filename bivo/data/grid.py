@@ -22,6 +22,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from bivo.errors import BivoError
 
+#: World bounds (x_min, y_min, x_max, y_max) in metres, shapely's order.
+Bounds = tuple[float, float, float, float]
+
 
 @dataclass(frozen=True)
 class GridSpec:
@@ -107,6 +110,30 @@ class GridSpec:
         inside = finite & (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
         return rows, cols, inside
 
+    def window(self, bounds: Bounds | None, margin_cells: int = 0) -> tuple[int, int, int, int]:
+        """(row0, col0, rows, cols): the cells containing a point of ``bounds`` (grid frame, m),
+        grown by ``margin_cells`` on every side, clipped to the grid and at least one cell.
+
+        None: the whole grid.
+        """
+        h, w = self.shape
+        if bounds is None:
+            return 0, 0, h, w
+        res, m = self.resolution_m, int(margin_cells)
+        x0, y0, x1, y1 = (float(v) for v in bounds)
+        c0, c1 = math.floor((x0 - self.x_min) / res) - m, math.floor((x1 - self.x_min) / res) + m
+        r0, r1 = math.floor((self.y_max - y1) / res) - m, math.floor((self.y_max - y0) / res) + m
+        c0, c1 = min(max(c0, 0), w - 1), min(max(c1, 0), w - 1)
+        r0, r1 = min(max(r0, 0), h - 1), min(max(r1, 0), h - 1)
+        return r0, c0, max(r1, r0) - r0 + 1, max(c1, c0) - c0 + 1
+
+    def subgrid(self, window: tuple[int, int, int, int]) -> GridSpec:
+        """The grid of cells ``window`` = (row0, col0, rows, cols) of this one (same frame and cells)."""
+        row0, col0, h, w = window
+        res = self.resolution_m
+        x0, y1 = self.x_min + col0 * res, self.y_max - row0 * res
+        return GridSpec(resolution_m=res, x_min=x0, x_max=x0 + w * res, y_min=y1 - h * res, y_max=y1)
+
     def to_attrs(self) -> dict[str, Any]:
         """JSON-ready description: resolution, shape, extent and the cell-to-frame affine."""
         h, w = self.shape
@@ -143,6 +170,23 @@ class GridSpec:
         ):
             raise BivoError(f"grid attribute cell_to_frame does not match its extent {ext}")
         return grid
+
+
+def points_bounds(xy: ArrayLike) -> Bounds | None:
+    """Bounds (m) of the finite points ``xy`` [N, 2]; None without one."""
+    pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        return None
+    return (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()), float(pts[:, 1].max()))
+
+
+def union_bounds(*bounds: Bounds | None) -> Bounds | None:
+    """Smallest bounds holding every given one (None ones skipped); None if all are None."""
+    given = np.array([b for b in bounds if b is not None], dtype=np.float64).reshape(-1, 4)
+    if len(given) == 0:
+        return None
+    return (float(given[:, 0].min()), float(given[:, 1].min()), float(given[:, 2].max()), float(given[:, 3].max()))
 
 
 def ego_grid() -> GridSpec:

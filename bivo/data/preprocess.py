@@ -1,7 +1,8 @@
 """`bivo preprocess`: nuScenes (through the devkit) -> occlusion-aware Zarr cache (schema 2).
 
 The parent process loads the devkit once, copies each selected scene into a small
-`SceneInput`, rasterizes every map once and builds its lane graph, then hands the scenes to
+`SceneInput`, rasterizes every map once (only the part its scenes read: `map_region`) and
+builds its lane graph, then hands the scenes to
 `bivo.data.cache.build_cache`, which runs `process_scene` in a forked process pool, stages
 finished scenes, resumes interrupted runs and assembles the store atomically.
 
@@ -20,7 +21,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from bivo.data.categories import NUSCENES_CATEGORIES
 from bivo.data.config import AGENT_PREFIXES, PreprocessConfig
 from bivo.data.drivers import driver_samples, parked_instances
 from bivo.data.geometry import box_cells
+from bivo.data.grid import Bounds, points_bounds, union_bounds
 from bivo.data.nusc import SceneInput, load_map, load_nuscenes, no_gc, scene_input, select_scenes, source_attrs
 from bivo.data.occlusion import OCCLUDED, line_of_sight
 from bivo.data.paths import check_parent_writable
@@ -43,11 +45,18 @@ STATE_FIELDS = ["x", "y", "yaw", "vx", "vy", "ax", "ay"]
 
 @dataclass
 class MapContext:
-    """What a scene needs from its map: the road raster, the lane graph, the lane test raster."""
+    """What a scene needs from its map: the road raster, the lane graph, the lane test raster.
+
+    The rasters hold the part of the map that `map_region` gives for the scenes prepared.
+    """
 
     raster: MapRaster
     lanes: LaneGraph
     lane_layer: MapRaster  # holds the `lane` layer (the road raster itself when it has it)
+
+    def holds(self, region: Bounds | None) -> bool:
+        """Whether both rasters read as the whole map does within world `region` (m)."""
+        return self.raster.holds(region) and self.lane_layer.holds(region)
 
 
 # Per-map context, set in the parent before the pool forks (copy-on-write).
@@ -88,6 +97,9 @@ def process_scene(job: SceneInput, timings: StageTimes | None = None) -> dict[st
     cfg = _CFG
     assert cfg is not None, "preprocess context not initialised"
     ctx = _MAPS[_map_key(job.map_name, cfg)]
+    if not ctx.holds(map_region([job], cfg)):
+        raise BivoError(f"scene {job.name} reads map {job.map_name} outside the part rasterized for the "
+                        "prepared scenes; prepare() it with them")
     tm = timings or StageTimes()
     t0 = time.perf_counter()
     K, I = job.n_frames, len(job.instance_tokens)
@@ -186,14 +198,46 @@ def _map_key(name: str, cfg: PreprocessConfig) -> tuple:
     return name, tuple(cfg.road_layers), float(cfg.map_resolution_m)
 
 
-def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: str | None = None,
-            scenes_file: str | Path | None = None, timings: dict | None = None,
-            announce: bool = False) -> tuple[list[SceneInput], dict]:
-    """Loads the devkit, selects scenes and builds the per-map context. Returns (jobs, attrs).
+def map_region(jobs: list[SceneInput], cfg: PreprocessConfig) -> Bounds | None:
+    """World bounds (m) of every point the scenes read their map's rasters at.
+
+    The road crops (the ego grid's cell centres at every keyframe's ego pose) and the parked
+    test's lane lookups (every annotated agent centre); the lane graph is not a raster.
+    """
+    from bivo.data.raster import crop_bounds
+
+    return union_bounds(*(b for j in jobs for b in (crop_bounds(j.ego_pose, cfg.ego_grid),
+                                                     points_bounds(j.ann_pose[:, :2]))))
+
+
+def map_context(nusc_map: Any, cfg: PreprocessConfig, region: Bounds | None, timings: dict | None = None) -> MapContext:
+    """The rasters of a devkit `NuScenesMap` (the pixels of world `region`, m) and its lane graph.
+
+    `timings`: adds the seconds of the rasters (`raster_s`) and of the lane graph (`lanes_s`).
+    """
+    from bivo.data.lanes import LaneGraph
+    from bivo.data.raster import MapRaster
+
+    t0 = time.perf_counter()
+    raster = MapRaster.from_nusc_map(nusc_map, layers=tuple(cfg.road_layers), resolution_m=cfg.map_resolution_m,
+                                     region=region)
+    lane_layer = raster if "lane" in raster.layers else MapRaster.from_nusc_map(
+        nusc_map, layers=("lane",), resolution_m=cfg.map_resolution_m, region=region)
+    t1 = time.perf_counter()
+    lanes = LaneGraph.from_nusc_map(nusc_map)
+    if timings is not None:
+        timings["raster_s"] = timings.get("raster_s", 0.0) + t1 - t0
+        timings["lanes_s"] = timings.get("lanes_s", 0.0) + time.perf_counter() - t1
+    return MapContext(raster, lanes, lane_layer)
+
+
+def load_scenes(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: str | None = None,
+                scenes_file: str | Path | None = None, timings: dict | None = None,
+                announce: bool = False) -> list[SceneInput]:
+    """Loads the devkit and copies the selected scenes out of it (`devkit_load_s` in `timings`).
 
     `announce`: a line on stderr before the devkit load (the slow part without a bar).
     """
-    global _CFG, _CATEGORIES
     t0 = time.perf_counter()
     if announce:
         print(devkit_load_line(dataroot, version), file=sys.stderr, flush=True)
@@ -205,26 +249,42 @@ def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: st
     gc.collect()
     if timings is not None:
         timings["devkit_load_s"] = time.perf_counter() - t0
-    from bivo.data.lanes import LaneGraph  # after the devkit load: bad input fails before the map code loads
-    from bivo.data.raster import MapRaster
+    return jobs
 
+
+def build_maps(dataroot: str | Path, jobs: list[SceneInput], cfg: PreprocessConfig,
+               timings: dict | None = None) -> None:
+    """Sets the module's context for `process_scene`: the config and a `MapContext` per map.
+
+    A map already built for the config is kept when it holds the scenes' `map_region`
+    (`map_build_s` in `timings`: the seconds of this call).
+    """
+    global _CFG, _CATEGORIES
     t0 = time.perf_counter()
     _CFG = cfg
     _CATEGORIES = category_names()
     for name in sorted({j.map_name for j in jobs}):
         key = _map_key(name, cfg)
-        if key not in _MAPS:
-            m = load_map(dataroot, name)
-            raster = MapRaster.from_nusc_map(m, layers=tuple(cfg.road_layers), resolution_m=cfg.map_resolution_m)
-            lane_layer = raster if "lane" in raster.layers else MapRaster.from_nusc_map(
-                m, layers=("lane",), resolution_m=cfg.map_resolution_m)
-            _MAPS[key] = MapContext(raster, LaneGraph.from_nusc_map(m), lane_layer)
-            del m
+        region = map_region([j for j in jobs if j.map_name == name], cfg)
+        if key not in _MAPS or not _MAPS[key].holds(region):
+            _MAPS[key] = map_context(load_map(dataroot, name), cfg, region)
     # The devkit's NuScenesMap is a reference cycle (its explorer points back at it): free it
     # now, not in the forked workers (a real-scale map holds a few hundred MB of records).
     gc.collect()
     if timings is not None:
         timings["map_build_s"] = time.perf_counter() - t0
+
+
+def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: str | None = None,
+            scenes_file: str | Path | None = None, timings: dict | None = None,
+            announce: bool = False) -> tuple[list[SceneInput], dict]:
+    """Loads the devkit, selects scenes and builds the per-map context. Returns (jobs, attrs).
+
+    `announce`: a line on stderr before the devkit load (the slow part without a bar).
+    """
+    jobs = load_scenes(dataroot, version, cfg, split=split, scenes_file=scenes_file, timings=timings,
+                       announce=announce)
+    build_maps(dataroot, jobs, cfg, timings=timings)
     attrs = {
         "source": source_attrs(dataroot, version),
         "ego_grid": cfg.ego_grid.to_attrs(), "driver_grid": cfg.driver_grid.to_attrs(),

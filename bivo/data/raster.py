@@ -1,11 +1,19 @@
 """Road rasters: each map rasterized once, cropped per frame with one affine warp.
 
-A :class:`MapRaster` holds the whole map canvas (world frame, metres) at a fine resolution,
-with the road layers packed as the bits of ONE ``uint8`` per pixel (bit ``i`` = ``layers[i]``,
-so at most 8 layers). A fine pixel is set when its centre lies inside the layer's geometry (an
-exact scanline fill). A crop is one ``cv2.warpAffine`` (nearest neighbour) of the packed image
-into the cells of a :class:`~bivo.data.grid.GridSpec` placed at an ego pose, then an unpack to
+A :class:`MapRaster` holds the map canvas (world frame, metres) at a fine resolution, with the
+road layers packed as the bits of ONE ``uint8`` per pixel (bit ``i`` = ``layers[i]``, so at
+most 8 layers). A fine pixel is set when its centre lies inside the layer's geometry (an exact
+scanline fill). A crop is one ``cv2.warpAffine`` (nearest neighbour) of the packed image into
+the cells of a :class:`~bivo.data.grid.GridSpec` placed at an ego pose, then an unpack to
 ``uint8 [C, H, W]`` of 0/1: each cell takes the fine pixel nearest to its centre.
+
+Regions. The canvas is the bounding box of the map's geometry (the *map canvas*). A raster can
+hold only a window of it: ``region`` (world bounds of the points it will be read at, e.g.
+:func:`crop_bounds` of the scenes' crops) keeps the map-canvas pixels within one pixel of the
+region. The window lies on the map canvas's pixel lattice and its pixels are computed in map-
+canvas pixel coordinates (the same arithmetic as for the whole canvas, then offset by whole
+pixels), so every read inside the region gives what the whole canvas gives; a read of a
+map-canvas pixel outside the window gives 0.
 
 Resolution and memory. The default canvas resolution is 0.25 m (a divisor of the 1 m ego
 cells): a cell then reads the map at most ~0.18 m (half a fine pixel's diagonal) from its
@@ -55,7 +63,7 @@ from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 from bivo.data.geometry import se2_matrix
-from bivo.data.grid import GridSpec
+from bivo.data.grid import Bounds, GridSpec
 
 #: Road channels of the cache, in order (bit i of a packed pixel is channel i).
 ROAD_LAYERS: tuple[str, ...] = (
@@ -130,8 +138,12 @@ def _fill(packed: NDArray[np.uint8], geom: BaseGeometry, canvas: GridSpec, bit: 
     _fill_many(packed, [geom], canvas, bit)
 
 
-def _fill_many(packed: NDArray[np.uint8], geoms: Iterable[BaseGeometry], canvas: GridSpec, bit: int) -> None:
+def _fill_many(packed: NDArray[np.uint8], geoms: Iterable[BaseGeometry], canvas: GridSpec, bit: int,
+               offset: tuple[int, int] = (0, 0)) -> None:
     """Set ``bit`` of the pixels of ``packed`` whose centre lies inside any polygon of ``geoms`` (world).
+
+    ``packed`` is the window of ``canvas`` whose first pixel is (row, col) = ``offset`` of the
+    canvas; pixel coordinates are computed on the whole canvas, then offset by whole pixels.
 
     An exact scanline fill: each pixel row's centre line is crossed with every ring edge (rows
     half-open in y, so a vertex counts once); sorted along the row, crossings pair up into the
@@ -143,6 +155,7 @@ def _fill_many(packed: NDArray[np.uint8], geoms: Iterable[BaseGeometry], canvas:
     edge merely touches (up to one pixel outside the polygon).
     """
     h, w = packed.shape
+    row0, col0 = offset
     flat = packed.reshape(-1)
     value = np.uint8(1 << bit)
     polys = [p for g in geoms for p in _polygons_of(g)]
@@ -155,8 +168,8 @@ def _fill_many(packed: NDArray[np.uint8], geoms: Iterable[BaseGeometry], canvas:
     p0, p1 = px[:-1][same], px[1:][same]
     edge_poly = ring_poly[ring_of[:-1][same]]
     y_lo, y_hi = np.minimum(p0[:, 1], p1[:, 1]), np.maximum(p0[:, 1], p1[:, 1])
-    first_all = np.maximum(np.ceil(y_lo), 0).astype(np.int64)  # rows r with y_lo <= r < y_hi
-    last_all = np.minimum(np.ceil(y_hi) - 1, h - 1).astype(np.int64)
+    first_all = np.maximum(np.ceil(y_lo), row0).astype(np.int64)  # rows r with y_lo <= r < y_hi
+    last_all = np.minimum(np.ceil(y_hi) - 1, row0 + h - 1).astype(np.int64)
     n_all = np.maximum(last_all - first_all + 1, 0)
     per_poly = np.bincount(edge_poly, weights=n_all, minlength=len(polys))
     # Batches of whole polygons (edges are in polygon order).
@@ -182,9 +195,9 @@ def _fill_many(packed: NDArray[np.uint8], geoms: Iterable[BaseGeometry], canvas:
         rows, x = rows[order], x[order]
         # Every closed ring crosses a row an even number of times, so pairs never straddle rows
         # (nor polygons).
-        c0 = np.clip(np.ceil(x[0::2]), 0, w).astype(np.int64)
-        c1 = np.clip(np.ceil(x[1::2]), 0, w).astype(np.int64)
-        span_rows = rows[0::2]
+        c0 = np.clip(np.ceil(x[0::2]), col0, col0 + w).astype(np.int64) - col0
+        c1 = np.clip(np.ceil(x[1::2]), col0, col0 + w).astype(np.int64) - col0
+        span_rows = rows[0::2] - row0
         length = np.maximum(c1 - c0, 0)
         starts = span_rows * w + c0
         # Long spans (a drivable area's) are cheapest as slices; short ones (lines, crossings)
@@ -218,11 +231,29 @@ def _canvas_for(geoms: Iterable[BaseGeometry], resolution_m: float, pad_m: float
     return GridSpec(resolution_m=r, x_min=x0, x_max=x0 + nx * r, y_min=y0, y_max=y0 + ny * r)
 
 
+def crop_bounds(poses: ArrayLike, grid: GridSpec) -> Bounds | None:
+    """World bounds (m) of the cell centres of ``grid`` placed at every world pose of ``poses`` [N, 3].
+
+    The points a crop reads the map at (:meth:`MapRaster.crop_packed_many`); pass them as a
+    raster's ``region``. The extreme centres are the four corner cells'. None without a finite pose.
+    """
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    poses = poses[np.isfinite(poses).all(axis=1)]
+    if len(poses) == 0:
+        return None
+    h, w = grid.shape
+    corners = grid.cell_to_frame() @ np.array([[0, 0, h - 1, h - 1], [0, w - 1, 0, w - 1], [1, 1, 1, 1]], float)
+    xy = se2_matrix(poses[:, 0], poses[:, 1], poses[:, 2]) @ corners  # [N, 3, 4] world (x, y, 1)
+    return (float(xy[:, 0].min()), float(xy[:, 1].min()), float(xy[:, 0].max()), float(xy[:, 1].max()))
+
+
 class MapRaster:
     """One map's road layers as a packed bit raster (world frame), cropped per frame.
 
     ``packed`` is uint8 [Hc, Wc] on ``canvas`` (a GridSpec in world metres: row 0 at the
-    canvas's y_max, column 0 at its x_min); bit i holds ``layers[i]``. Picklable.
+    canvas's y_max, column 0 at its x_min); bit i holds ``layers[i]``. ``canvas`` is the window
+    of ``map_canvas`` (the whole map's) whose first pixel is (row, col) = ``offset`` there; the
+    default is the whole map canvas. Picklable.
     """
 
     def __init__(
@@ -232,24 +263,42 @@ class MapRaster:
         layers: Sequence[str],
         line_width_m: float = DEVKIT_LINE_WIDTH_M,
         map_name: str = "",
+        map_canvas: GridSpec | None = None,
+        offset: tuple[int, int] = (0, 0),
     ) -> None:
         if len(layers) > 8:
             raise ValueError(f"a packed raster holds at most 8 layers, got {len(layers)}: {list(layers)}")
         if packed.dtype != np.uint8 or packed.shape != canvas.shape:
             raise ValueError(f"packed must be uint8 of shape {canvas.shape}, got {packed.dtype} {packed.shape}")
+        map_canvas = canvas if map_canvas is None else map_canvas
+        row0, col0 = (int(v) for v in offset)
+        (h, w), (mh, mw) = canvas.shape, map_canvas.shape
+        if canvas.resolution_m != map_canvas.resolution_m or not (0 <= row0 <= mh - h and 0 <= col0 <= mw - w):
+            raise ValueError(f"canvas {canvas} is no window at {offset} of map canvas {map_canvas}")
         self.packed = np.ascontiguousarray(packed)
         self.canvas = canvas
+        self.map_canvas = map_canvas
+        self.offset = (row0, col0)
         self.layers = tuple(layers)
         self.line_width_m = float(line_width_m)
         self.map_name = map_name
         self._bits = np.arange(len(self.layers), dtype=np.uint8)[:, None, None]
-        # (col, row) of the canvas, with pixel centres integral, from world (x, y).
-        self._px_from_world = _SWAP @ canvas.frame_to_cell()
+        # (col, row) of the held window, with pixel centres integral, from world (x, y): the map
+        # canvas's, offset by whole pixels (so reads match the whole canvas's).
+        self._px_from_world = _SWAP @ map_canvas.frame_to_cell()
 
     def __repr__(self) -> str:
         h, w = self.canvas.shape
-        return (f"MapRaster({self.map_name!r}, {len(self.layers)} layers, {w} x {h} px at "
+        mh, mw = self.map_canvas.shape
+        of = "" if (h, w) == (mh, mw) else f" of {mw} x {mh}"
+        return (f"MapRaster({self.map_name!r}, {len(self.layers)} layers, {w} x {h} px{of} at "
                 f"{self.canvas.resolution_m} m, {self.nbytes / 2**20:.1f} MiB)")
+
+    def holds(self, region: Bounds | None) -> bool:
+        """Whether every read within world ``region`` (m) gives what the whole map canvas gives."""
+        r0, c0, h, w = self.map_canvas.window(region, margin_cells=1)
+        (hr, hc), (hh, hw) = self.offset, self.canvas.shape
+        return hr <= r0 and hc <= c0 and r0 + h <= hr + hh and c0 + w <= hc + hw
 
     @property
     def nbytes(self) -> int:
@@ -264,29 +313,42 @@ class MapRaster:
         resolution_m: float = DEFAULT_RESOLUTION_M,
         line_width_m: float = DEVKIT_LINE_WIDTH_M,
         map_name: str = "",
+        region: Bounds | None = None,
     ) -> MapRaster:
         """Rasterize world-frame shapely geometries per layer (polygons filled, lines stroked).
 
         Layers in :data:`LINE_LAYERS` are drawn as the ``line_width_m`` wide round-capped
         buffer of their lines; every other layer takes polygons. A layer missing from
-        ``geometries`` is empty.
+        ``geometries`` is empty. ``region`` (world bounds, m): hold only the map-canvas pixels
+        within one pixel of it (:meth:`GridSpec.window`); None: the whole map canvas.
         """
         if len(layers) > 8:
             raise ValueError(f"a packed raster holds at most 8 layers, got {len(layers)}: {list(layers)}")
         if not (resolution_m > 0 and math.isfinite(resolution_m)):
             raise ValueError(f"resolution_m must be a positive number, got {resolution_m}")
         half = 0.5 * float(line_width_m)
-        shapes: dict[str, list[BaseGeometry]] = {}
+        shapes: dict[str, NDArray[np.object_]] = {}
         for name in layers:
-            geoms = [g for g in geometries.get(name, ()) if g is not None and not g.is_empty]
-            if name in LINE_LAYERS:
-                geoms = list(shapely.buffer(np.asarray(geoms, dtype=object), half)) if geoms else []
+            geoms = np.asarray([g for g in geometries.get(name, ()) if g is not None], dtype=object)
+            geoms = geoms[~shapely.is_empty(geoms)] if len(geoms) else geoms
+            if name in LINE_LAYERS and len(geoms):
+                geoms = shapely.buffer(geoms, half)
             shapes[name] = geoms
-        canvas = _canvas_for((g for gs in shapes.values() for g in gs), resolution_m, pad_m=2 * resolution_m)
+        map_canvas = _canvas_for((g for gs in shapes.values() for g in gs), resolution_m, pad_m=2 * resolution_m)
+        window = map_canvas.window(region, margin_cells=1)
+        canvas = map_canvas.subgrid(window)
+        # Geometry away from the window sets none of its pixels (a pixel is set only where its
+        # centre is inside; one pixel of slack for rounding).
+        lo_x, lo_y = canvas.x_min - resolution_m, canvas.y_min - resolution_m
+        hi_x, hi_y = canvas.x_max + resolution_m, canvas.y_max + resolution_m
         packed = np.zeros(canvas.shape, np.uint8)
         for bit, name in enumerate(layers):
-            _fill_many(packed, shapes[name], canvas, bit)
-        return cls(packed, canvas, layers, line_width_m, map_name)
+            geoms = shapes[name]
+            if region is not None and len(geoms):
+                b = shapely.bounds(geoms)
+                geoms = geoms[(b[:, 0] <= hi_x) & (b[:, 2] >= lo_x) & (b[:, 1] <= hi_y) & (b[:, 3] >= lo_y)]
+            _fill_many(packed, geoms, map_canvas, bit, offset=window[:2])
+        return cls(packed, canvas, layers, line_width_m, map_name, map_canvas=map_canvas, offset=window[:2])
 
     @classmethod
     def from_nusc_map(
@@ -295,8 +357,12 @@ class MapRaster:
         layers: Sequence[str] = ROAD_LAYERS,
         resolution_m: float = DEFAULT_RESOLUTION_M,
         line_width_m: float = DEVKIT_LINE_WIDTH_M,
+        region: Bounds | None = None,
     ) -> MapRaster:
-        """Build from a devkit ``NuScenesMap`` (its polygons and lines), once per map."""
+        """Build from a devkit ``NuScenesMap`` (its polygons and lines), once per map.
+
+        ``region``: as for :meth:`from_geometries` (world bounds, m; None: the whole map).
+        """
         unknown = [name for name in layers if name not in POLYGON_LAYERS | LINE_LAYERS]
         if unknown:
             raise ValueError(
@@ -304,7 +370,7 @@ class MapRaster:
             )
         geometries = map_geometries(nusc_map, layers)
         return cls.from_geometries(geometries, layers, resolution_m, line_width_m,
-                                   map_name=getattr(nusc_map, "map_name", ""))
+                                   map_name=getattr(nusc_map, "map_name", ""), region=region)
 
     def _warp_matrices(self, poses: NDArray[np.float64], grid: GridSpec) -> NDArray[np.float64]:
         """[N, 2, 3] affines taking output (col, row) to canvas (col, row), for cv2's inverse map."""
@@ -314,12 +380,15 @@ class MapRaster:
             raise ValueError("poses must be finite")
         world_from_ego = se2_matrix(poses[:, 0], poses[:, 1], poses[:, 2])
         m = self._px_from_world @ world_from_ego @ (grid.cell_to_frame() @ _SWAP)
+        m[:, 0, 2] -= self.offset[1]
+        m[:, 1, 2] -= self.offset[0]
         return m[:, :2, :]
 
     def crop_packed_many(self, poses: ArrayLike, grid: GridSpec) -> NDArray[np.uint8]:
         """Packed crops uint8 [N, H, W] (bit i = ``layers[i]``) of ``grid`` at world ``poses`` [N, 3].
 
-        Cells outside the canvas are 0.
+        Cells outside the canvas are 0 (the whole map canvas's pixels only where the held window
+        covers the poses' :func:`crop_bounds`).
         """
         poses = np.asarray(poses, dtype=np.float64)
         if poses.size == 0:
@@ -336,11 +405,15 @@ class MapRaster:
     def layer_at(self, xy_world: ArrayLike, layer: str) -> NDArray[np.bool_]:
         """bool [N]: world points ``xy_world`` [N, 2] (m) whose canvas pixel has ``layer`` set.
 
-        The pixel is the one containing the point; points off the canvas are outside every layer.
+        The pixel is the one containing the point (found on the map canvas); points off the held
+        canvas are outside every layer.
         """
         if layer not in self.layers:
             raise ValueError(f"layer {layer!r} is not in this raster ({', '.join(self.layers)})")
-        rows, cols, inside = self.canvas.points_to_cells(np.asarray(xy_world, dtype=np.float64).reshape(-1, 2))
+        rows, cols, on_map = self.map_canvas.points_to_cells(np.asarray(xy_world, dtype=np.float64).reshape(-1, 2))
+        rows, cols = rows - self.offset[0], cols - self.offset[1]
+        h, w = self.canvas.shape
+        inside = on_map & (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
         bit = np.uint8(1 << self.layers.index(layer))
         out = np.zeros(len(rows), bool)
         out[inside] = (self.packed[rows[inside], cols[inside]] & bit) != 0
@@ -385,6 +458,7 @@ __all__ = [
     "POLYGON_LAYERS",
     "ROAD_LAYERS",
     "MapRaster",
+    "crop_bounds",
     "devkit_patch",
     "devkit_mask_to_grid",
     "map_geometries",
