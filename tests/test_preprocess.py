@@ -22,6 +22,7 @@ from bivo.data.config import PreprocessConfig
 from bivo.data.geometry import rasterize_boxes, to_local, transform_points
 from bivo.data.nusc import SceneInput
 from bivo.data.preprocess import preprocess
+from bivo.errors import BivoError
 
 
 def _bivo(*args, **kw):
@@ -298,6 +299,20 @@ def test_one_pedestrian_footprint_rule_in_ego_truth_and_driver_targets(synth_roo
     r0, c0, _ = g.points_to_cells(np.array([[19.0, 4.0]]))  # the 4 x 4 cells around the pedestrian
     assert gt[r0[0] - 1 : r0[0] + 3, c0[0] - 1 : c0[0] + 3].sum() == cells
     assert out["drivers/gt_ogm"][1].sum() == cells  # nothing else ahead of the car
+
+
+def test_maps_hold_what_the_scenes_read_and_no_more(context, nusc_maps, monkeypatch):
+    """Each map is rasterized over its scenes' `map_region`; a scene outside the part held is refused."""
+    from bivo.data.raster import MapRaster, crop_bounds
+
+    cfg = PreprocessConfig()
+    job = context[0]
+    ctx = P._MAPS[P._map_key(job.map_name, cfg)]
+    assert ctx.holds(P.map_region([j for j in context if j.map_name == job.map_name], cfg))
+    part = MapRaster.from_nusc_map(nusc_maps[job.map_name], region=crop_bounds(job.ego_pose[:1], cfg.ego_grid))
+    monkeypatch.setitem(P._MAPS, P._map_key(job.map_name, cfg), P.MapContext(part, ctx.lanes, part))
+    with pytest.raises(BivoError, match="outside the part rasterized"):
+        P.process_scene(job)
 
 
 # -- determinism, resumption, bad input -------------------------------------------------------

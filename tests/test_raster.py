@@ -14,11 +14,12 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from bivo.data.geometry import transform_points, yaw_from_quaternion
-from bivo.data.grid import GridSpec, ego_grid
+from bivo.data.grid import GridSpec, ego_grid, points_bounds, union_bounds
 from bivo.data.raster import (
     LINE_LAYERS,
     ROAD_LAYERS,
     MapRaster,
+    crop_bounds,
     devkit_mask_to_grid,
     devkit_patch,
     map_geometries,
@@ -258,3 +259,66 @@ def test_crop_many_pickle_and_outside(nusc_maps, rasters):
         raster.crop((np.nan, 0.0, 0.0), grid)
     with pytest.raises(ValueError):
         MapRaster.from_nusc_map(nusc_maps[name], layers=("drivable_area", "no_such_layer"))
+
+
+def _region_poses(region, grids: list[GridSpec], n: int, rng: np.random.Generator, raster: MapRaster) -> np.ndarray:
+    """Random poses whose crops (of every grid) ``raster`` holds, most pushed against the region's edges."""
+    out = []
+    while sum(len(o) for o in out) < n:
+        p = np.column_stack([rng.uniform(region[0], region[2], 4 * n), rng.uniform(region[1], region[3], 4 * n),
+                             rng.uniform(-math.pi, math.pi, 4 * n)])
+        p[: 2 * n, 0] = np.where(rng.random(2 * n) < 0.5, region[0] + 30.0, region[2] - 30.0)
+        p[n : 3 * n, 1] = np.where(rng.random(2 * n) < 0.5, region[1] + 30.0, region[3] - 30.0)
+        out.append(p[[all(raster.holds(crop_bounds(q, g)) for g in grids) for q in p]])
+    return np.concatenate(out)[:n]
+
+
+def test_region_raster_reads_as_the_whole_map(nusc_maps, rasters):
+    """A raster of part of the map: the same pixels, crops and lane lookups as the whole map's there."""
+    name = "boston-seaport"
+    full, grid, rng = rasters[name], ego_grid(), np.random.default_rng(5)
+    poses = random_poses(nusc_maps[name], 1, rng) + np.column_stack([rng.uniform(-50, 50, (6, 2)), np.zeros(6)])
+    poses[:, 2] = rng.uniform(-math.pi, math.pi, 6)
+    points = poses[:, :2] + rng.uniform(-80, 80, size=(6, 2))
+    region = union_bounds(crop_bounds(poses, grid), points_bounds(points))
+    sub = MapRaster.from_nusc_map(nusc_maps[name], region=region)
+    assert sub.map_canvas == full.canvas and sub.nbytes < full.nbytes / 2
+    (r0, c0), (h, w) = sub.offset, sub.canvas.shape
+    np.testing.assert_array_equal(sub.packed, full.packed[r0 : r0 + h, c0 : c0 + w])
+    assert sub.packed.any() and sub.holds(region) and not sub.holds((-1e4, -1e4, 1e4, 1e4))
+    np.testing.assert_array_equal(sub.crop_packed_many(poses, grid), full.crop_packed_many(poses, grid))
+    fine = GridSpec(0.25, -20.0, 60.0, -40.0, 40.0)  # the canvas's own cells: each reads the pixel at its centre
+    near = _region_poses(region, [grid, fine], 400, rng, sub)
+    np.testing.assert_array_equal(sub.crop_packed_many(near, grid), full.crop_packed_many(near, grid))
+    np.testing.assert_array_equal(sub.crop_packed_many(near, fine), full.crop_packed_many(near, fine))
+    xy = np.column_stack([rng.uniform(region[0], region[2], 20000), rng.uniform(region[1], region[3], 20000)])
+    xy[:4] = [region[:2], region[2:], (region[0], region[3]), (region[2], region[1])]
+    np.testing.assert_array_equal(sub.layer_at(xy, "lane"), full.layer_at(xy, "lane"))
+    again = pickle.loads(pickle.dumps(sub))
+    np.testing.assert_array_equal(again.crop_packed_many(near, grid), full.crop_packed_many(near, grid))
+    assert again.offset == sub.offset and again.map_canvas == sub.map_canvas
+    assert sub.crop((-1e5, 3e4, 0.1), grid).sum() == 0 and not sub.layer_at([(np.nan, 0.0)], "lane").any()
+
+
+@pytest.mark.parametrize("off_m", [0.0, 1e-5, 1.2e-4])
+def test_region_margin_covers_the_pixel_nearest_each_cell(off_m):
+    """cv2 maps a cell centre to 1/1024 pixel: one a hair below a pixel border reads the pixel
+    above it, outside the pixels the region touches. The one-pixel margin keeps it; one pixel
+    less (the region shrunk by a pixel) loses some read."""
+    road = Polygon([(-500, -500), (500, -500), (500, 500), (-500, 500)])  # every pixel read is set
+    geoms = {"drivable_area": [road], "lane_divider": [LineString([(-400, 0.3), (400, 0.3)])]}
+    layers = ("drivable_area", "lane_divider")
+    full = MapRaster.from_geometries(geoms, layers=layers)
+    grid, r = ego_grid(), full.canvas.resolution_m
+    # The largest cell-centre x just below the border at x = 100 m, the smallest y just above
+    # the one at y = -49 m (the map canvas's pixel borders are multiples of 0.25 m).
+    poses = np.array([[100.0 - 59.5 - off_m, -49.0 + 39.5 + off_m, 0.0],
+                      [-100.0 + 59.5 + off_m, 49.0 - 39.5 - off_m, math.pi]])
+    for pose in poses:
+        region = crop_bounds(pose, grid)
+        sub = MapRaster.from_geometries(geoms, layers=layers, region=region)
+        np.testing.assert_array_equal(sub.crop_packed_many(pose[None], grid), full.crop_packed_many(pose[None], grid))
+        short = MapRaster.from_geometries(geoms, layers=layers,
+                                          region=(region[0] + r, region[1] + r, region[2] - r, region[3] - r))
+        lost = not np.array_equal(short.crop_packed_many(pose[None], grid), full.crop_packed_many(pose[None], grid))
+        assert lost == (off_m > 0 and pose[2] == 0.0), (off_m, pose)
