@@ -9,7 +9,8 @@ Makes two synthetic datasets with the same scenes and seed, `bivo synth --map-sc
 scenes and seed skips the synthesis), then, `--repeat` times, the two scales alternating:
 
 - in a fresh process per scale: the map build `bivo preprocess` does for every map its scenes
-  use (the devkit's `NuScenesMap` load, `MapRaster`, `LaneGraph`), timed; its memory, from a
+  use (the devkit's `NuScenesMap` load, `MapRaster` over the scenes' `map_region`, `LaneGraph`:
+  `preprocess.map_context`), timed; its memory, from a
   second build under tracemalloc (the peak, and what stays: the raster and the lane graph that
   the forked workers share); and per frame, over every keyframe: the lane lookup
   (`LaneGraph.nearby` with the preprocess config's radius, rows and points), the road crop
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -59,34 +61,30 @@ def measure(root: Path) -> dict:
 
     from bivo.data import preprocess as P
     from bivo.data.config import PreprocessConfig
-    from bivo.data.lanes import LaneGraph
     from bivo.data.nusc import load_map
-    from bivo.data.raster import MapRaster
 
     cfg = PreprocessConfig()
     names = used_maps(root)
     out: dict = {"maps": names, "load_s": 0.0, "raster_s": 0.0, "lanes_s": 0.0, "lanes": 0, "lane_points": 0,
-                 "raster_mib": 0.0, "json_mb": 0.0}
+                 "raster_mib": 0.0, "canvas_mib": 0.0, "json_mb": 0.0}
+    jobs = P.load_scenes(root, VERSION, cfg)  # the scenes first: the rasters cover what they read
 
     def build(name: str, timed: bool):
         t0 = time.perf_counter()
         m = load_map(root, name)
         t1 = time.perf_counter()
-        raster = MapRaster.from_nusc_map(m, layers=tuple(cfg.road_layers), resolution_m=cfg.map_resolution_m)
-        lane_layer = raster if "lane" in raster.layers else MapRaster.from_nusc_map(
-            m, layers=("lane",), resolution_m=cfg.map_resolution_m)
-        t2 = time.perf_counter()
-        lanes = LaneGraph.from_nusc_map(m)
-        t3 = time.perf_counter()
+        tm: dict = {}
+        ctx = P.map_context(m, cfg, P.map_region([j for j in jobs if j.map_name == name], cfg), tm)
         if timed:
             out["load_s"] += t1 - t0
-            out["raster_s"] += t2 - t1
-            out["lanes_s"] += t3 - t2
-            out["lanes"] += len(lanes)
-            out["lane_points"] += len(lanes._points)
-            out["raster_mib"] += raster.nbytes / 2**20
+            out["raster_s"] += tm["raster_s"]
+            out["lanes_s"] += tm["lanes_s"]
+            out["lanes"] += len(ctx.lanes)
+            out["lane_points"] += len(ctx.lanes._points)
+            out["raster_mib"] += ctx.raster.nbytes / 2**20
+            out["canvas_mib"] += math.prod(ctx.raster.map_canvas.shape) / 2**20
             out["json_mb"] += (root / "maps" / "expansion" / f"{name}.json").stat().st_size / 1e6
-        return P.MapContext(raster, lanes, lane_layer)
+        return ctx
 
     contexts = {P._map_key(name, cfg): build(name, True) for name in names}
     out["build_s"] = out["load_s"] + out["raster_s"] + out["lanes_s"]
@@ -98,8 +96,8 @@ def measure(root: Path) -> dict:
     del kept
     out["build_peak_mib"], out["build_kept_mib"] = peak / 2**20, current / 2**20
 
-    P._MAPS.update(contexts)  # prepare() finds the maps built and only loads the tables
-    jobs, _ = P.prepare(root, VERSION, cfg)
+    P._MAPS.update(contexts)
+    P.build_maps(root, jobs, cfg)  # finds the maps built (they hold the scenes' regions)
     frames = sum(j.n_frames for j in jobs)
     out["frames"] = frames
     poses = [(P._MAPS[P._map_key(j.map_name, cfg)], j.ego_pose) for j in jobs]
@@ -154,7 +152,8 @@ def dataset(base: Path, scale: str, scenes: int, seed: int, workers: int) -> Pat
     root = base / scale
     cfg = SynthConfig(scenes=scenes, seed=seed, map_scale=scale)
     summary = root / "bivo_synth.json"
-    if summary.exists() and json.loads(summary.read_text())["config"] == cfg.summary_config():
+    # Compared as JSON (the file's lists against the config's tuples: never equal as Python).
+    if summary.exists() and json.loads(summary.read_text())["config"] == json.loads(json.dumps(cfg.summary_config())):
         return root
     t0 = time.perf_counter()
     synthesize(root, cfg, overwrite=True, workers=workers, progress=False)
@@ -201,7 +200,8 @@ def main() -> None:
             ("map expansion JSON", "json_mb", "MB", "last", False),
             ("lanes + connectors", "lanes", "", "last", False),
             ("lane points (0.5 m)", "lane_points", "", "last", False),
-            ("road raster", "raster_mib", "MiB", "last", False),
+            ("road raster (the scenes' part)", "raster_mib", "MiB", "last", False),
+            ("road raster if whole (map canvas)", "canvas_mib", "MiB", "last", False),
             ("map build: devkit NuScenesMap", "load_s", "s", "best", False),
             ("map build: MapRaster", "raster_s", "s", "best", False),
             ("map build: LaneGraph", "lanes_s", "s", "best", False),
