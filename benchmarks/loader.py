@@ -197,7 +197,7 @@ def bench_driver(path: str, args: argparse.Namespace) -> None:
     report(rounds(runs, args.rounds))
     if args.seconds <= 0:
         return
-    tp = int(base.source.cache.attrs["past_steps"])
+    tp = int(base.source.cache.attrs["driver_steps"])  # rows of drivers/past
     held = list(DriverSensorDataModule(path, batch_size=bs).loader("train"))
     table = [("batches in memory", train_rate(lambda e: held, tp, args.seconds))]
     for w in args.workers:

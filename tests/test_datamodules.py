@@ -440,3 +440,23 @@ def test_held_arrays_give_the_same_batches_and_blocks_of_the_streamed_chunks(cac
             torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)
     with pytest.raises(ValueError, match="hold"):
         ArraySource(str(cache_path), "drivers", ["frame"], hold=["past"])
+
+
+@pytest.mark.parametrize("pipe_bytes", [1 << 20, 0])  # small batches in the message, large ones in one buffer
+def test_a_workers_batch_arrives_as_the_same_batch(monkeypatch, pipe_bytes):
+    import pickle
+    from multiprocessing.reduction import ForkingPickler
+
+    import bivo.data.block_rows as block_rows
+
+    batch = {"past": torch.randn(5, 3, 7), "gt_ogm": torch.randint(0, 2, (5, 20, 30), dtype=torch.uint8),
+             "mask": torch.tensor([True, False, True, True, False]), "row": torch.arange(5)}
+    monkeypatch.setattr(block_rows, "get_worker_info", lambda: object())  # as inside a loader worker
+    monkeypatch.setattr(block_rows, "PIPE_BYTES", pipe_bytes)
+    sent = keep_batch(batch)
+    assert type(sent) is (block_rows._InPipe if pipe_bytes else block_rows._OneBuffer)
+    got = pickle.loads(ForkingPickler.dumps(sent))  # what the DataLoader's result queue does
+    assert isinstance(got, dict) and got.keys() == batch.keys()
+    for k in batch:
+        assert got[k].dtype == batch[k].dtype
+        torch.testing.assert_close(got[k], batch[k], rtol=0, atol=0)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 import zarr
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, get_worker_info
 from zarr.core.buffer import default_buffer_prototype
 
 from bivo.data.cache import Cache, open_cache
@@ -44,6 +44,9 @@ class Block:
 
     rows: dict[str, np.ndarray]
     shared: dict[str, np.ndarray] = field(default_factory=dict)
+    #: Arrays that blocks read together share: `rows[k]` is `whole[k][offset : offset + len]`.
+    whole: dict[str, np.ndarray] = field(default_factory=dict)
+    offset: int = 0
 
     def __len__(self) -> int:
         return len(self.rows["row"])
@@ -117,6 +120,21 @@ def as_float32(x: torch.Tensor) -> torch.Tensor:
     if x.dtype == torch.float32:
         return x
     return empty_like_on(x).copy_(x)
+
+
+def merged(parts: Parts, name: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`take` pieces of array `name` of `parts`, consecutive parts whose blocks were read into
+    one array (`Block.offset`) merged into one piece of that array."""
+    pieces: list[tuple[np.ndarray, list[np.ndarray]]] = []
+    for b, i in parts:
+        arr, base = b.rows[name], b.whole.get(name)
+        if base is not None and pieces and pieces[-1][0] is base:
+            pieces[-1][1].append(i + b.offset)
+        elif base is not None:
+            pieces.append((base, [i + b.offset]))
+        else:
+            pieces.append((arr, [i]))
+    return [(a, idx[0] if len(idx) == 1 else np.concatenate(idx)) for a, idx in pieces]
 
 
 class BlockSource(ABC):
@@ -240,15 +258,19 @@ class ArraySource(BlockSource):
         return aligned_bounds(self._n, self.block_rows)
 
     def read_blocks(self, spans: Sequence[tuple[int, int]]) -> list[Block]:
-        blocks = [Block({"row": np.arange(s, e, dtype=np.int64)}) for s, e in spans]
+        # The blocks read together share one array per name, so a batch of rows from several
+        # of them is gathered with one `np.take` per name (`collate`).
+        offsets = np.cumsum([0] + [e - s for s, e in spans]).tolist()
+        blocks = [Block({"row": np.arange(s, e, dtype=np.int64)}, offset=o) for (s, e), o in zip(spans, offsets)]
         jobs = []
         for a in self.arrays:
             if a in self.held:  # given by row_arrays
                 continue
             array = self.array(f"{self.group}/{a}")
-            for block, (s, e) in zip(blocks, spans):
-                block.rows[a] = out = np.empty((e - s, *array.shape[1:]), array.dtype)
-                jobs.append((array, s, e, out))
+            whole = np.empty((offsets[-1], *array.shape[1:]), array.dtype)
+            for block, (s, e), o in zip(blocks, spans, offsets):
+                block.whole[a], block.rows[a] = whole, whole[o : o + e - s]
+                jobs.append((array, s, e, block.rows[a]))
         read_all(jobs)
         return blocks
 
@@ -257,7 +279,7 @@ class ArraySource(BlockSource):
 
     def collate(self, parts: Parts) -> Batch:
         names = [n for n in parts[0][0].rows if n != "row"]
-        return {name: torch.from_numpy(take([(b.rows[name], i) for b, i in parts])) for name in names}
+        return {name: torch.from_numpy(take(merged(parts, name))) for name in names}
 
     def finish(self, batch: Batch) -> Batch:
         for name in self.as_float:
@@ -309,16 +331,18 @@ class BlockRows(Dataset):
         """Block number -> the rows `(start, stop)` read for it: its first to last row of `rows`."""
         return dict(self._spans)
 
-    def _blocks(self, needed: np.ndarray) -> dict[int, Block]:
-        """The decoded blocks `needed`, reading the missing ones at once; keeps the last few."""
-        missing = [int(b) for b in needed if int(b) not in self._decoded]
-        for b, block in zip(missing, self.source.read_blocks([self._spans[b] for b in missing])):
-            self._decoded[b] = block
+    def _blocks(self, needed: list[int]) -> dict[int, Block]:
+        """The decoded blocks `needed` (distinct), reading the missing ones at once; keeps the last few."""
+        decoded = self._decoded
+        missing = [b for b in needed if b not in decoded]
+        if missing:
+            for b, block in zip(missing, self.source.read_blocks([self._spans[b] for b in missing])):
+                decoded[b] = block
         for b in needed:
-            self._decoded.move_to_end(int(b))
-        while len(self._decoded) > max(self.keep_blocks, len(needed)):
-            self._decoded.popitem(last=False)
-        return {int(b): self._decoded[int(b)] for b in needed}
+            decoded.move_to_end(b)
+        while len(decoded) > max(self.keep_blocks, len(needed)):
+            decoded.popitem(last=False)
+        return {b: decoded[b] for b in needed}
 
     def __getitems__(self, indices: Sequence[int]) -> Batch:
         idx = np.asarray(indices, dtype=np.int64)
@@ -330,10 +354,11 @@ class BlockRows(Dataset):
             parts = [(memory, rows)]
         else:
             blk = self._block_of[idx]
-            blocks = self._blocks(np.unique(blk))
-            cuts = np.flatnonzero(np.diff(blk)) + 1
-            parts = [(blocks[int(blk[s])], rows[s:e] - self._spans[int(blk[s])][0])
-                     for s, e in zip(np.append(0, cuts), np.append(cuts, len(idx)))]
+            cuts = (np.flatnonzero(blk[1:] != blk[:-1]) + 1).tolist()
+            starts, stops = [0, *cuts], [*cuts, len(idx)]
+            run_blocks = blk[starts].tolist()  # the block of each run of rows (the sampler groups them)
+            blocks = self._blocks(list(dict.fromkeys(run_blocks)))
+            parts = [(blocks[b], rows[s:e] - self._spans[b][0]) for b, s, e in zip(run_blocks, starts, stops)]
         batch = self.source.collate(parts)
         batch.update({k: torch.from_numpy(v) for k, v in self.source.row_arrays(rows).items()})
         return batch
@@ -344,9 +369,75 @@ class BlockRows(Dataset):
         return {k: v[0] for k, v in self.source.finish(self.__getitems__([i % len(self)])).items()}
 
 
+#: Byte alignment of the tensors inside a worker's one-buffer batch (enough for any dtype's view).
+_ALIGN = 16
+
+
+def _views(buf: torch.Tensor, layout: tuple[tuple[str, torch.dtype, tuple[int, ...], int], ...]) -> Batch:
+    """The tensors of a `_OneBuffer` batch, as views into its buffer (no copy)."""
+    out = {}
+    for name, dtype, shape, off in layout:
+        n = int(np.prod(shape, dtype=np.int64)) * torch.empty((), dtype=dtype).element_size()
+        out[name] = buf[off : off + n].view(dtype).view(shape)
+    return out
+
+
+class _OneBuffer:
+    """A batch packed by a loader worker into one shared-memory buffer; unpickled in the main
+    process it *is* the batch again (a dict of views). torch sends every tensor's storage with
+    its own file descriptor, fetched from the worker over a socket when unpickled: for
+    bivo's batches of 6-11 small tensors that cost several times the batch's decoding
+    (`benchmarks/loader.py`, workers=2), one buffer costs one descriptor."""
+
+    def __init__(self, batch: Batch) -> None:
+        layout, offset = [], 0
+        for name, t in batch.items():
+            layout.append((name, t.dtype, tuple(t.shape), offset))
+            offset += -(-t.numel() * t.element_size() // _ALIGN) * _ALIGN
+        self.buf = torch.empty(0, dtype=torch.uint8).set_(torch.UntypedStorage._new_shared(max(offset, 1)))
+        for (*_, off), t in zip(layout, batch.values()):
+            flat = t.contiguous().view(-1).view(torch.uint8)
+            self.buf[off : off + len(flat)] = flat
+        self.layout = tuple(layout)
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return _views, (self.buf, self.layout)
+
+
+def _tensors(arrays: dict[str, np.ndarray]) -> Batch:
+    return {k: torch.from_numpy(v) for k, v in arrays.items()}
+
+
+class _InPipe:
+    """A small batch sent by a loader worker inside the message itself (its arrays pickled as
+    bytes), without shared memory; unpickled it is the batch (a dict of tensors)."""
+
+    def __init__(self, batch: Batch) -> None:
+        self.arrays = {k: v.numpy() for k, v in batch.items()}
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return _tensors, (self.arrays,)
+
+
+#: A worker's batch up to this many bytes travels in the message (`_InPipe`), a larger one in
+#: one shared-memory buffer (`_OneBuffer`): copying a small batch through the pipe is cheaper
+#: than a descriptor's round trip (benchmarks/loader.py, DriverSensor with workers).
+PIPE_BYTES = 1 << 20
+
+
+def _sendable(batch: Batch) -> Batch | _InPipe | _OneBuffer:
+    """`batch` as a loader worker should send it; as it is in the main process."""
+    if get_worker_info() is None:
+        return batch
+    if sum(t.numel() * t.element_size() for t in batch.values()) <= PIPE_BYTES:
+        return _InPipe(batch)
+    return _OneBuffer(batch)
+
+
 def keep_batch(batch: Batch) -> Batch:
-    """The DataLoader `collate_fn` for `BlockRows`: its batches are collated already."""
-    return batch
+    """The DataLoader `collate_fn` for `BlockRows`: its batches are collated already (a loader
+    worker sends one in a single buffer; the main process receives the dict)."""
+    return _sendable(batch)
 
 
 class FinishBatch:
@@ -357,4 +448,4 @@ class FinishBatch:
         self.source = source
 
     def __call__(self, batch: Batch) -> Batch:
-        return self.source.finish(batch)
+        return _sendable(self.source.finish(batch))

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bivo.data.block_rows import Batch, Block, BlockSource, Parts, as_float32, empty_like_on, read_all, take
+from bivo.data.block_rows import Batch, Block, BlockSource, Parts, as_float32, empty_like_on, merged, read_all, take
 from bivo.data.encoding import conditioning_grid, obs_probability, road_input
 
 
@@ -54,48 +54,64 @@ class OccludedSource(BlockSource):
         return self._bounds
 
     def read_blocks(self, spans: Sequence[tuple[int, int]]) -> list[Block]:
-        """The occluded rows of each span with the grids of their frames, each frame read once;
-        `rows["frame_local"]` indexes a block's `shared` frame grids.
+        """The occluded rows of each span with the grids of their frames, each frame read once.
 
-        Grids stay as stored (road codes, obs_ogm codes); `finish` turns them into
-        probabilities on the batch's device.
+        The blocks read together share their arrays (`Block.whole`, and one `shared` array per
+        grid for all their frames); `rows["frame_local"]` indexes those grids. Grids stay as
+        stored (road codes, obs_ogm codes); `finish` turns them into probabilities on the
+        batch's device.
         """
         future = self.array("agents/future")
         names = {"road": "frames/road", "obs_ogm": "frames/obs_ogm"}
         if self.conditioning == "fused":
             names["ego_ogm"] = "fused/ego_ogm"
-        blocks, jobs = [], []
-        for s, e in spans:
+        frames = [(int(self.occ_frame[s]), int(self.occ_frame[e - 1]) + 1) for s, e in spans]
+        f_off = np.cumsum([0] + [f1 - f0 for f0, f1 in frames]).tolist()
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("row", "agent", "frame", "frame_local", "future")}
+        for (s, e), (f0, _), off in zip(spans, frames, f_off):
             agent, frame = self.occ_agent[s:e], self.occ_frame[s:e]
-            f0, f1 = int(frame[0]), int(frame[-1]) + 1
             a0, a1 = int(agent[0]), int(agent[-1]) + 1  # occluded rows are in agent order
-            rows = {"row": np.arange(s, e, dtype=np.int64), "agent": agent, "frame": frame,
-                    "frame_local": frame - f0, "future": future[a0:a1][agent - a0],
-                    "category": self.occ_category[s:e], "cls": self.occ_class[s:e], "state": self.occ_state[s:e]}
-            shared = {}
-            for name, path in names.items():
-                array = self.array(path)
-                shared[name] = out = np.empty((f1 - f0, *array.shape[1:]), array.dtype)
-                jobs.append((array, f0, f1, out))
-            blocks.append(Block(rows, shared))
+            parts["row"].append(np.arange(s, e, dtype=np.int64))
+            parts["agent"].append(agent)
+            parts["frame"].append(frame)
+            parts["frame_local"].append(frame - f0 + off)
+            parts["future"].append(future[a0:a1][agent - a0])
+        whole = {k: np.concatenate(v) for k, v in parts.items()}
+        for k, a in (("category", self.occ_category), ("cls", self.occ_class), ("state", self.occ_state)):
+            whole[k] = np.concatenate([a[s:e] for s, e in spans])
+        shared, jobs = {}, []
+        for name, path in names.items():
+            array = self.array(path)
+            shared[name] = out = np.empty((f_off[-1], *array.shape[1:]), array.dtype)
+            jobs += [(array, f0, f1, out[off : off + f1 - f0]) for (f0, f1), off in zip(frames, f_off)]
         read_all(jobs)
-        return blocks
+        offsets = np.cumsum([0] + [e - s for s, e in spans]).tolist()
+        return [Block({k: v[o : o + e - s] for k, v in whole.items()}, shared, whole, o)
+                for (s, e), o in zip(spans, offsets)]
 
     def collate(self, parts: Parts) -> Batch:
         def rows(name: str) -> torch.Tensor:
-            return torch.from_numpy(take([(b.rows[name], i) for b, i in parts]))
+            return torch.from_numpy(take(merged(parts, name)))
 
         # Each frame's grids once per batch (a frame has several rows), with each row's index into
         # them: the loader moves the bytes it decoded, not one copy per row; `finish` expands.
-        frames, index, n = [], [], 0
+        # Consecutive parts of blocks read together share their grids: one gather for them.
+        groups: list[tuple[dict[str, np.ndarray], list[np.ndarray]]] = []
         for b, i in parts:
-            local, inverse = np.unique(b.rows["frame_local"][i], return_inverse=True)
-            frames.append((b, local))
+            local = b.rows["frame_local"][i]
+            if groups and groups[-1][0] is b.shared:
+                groups[-1][1].append(local)
+            else:
+                groups.append((b.shared, [local]))
+        frames, index, n = [], [], 0
+        for grids_of, locals_ in groups:
+            local, inverse = np.unique(np.concatenate(locals_), return_inverse=True)
+            frames.append((grids_of, local))
             index.append(inverse + n)
             n += len(local)
 
         def grids(name: str) -> torch.Tensor:
-            return torch.from_numpy(take([(b.shared[name], local) for b, local in frames]))
+            return torch.from_numpy(take([(g[name], local) for g, local in frames]))
 
         batch = {k: rows(k) for k in ("state", "future", "category", "cls", "frame", "row", "agent")}
         batch["grid_index"] = torch.from_numpy(np.concatenate(index).astype(np.int64))
