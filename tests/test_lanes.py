@@ -288,3 +288,87 @@ def test_discretize_lanes_is_the_devkit_discretization_bit_for_bit(nusc_maps):
             assert pts.shape == ref.shape and pts.tobytes() == ref.tobytes()
     assert discretize_lane_array(lanes[0], 0.5).tobytes() == discretize_lanes(lanes[:1], 0.5)[0].tobytes()
     assert discretize_lanes([], 0.5) == [] and discretize_lanes([[]], 0.5)[0].shape == (0, 3)
+
+
+# -- a graph of the part of a map that queries from a region can reach -------------------------
+
+REACH = dict(radius_m=30.0, n_points=N_POINTS, spacing_m=SPACING)
+QUERY = dict(REACH, n_lanes=64)  # rows for every candidate, the far ones too
+
+
+def region_poses(dk: dict[str, np.ndarray], region: tuple, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Poses inside world ``region``: on lanes there, and on its edges and corners (lane headings)."""
+    x0, y0, x1, y1 = region
+    pts = np.concatenate(list(dk.values()))
+    inside = pts[(pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1)]
+    lane = inside[rng.integers(len(inside), size=n)]
+    u = rng.uniform(size=n)
+    edge = np.column_stack([np.where(u < 0.5, x0 + (x1 - x0) * 2 * u, rng.choice([x0, x1], n)),
+                            np.where(u < 0.5, rng.choice([y0, y1], n), y0 + (y1 - y0) * (2 * u - 1))])
+    corners = np.array([[x0, y0], [x0, y1], [x1, y0], [x1, y1]])
+    xy = np.concatenate([lane[:, :2], edge, corners])
+    yaw = np.concatenate([lane[:, 2], rng.choice(pts[:, 2], n + 4) + rng.normal(0, 0.1, n + 4)])
+    return np.column_stack([xy, yaw])
+
+
+def same_answers(part: LaneGraph, whole: LaneGraph, poses: np.ndarray) -> bool:
+    """Whether ``part`` gives ``whole``'s rows (exactly) and points (to 1e-6 m, rad) at every pose."""
+    for p in poses:
+        if part.nearby_segments(p, **QUERY) != whole.nearby_segments(p, **QUERY):
+            return False
+        (a, am), (b, bm) = part.nearby(p, **QUERY), whole.nearby(p, **QUERY)
+        if not (np.array_equal(am, bm) and np.allclose(a, b, rtol=0.0, atol=1e-6)):
+            return False
+    return True
+
+
+def small_regions(devkit_lanes: dict[str, np.ndarray], name: str, n: int = 12) -> list[tuple]:
+    """World boxes (m) of 60 x 40 m around the map's middle and of 10 x 10 m around random lane points."""
+    pts = np.concatenate(list(devkit_lanes[name].values()))
+    c = pts[np.argmin(np.linalg.norm(pts[:, :2] - pts[:, :2].mean(0), axis=1)), :2]
+    out = [(c[0] - 30.0, c[1] - 20.0, c[0] + 30.0, c[1] + 20.0)]
+    for x, y in pts[np.random.default_rng(MAP_NAMES.index(name)).integers(len(pts), size=n), :2]:
+        out.append((x - 5.0, y - 5.0, x + 5.0, y + 5.0))
+    return out
+
+
+def region_cases(nusc_maps, devkit_lanes):
+    """(map name, region, poses inside it) for every map and its `small_regions`."""
+    for name in nusc_maps:
+        rng = np.random.default_rng(MAP_NAMES.index(name))
+        for region in small_regions(devkit_lanes, name):
+            yield name, region, region_poses(devkit_lanes[name], region, 8, rng)
+
+
+def test_region_graph_answers_as_the_whole_map_inside_the_region(nusc_maps, graphs, devkit_lanes):
+    """A graph of the lanes reachable from a region gives the whole map's rows there, edges
+    and corners included, and refuses what it was not built for."""
+    from bivo.data.lanereach import LaneReach
+
+    reach = LaneReach.of_query(**REACH)
+    for name, region, poses in region_cases(nusc_maps, devkit_lanes):
+        part = LaneGraph.from_nusc_map(nusc_maps[name], region=region, reach=reach)
+        assert 0 < len(part) < len(graphs[name]), name  # it does leave lanes out
+        assert same_answers(part, graphs[name], poses), (name, region)
+        assert part.holds(region, reach) and not part.holds(region, reach._replace(radius_m=31.0))
+        with pytest.raises(ValueError, match="outside what this part"):
+            part.nearby((region[2] + 1.0, region[3], 0.0), **REACH)
+        with pytest.raises(ValueError, match="outside what this part"):
+            part.nearby(poses[0], **{**REACH, "n_points": N_POINTS + 1})
+
+
+@pytest.mark.parametrize("short", [{"radius_m": 25.0}, {"length_m": 20.0}])
+def test_region_graph_comparison_catches_a_short_reach(nusc_maps, graphs, devkit_lanes, short):
+    """Built for a shorter reach than it is asked, some answer differs: the comparison above
+    fails where the kept lanes fall short. (The closure from the seeds' far edge keeps lanes
+    well past the rows' ends, so a row length of 40 m for 78 m still passes; and on these maps
+    a row's walk back from a candidate stays among the seeds, so `back_m` is not probed.)"""
+    from bivo.data.lanereach import LaneReach
+
+    full = LaneReach.of_query(**REACH)
+    differs = []
+    for name, region, poses in region_cases(nusc_maps, devkit_lanes):
+        part = LaneGraph.from_nusc_map(nusc_maps[name], region=region, reach=full._replace(**short))
+        part.reach = full  # as if it were built for the full reach
+        differs.append(not same_answers(part, graphs[name], poses))
+    assert any(differs), short

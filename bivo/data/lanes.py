@@ -1,6 +1,7 @@
 """Nearby lane centrelines for the planner: the cache arrays ``frames/lanes`` and ``lanes_mask``.
 
-A :class:`LaneGraph` discretizes every lane and lane connector of a map ONCE from its arcline
+A :class:`LaneGraph` discretizes every lane and lane connector of a map (or only those that
+the queries can touch from a region: ``bivo.data.lanereach``) ONCE from its arcline
 path (the devkit's ``arcline_path_utils.discretize_lane``, computed bit for bit by
 :func:`discretize_lane_array`), keeps the devkit's connectivity
 (``get_outgoing_lane_ids`` / ``get_incoming_lane_ids``) and indexes all points with a
@@ -42,6 +43,8 @@ from nuscenes.map_expansion.arcline_path_utils import compute_segment_sign, pose
 from scipy.spatial import cKDTree
 
 from bivo.data.geometry import to_local, wrap_angle
+from bivo.data.grid import Bounds
+from bivo.data.lanereach import LaneReach, reachable_polylines
 
 #: One row's pieces: (lane index, from s, to s), arc lengths in metres along that lane.
 Segment = tuple[int, float, float]
@@ -177,6 +180,9 @@ class LaneGraph:
                 lanes[tok] = p
         self.tokens: tuple[str, ...] = tuple(sorted(lanes))
         self.resolution_m = float(resolution_m)
+        # Set by `from_nusc_map` for a graph of part of a map: where and how far it answers.
+        self.region: Bounds | None = None
+        self.reach: LaneReach | None = None
         index = {t: i for i, t in enumerate(self.tokens)}
         self._index = index
         pts = [lanes[t] for t in self.tokens]
@@ -214,18 +220,45 @@ class LaneGraph:
         self._pred = tuple(ordered(incoming.get(t, ())) for t in self.tokens)
 
     @classmethod
-    def from_nusc_map(cls, nusc_map: Any, resolution_m: float = 0.5) -> LaneGraph:
-        """Discretize every lane and lane connector of a devkit ``NuScenesMap`` (once per map)."""
+    def from_nusc_map(
+        cls, nusc_map: Any, resolution_m: float = 0.5, region: Bounds | None = None, reach: LaneReach | None = None
+    ) -> LaneGraph:
+        """Discretize the lanes and lane connectors of a devkit ``NuScenesMap`` (once per map).
+
+        ``region`` (world bounds of the ego positions to be queried, m) with ``reach``: only the
+        lanes that :meth:`nearby` can touch there (``bivo.data.lanereach``); its rows inside
+        ``region`` are the whole map's (the points too, but for the key rounding noted in
+        ``_interpolate``), and :meth:`nearby` refuses a pose outside it or a longer reach.
+        Without ``region``: every lane.
+        """
         paths = {}
         for rec in list(nusc_map.lane) + list(nusc_map.lane_connector):
             path = nusc_map.arcline_path_3.get(rec["token"], [])
             if path:
                 paths[rec["token"]] = path
-        polylines = dict(zip(paths, discretize_lanes(list(paths.values()), resolution_m)))
         conn = nusc_map.connectivity
+        if region is None:
+            polylines = dict(zip(paths, discretize_lanes(list(paths.values()), resolution_m)))
+        else:
+            if reach is None:
+                raise ValueError("a region-limited LaneGraph needs the reach of its queries")
+            polylines = reachable_polylines(paths, conn, region, reach,
+                                            lambda p: discretize_lanes(p, resolution_m))
         outgoing = {t: conn[t]["outgoing"] for t in polylines if t in conn}
         incoming = {t: conn[t]["incoming"] for t in polylines if t in conn}
-        return cls(polylines, outgoing, incoming, resolution_m)
+        graph = cls(polylines, outgoing, incoming, resolution_m)
+        if region is not None:
+            graph.region, graph.reach = tuple(float(v) for v in region), reach
+        return graph
+
+    def holds(self, region: Bounds | None, reach: LaneReach) -> bool:
+        """Whether :meth:`nearby` with ``reach`` answers as the whole map's graph for positions in ``region`` (m)."""
+        if self.region is None or self.reach is None:
+            return True
+        if region is None:
+            return False
+        (x0, y0, x1, y1), (a0, b0, a1, b1) = self.region, region
+        return self.reach.covers(reach) and x0 <= a0 and y0 <= b0 and a1 <= x1 and b1 <= y1
 
     def __len__(self) -> int:
         return len(self.tokens)
@@ -252,7 +285,8 @@ class LaneGraph:
         empty = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
         if self._tree is None:
             return empty
-        idx = np.asarray(self._tree.query_ball_point((x, y), radius_m + self._pad), dtype=np.int64)
+        # Sorted: ties in distance then go by point index, whatever points the tree holds.
+        idx = np.sort(np.asarray(self._tree.query_ball_point((x, y), radius_m + self._pad), dtype=np.int64))
         if len(idx) == 0:
             return empty
         pts, s, lane_of = self._points, self._s, self._lane_of
@@ -352,7 +386,7 @@ class LaneGraph:
         back_m: float = 10.0,
     ) -> list[LaneRow]:
         """The rows of :meth:`nearby` as lane pieces, in order (same arguments)."""
-        pose = self._check(pose_xyyaw_world, n_points, spacing_m)
+        pose = self._check(pose_xyyaw_world, radius_m, n_points, spacing_m, back_m)
         rows = self._rows(pose, radius_m, n_lanes, (n_points - 1) * spacing_m, back_m)
         return [LaneRow(tuple((self.tokens[ln], a, b) for ln, a, b in row), anchor, d)
                 for row, anchor, d in rows]
@@ -370,7 +404,7 @@ class LaneGraph:
 
         ``pose_xyyaw_world`` = world x, y (m), yaw (rad); see the module docstring for the rows.
         """
-        pose = self._check(pose_xyyaw_world, n_points, spacing_m)
+        pose = self._check(pose_xyyaw_world, radius_m, n_points, spacing_m, back_m)
         rows = self._rows(pose, radius_m, n_lanes, (n_points - 1) * spacing_m, back_m)
         out = np.zeros((n_lanes, n_points, 3), np.float32)
         mask = np.zeros((n_lanes, n_points), bool)
@@ -409,6 +443,9 @@ class LaneGraph:
 
     def _interpolate(self, lane: NDArray[np.int64], q: NDArray[np.float64]) -> NDArray[np.float64]:
         """World (x, y, yaw) [n, 3] at arc lengths ``q`` (m) along lanes ``lane``."""
+        # The key rounds lane base + s, so where q lies within the key's last bit (~1e-11 m on a
+        # real-scale map) below a point, that point is taken: the same rows in a graph of part of
+        # the map (another base) may differ there in the last bits. Kept: it is what the caches hold.
         m = np.searchsorted(self._key, self._base[lane] + q, side="right")
         m = np.clip(m, self._start[lane] + 1, self._start[lane + 1] - 1)
         i0 = m - 1
@@ -416,11 +453,16 @@ class LaneGraph:
         t = np.clip((q - self._s[i0]) / ds, 0.0, 1.0)[:, None]
         return self._points[i0] + t * (self._points[m] - self._points[i0])
 
-    @staticmethod
-    def _check(pose: ArrayLike, n_points: int, spacing_m: float) -> NDArray[np.float64]:
+    def _check(self, pose: ArrayLike, radius_m: float, n_points: int, spacing_m: float,
+               back_m: float) -> NDArray[np.float64]:
+        """The pose as float64 (3,); raises on bad arguments or, for part of a map, a pose it does not hold."""
         p = np.asarray(pose, dtype=np.float64).reshape(-1)
         if p.shape != (3,) or not np.isfinite(p).all():
             raise ValueError(f"pose must be a finite (x, y, yaw), got {pose!r}")
         if n_points < 1 or not spacing_m > 0:
             raise ValueError(f"need n_points >= 1 and spacing_m > 0, got {n_points}, {spacing_m}")
+        if self.region is not None and not self.holds((p[0], p[1], p[0], p[1]),
+                                                      LaneReach.of_query(radius_m, n_points, spacing_m, back_m)):
+            raise ValueError(f"pose {p[:2].tolist()} or reach outside what this part of the map was built for "
+                             f"(region {self.region}, {self.reach})")
         return p
