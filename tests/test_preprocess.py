@@ -302,16 +302,25 @@ def test_one_pedestrian_footprint_rule_in_ego_truth_and_driver_targets(synth_roo
 
 
 def test_maps_hold_what_the_scenes_read_and_no_more(context, nusc_maps, monkeypatch):
-    """Each map is rasterized over its scenes' `map_region`; a scene outside the part held is refused."""
+    """Each map is rasterized over its scenes' `map_region`, its lane graph built for their ego
+    positions; a scene outside the part held is refused."""
+    from bivo.data.lanes import LaneGraph
     from bivo.data.raster import MapRaster, crop_bounds
 
     cfg = PreprocessConfig()
     job = context[0]
-    ctx = P._MAPS[P._map_key(job.map_name, cfg)]
+    key = P._map_key(job.map_name, cfg)
+    ctx = P._MAPS[key]
     assert ctx.holds(P.map_region([j for j in context if j.map_name == job.map_name], cfg))
+    assert ctx.lanes.region is not None and ctx.lanes.reach == P.lane_reach(cfg)
     part = MapRaster.from_nusc_map(nusc_maps[job.map_name], region=crop_bounds(job.ego_pose[:1], cfg.ego_grid))
-    monkeypatch.setitem(P._MAPS, P._map_key(job.map_name, cfg), P.MapContext(part, ctx.lanes, part))
+    monkeypatch.setitem(P._MAPS, key, P.MapContext(part, ctx.lanes, part, ctx.reach))
     with pytest.raises(BivoError, match="outside the part rasterized"):
+        P.process_scene(job)
+    x, y = job.ego_pose[0, :2]
+    lanes = LaneGraph.from_nusc_map(nusc_maps[job.map_name], region=(x, y, x, y), reach=ctx.reach)
+    monkeypatch.setitem(P._MAPS, key, P.MapContext(ctx.raster, lanes, ctx.lane_layer, ctx.reach))
+    with pytest.raises(BivoError, match="or its lanes built"):
         P.process_scene(job)
 
 

@@ -21,7 +21,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -30,6 +30,7 @@ from bivo.data.config import AGENT_PREFIXES, PreprocessConfig
 from bivo.data.drivers import driver_samples, parked_instances
 from bivo.data.geometry import box_cells
 from bivo.data.grid import Bounds, points_bounds, union_bounds
+from bivo.data.lanereach import LaneReach
 from bivo.data.nusc import SceneInput, load_map, load_nuscenes, no_gc, scene_input, select_scenes, source_attrs
 from bivo.data.occlusion import OCCLUDED, line_of_sight
 from bivo.data.paths import check_parent_writable
@@ -43,20 +44,33 @@ if TYPE_CHECKING:
 STATE_FIELDS = ["x", "y", "yaw", "vx", "vy", "ax", "ay"]
 
 
+class MapRegion(NamedTuple):
+    """World bounds (m) of what scenes read of their map (None: nothing, or the whole map).
+
+    `rasters`: every point the rasters are read at; `lanes`: the ego positions the lane
+    graph is queried at (`LaneGraph.nearby`, which reads `lane_reach` further).
+    """
+
+    rasters: Bounds | None
+    lanes: Bounds | None
+
+
 @dataclass
 class MapContext:
     """What a scene needs from its map: the road raster, the lane graph, the lane test raster.
 
-    The rasters hold the part of the map that `map_region` gives for the scenes prepared.
+    Each holds the part of the map that `map_region` gives for the scenes prepared.
     """
 
     raster: MapRaster
     lanes: LaneGraph
     lane_layer: MapRaster  # holds the `lane` layer (the road raster itself when it has it)
+    reach: LaneReach  # of the config's lane queries
 
-    def holds(self, region: Bounds | None) -> bool:
-        """Whether both rasters read as the whole map does within world `region` (m)."""
-        return self.raster.holds(region) and self.lane_layer.holds(region)
+    def holds(self, region: MapRegion) -> bool:
+        """Whether the rasters and the lane graph read as the whole map's within `region`."""
+        return (self.raster.holds(region.rasters) and self.lane_layer.holds(region.rasters)
+                and self.lanes.holds(region.lanes, self.reach))
 
 
 # Per-map context, set in the parent before the pool forks (copy-on-write).
@@ -98,8 +112,8 @@ def process_scene(job: SceneInput, timings: StageTimes | None = None) -> dict[st
     assert cfg is not None, "preprocess context not initialised"
     ctx = _MAPS[_map_key(job.map_name, cfg)]
     if not ctx.holds(map_region([job], cfg)):
-        raise BivoError(f"scene {job.name} reads map {job.map_name} outside the part rasterized for the "
-                        "prepared scenes; prepare() it with them")
+        raise BivoError(f"scene {job.name} reads map {job.map_name} outside the part rasterized (or its lanes "
+                        "built) for the prepared scenes; prepare() it with them")
     tm = timings or StageTimes()
     t0 = time.perf_counter()
     K, I = job.n_frames, len(job.instance_tokens)
@@ -195,23 +209,31 @@ def _states(job: SceneInput, cfg: PreprocessConfig, states_w: np.ndarray, presen
 
 
 def _map_key(name: str, cfg: PreprocessConfig) -> tuple:
-    return name, tuple(cfg.road_layers), float(cfg.map_resolution_m)
+    return name, tuple(cfg.road_layers), float(cfg.map_resolution_m), lane_reach(cfg)
 
 
-def map_region(jobs: list[SceneInput], cfg: PreprocessConfig) -> Bounds | None:
-    """World bounds (m) of every point the scenes read their map's rasters at.
+def lane_reach(cfg: PreprocessConfig) -> LaneReach:
+    """How far the config's lane query (`frames/lanes`) reads the lane graph from an ego position."""
+    return LaneReach.of_query(cfg.lanes_radius_m, cfg.lane_points, cfg.lane_spacing_m)
 
-    The road crops (the ego grid's cell centres at every keyframe's ego pose) and the parked
-    test's lane lookups (every annotated agent centre); the lane graph is not a raster.
+
+def map_region(jobs: list[SceneInput], cfg: PreprocessConfig) -> MapRegion:
+    """What the scenes read of their map (world bounds, m).
+
+    Rasters: the road crops (the ego grid's cell centres at every keyframe's ego pose) and the
+    parked test's lane lookups (every annotated agent centre). Lanes: every keyframe's ego
+    position (`LaneGraph.nearby`; the agents do not query the graph).
     """
     from bivo.data.raster import crop_bounds
 
-    return union_bounds(*(b for j in jobs for b in (crop_bounds(j.ego_pose, cfg.ego_grid),
-                                                     points_bounds(j.ann_pose[:, :2]))))
+    rasters = union_bounds(*(b for j in jobs for b in (crop_bounds(j.ego_pose, cfg.ego_grid),
+                                                        points_bounds(j.ann_pose[:, :2]))))
+    return MapRegion(rasters, union_bounds(*(points_bounds(j.ego_pose[:, :2]) for j in jobs)))
 
 
-def map_context(nusc_map: Any, cfg: PreprocessConfig, region: Bounds | None, timings: dict | None = None) -> MapContext:
-    """The rasters of a devkit `NuScenesMap` (the pixels of world `region`, m) and its lane graph.
+def map_context(nusc_map: Any, cfg: PreprocessConfig, region: MapRegion | None,
+                timings: dict | None = None) -> MapContext:
+    """The rasters and the lane graph of a devkit `NuScenesMap` for what `region` reads (None: the whole map).
 
     `timings`: adds the seconds of the rasters (`raster_s`) and of the lane graph (`lanes_s`).
     """
@@ -219,16 +241,18 @@ def map_context(nusc_map: Any, cfg: PreprocessConfig, region: Bounds | None, tim
     from bivo.data.raster import MapRaster
 
     t0 = time.perf_counter()
+    region = region or MapRegion(None, None)
     raster = MapRaster.from_nusc_map(nusc_map, layers=tuple(cfg.road_layers), resolution_m=cfg.map_resolution_m,
-                                     region=region)
+                                     region=region.rasters)
     lane_layer = raster if "lane" in raster.layers else MapRaster.from_nusc_map(
-        nusc_map, layers=("lane",), resolution_m=cfg.map_resolution_m, region=region)
+        nusc_map, layers=("lane",), resolution_m=cfg.map_resolution_m, region=region.rasters)
     t1 = time.perf_counter()
-    lanes = LaneGraph.from_nusc_map(nusc_map)
+    reach = lane_reach(cfg)
+    lanes = LaneGraph.from_nusc_map(nusc_map, region=region.lanes, reach=reach)
     if timings is not None:
         timings["raster_s"] = timings.get("raster_s", 0.0) + t1 - t0
         timings["lanes_s"] = timings.get("lanes_s", 0.0) + time.perf_counter() - t1
-    return MapContext(raster, lanes, lane_layer)
+    return MapContext(raster, lanes, lane_layer, reach)
 
 
 def load_scenes(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: str | None = None,
