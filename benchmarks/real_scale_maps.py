@@ -9,8 +9,8 @@ Makes two synthetic datasets with the same scenes and seed, `bivo synth --map-sc
 scenes and seed skips the synthesis), then, `--repeat` times, the two scales alternating:
 
 - in a fresh process per scale: the map build `bivo preprocess` does for every map its scenes
-  use (the devkit's `NuScenesMap` load, `MapRaster` over the scenes' `map_region`, `LaneGraph`:
-  `preprocess.map_context`), timed; its memory, from a
+  use (the devkit's `NuScenesMap` load, `MapRaster` over the scenes' `map_region`, `LaneGraph`
+  of the lanes their ego positions reach: `preprocess.map_context`), timed; its memory, from a
   second build under tracemalloc (the peak, and what stays: the raster and the lane graph that
   the forked workers share); and per frame, over every keyframe: the lane lookup
   (`LaneGraph.nearby` with the preprocess config's radius, rows and points), the road crop
@@ -65,7 +65,8 @@ def measure(root: Path) -> dict:
 
     cfg = PreprocessConfig()
     names = used_maps(root)
-    out: dict = {"maps": names, "load_s": 0.0, "raster_s": 0.0, "lanes_s": 0.0, "lanes": 0, "lane_points": 0,
+    out: dict = {"maps": names, "load_s": 0.0, "raster_s": 0.0, "lanes_s": 0.0, "lanes": 0, "map_lanes": 0,
+                 "lane_points": 0,
                  "raster_mib": 0.0, "canvas_mib": 0.0, "json_mb": 0.0}
     jobs = P.load_scenes(root, VERSION, cfg)  # the scenes first: the rasters cover what they read
 
@@ -80,6 +81,7 @@ def measure(root: Path) -> dict:
             out["raster_s"] += tm["raster_s"]
             out["lanes_s"] += tm["lanes_s"]
             out["lanes"] += len(ctx.lanes)
+            out["map_lanes"] += len(m.lane) + len(m.lane_connector)
             out["lane_points"] += len(ctx.lanes._points)
             out["raster_mib"] += ctx.raster.nbytes / 2**20
             out["canvas_mib"] += math.prod(ctx.raster.map_canvas.shape) / 2**20
@@ -198,8 +200,9 @@ def main() -> None:
 
         rows = [  # (label, key, unit, how, per frame)
             ("map expansion JSON", "json_mb", "MB", "last", False),
-            ("lanes + connectors", "lanes", "", "last", False),
-            ("lane points (0.5 m)", "lane_points", "", "last", False),
+            ("lanes + connectors in the maps", "map_lanes", "", "last", False),
+            ("lanes + connectors in the graphs", "lanes", "", "last", False),
+            ("lane points in the graphs (0.5 m)", "lane_points", "", "last", False),
             ("road raster (the scenes' part)", "raster_mib", "MiB", "last", False),
             ("road raster if whole (map canvas)", "canvas_mib", "MiB", "last", False),
             ("map build: devkit NuScenesMap", "load_s", "s", "best", False),

@@ -2,7 +2,7 @@
 
 The parent process loads the devkit once, copies each selected scene into a small
 `SceneInput`, rasterizes every map once (only the part its scenes read: `map_region`) and
-builds its lane graph, then hands the scenes to
+builds its lane graph (of the lanes their ego positions reach), then hands the scenes to
 `bivo.data.cache.build_cache`, which runs `process_scene` in a forked process pool, stages
 finished scenes, resumes interrupted runs and assembles the store atomically.
 
