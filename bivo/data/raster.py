@@ -130,14 +130,6 @@ def _polygons_of(geom: BaseGeometry) -> Iterable[Polygon]:
     return (g for g in getattr(geom, "geoms", ()) if isinstance(g, Polygon) and not g.is_empty)
 
 
-def _fill(packed: NDArray[np.uint8], geom: BaseGeometry, canvas: GridSpec, bit: int) -> None:
-    """Set ``bit`` of the pixels of ``packed`` whose centre lies inside polygon(s) ``geom`` (world).
-
-    One geometry; see :func:`_fill_many`.
-    """
-    _fill_many(packed, [geom], canvas, bit)
-
-
 def _fill_many(packed: NDArray[np.uint8], geoms: Iterable[BaseGeometry], canvas: GridSpec, bit: int,
                offset: tuple[int, int] = (0, 0)) -> None:
     """Set ``bit`` of the pixels of ``packed`` whose centre lies inside any polygon of ``geoms`` (world).
