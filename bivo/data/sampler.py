@@ -70,7 +70,8 @@ class ChunkBlockSampler(DistributedSampler):
         self.shuffle, self.seed, self.window = shuffle, int(seed), int(window)
         self.batch_size, self.num_workers = batch_size, int(num_workers)
         self.epoch, self.drop_last, self.dataset = 0, True, None
-        self.num_samples = self._rank_span()[1] - self._rank_span()[0]
+        a, b = self._rank_span()
+        self.num_samples = b - a
         self.total_size = self.num_samples * self.num_replicas
 
     def _rank_span(self) -> tuple[int, int]:
