@@ -25,8 +25,10 @@ readme-figures: $(STAMP)
 	$(BIN)/bivo demo --out $(DEMO_OUT)
 	$(BIN)/python scripts/update_readme.py --demo $(DEMO_OUT)
 
+# The test files run on one pytest-xdist worker per core (a file's tests stay together, so its
+# module fixtures are built once); `$(BIN)/python -m pytest` alone runs them in one process.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

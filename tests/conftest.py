@@ -2,9 +2,22 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from bivo.synth.dataset import SynthConfig, synthesize
+
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    # `make test` runs the files on pytest-xdist workers: each gets its share of the cores as
+    # threads, and so do the interpreters its tests start (through the environment), so that a
+    # test comparing a subprocess's floats with its own sees one thread count on both sides.
+    _cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    _threads = str(max(1, _cores // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = _threads
+    import torch
+
+    torch.set_num_threads(int(_threads))
 
 
 @pytest.fixture(scope="session")
