@@ -277,21 +277,44 @@ def load_scenes(dataroot: str | Path, version: str, cfg: PreprocessConfig, split
 
 
 def build_maps(dataroot: str | Path, jobs: list[SceneInput], cfg: PreprocessConfig,
-               timings: dict | None = None) -> None:
+               timings: dict | None = None, workers: int = 1) -> None:
     """Sets the module's context for `process_scene`: the config and a `MapContext` per map.
 
     A map already built for the config is kept when it holds the scenes' `map_region`
-    (`map_build_s` in `timings`: the seconds of this call).
+    (`map_build_s` in `timings`: the seconds of this call). With `workers` > 1 the maps are
+    built in that many forked processes at once (each loads its map's devkit JSON itself).
     """
     global _CFG, _CATEGORIES
     t0 = time.perf_counter()
     _CFG = cfg
     _CATEGORIES = category_names()
+    todo = []
     for name in sorted({j.map_name for j in jobs}):
         key = _map_key(name, cfg)
         region = map_region([j for j in jobs if j.map_name == name], cfg)
         if key not in _MAPS or not _MAPS[key].holds(region):
-            _MAPS[key] = map_context(load_map(dataroot, name), cfg, region)
+            todo.append((key, (str(dataroot), name, cfg, region)))
+    if workers > 1 and len(todo) > 1:
+        import multiprocessing as mp
+
+        # Imported here once, so that the forked builders inherit the devkit's map API and
+        # ours instead of each importing them; the frozen heap keeps their collector off the
+        # parent's pages.
+        import nuscenes.map_expansion.map_api  # noqa: F401
+
+        import bivo.data.lanes  # noqa: F401
+        import bivo.data.raster  # noqa: F401
+
+        gc.freeze()
+        try:
+            with mp.get_context("fork").Pool(min(workers, len(todo))) as pool:
+                built = pool.map(_build_map, [args for _, args in todo], chunksize=1)
+        finally:
+            gc.unfreeze()
+    else:
+        built = [_build_map(args) for _, args in todo]
+    for (key, _), ctx in zip(todo, built):
+        _MAPS[key] = ctx
     # The devkit's NuScenesMap is a reference cycle (its explorer points back at it): free it
     # now, not in the forked workers (a real-scale map holds a few hundred MB of records).
     gc.collect()
@@ -299,16 +322,23 @@ def build_maps(dataroot: str | Path, jobs: list[SceneInput], cfg: PreprocessConf
         timings["map_build_s"] = time.perf_counter() - t0
 
 
+def _build_map(args: tuple[str, str, PreprocessConfig, MapRegion]) -> MapContext:
+    """`map_context` of one map, loaded from the dataroot (what `build_maps` runs per map)."""
+    dataroot, name, cfg, region = args
+    return map_context(load_map(dataroot, name), cfg, region)
+
+
 def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: str | None = None,
             scenes_file: str | Path | None = None, timings: dict | None = None,
-            announce: bool = False) -> tuple[list[SceneInput], dict]:
+            announce: bool = False, workers: int = 1) -> tuple[list[SceneInput], dict]:
     """Loads the devkit, selects scenes and builds the per-map context. Returns (jobs, attrs).
 
-    `announce`: a line on stderr before the devkit load (the slow part without a bar).
+    `announce`: a line on stderr before the devkit load (the slow part without a bar);
+    `workers`: processes that build the maps at once.
     """
     jobs = load_scenes(dataroot, version, cfg, split=split, scenes_file=scenes_file, timings=timings,
                        announce=announce)
-    build_maps(dataroot, jobs, cfg, timings=timings)
+    build_maps(dataroot, jobs, cfg, timings=timings, workers=workers)
     attrs = {
         "source": source_attrs(dataroot, version),
         "ego_grid": cfg.ego_grid.to_attrs(), "driver_grid": cfg.driver_grid.to_attrs(),
@@ -340,7 +370,8 @@ def preprocess(dataroot: str | Path, version: str, out: str | Path, cfg: Preproc
 
     cfg = cfg or PreprocessConfig()
     _precheck(Path(out), overwrite)
-    jobs, attrs = prepare(dataroot, version, cfg, split=split, scenes_file=scenes_file, announce=progress)
+    jobs, attrs = prepare(dataroot, version, cfg, split=split, scenes_file=scenes_file, announce=progress,
+                          workers=workers)
     return build_cache(out, jobs, process_scene, attrs=attrs, config=cfg.to_dict(), workers=workers,
                        overwrite=overwrite, progress=progress, start_method="fork")
 
