@@ -209,6 +209,9 @@ def test_statistics_of_the_test_bed(stats):
     assert stats["standing_driver_share"] < 0.64  # samples 0.51..0.63; 64 % before issue 13
     assert 1.0 < stats["hidden_per_keyframe"] < 6.5  # samples 4.3..6.3; 8.6 before: unseen agents are not annotated
     assert stats["braking_samples"] > 200 and stats["cruising_samples"] > 200
+    # Every unwitnessed hazard has exactly one reason (`statistics.UNWITNESSED`).
+    why = stats["unwitnessed_hazards"]
+    assert sum(why.values()) == stats["hazards"] - stats["hazards_witnessed"], why
 
 
 def _visible(scene, k):

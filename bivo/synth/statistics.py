@@ -16,7 +16,7 @@ in docs/synthetic-data.md, "Statistics"):
   the ego has not yet reached (vehicles already in the ego's lane and heading its way are its
   queue, not hazards); it is
   *witnessed* when, at a keyframe where it is a hidden hazard, a braking driver sample holds
-  it in its driver grid;
+  it in its driver grid (`UNWITNESSED` names why the others are not);
 - *moving*: not parked: faster than `moving_mps`, or at least 1 m away from where it is now at
   some keyframe of the 2 s before or the 5 s after (a car waiting in a queue moves);
 - *lift*: P(moving hidden agent in the driver grid | braking) / P(... | cruising).
@@ -36,6 +36,11 @@ from bivo.data.grid import driver_grid, ego_grid
 from bivo.data.nusc import load_nuscenes, scene_input
 from bivo.data.occlusion import line_of_sight
 from bivo.data.states import dense_tracks, world_states
+
+#: Why a hazard has no witness, over the keyframes where it is a hidden hazard: no driver
+#: sample holds it in its grid; only standing ones do (parked or queued: slower than
+#: `moving_mps`); or moving ones do, but none of them brakes.
+UNWITNESSED = ("no driver holds it", "held only by standing drivers", "held by moving drivers, none braking")
 
 
 @dataclass(frozen=True)
@@ -176,7 +181,7 @@ def scene_statistics(tr: _Tracks, cfg: StatsConfig = StatsConfig()) -> dict[str,
     K = len(tr.t)
     is_drv_cat = np.array([c in DRIVER_CATEGORIES for c in tr.category], bool)
     out = {"hidden": [], "hidden_moving": [], "hazard_frames": 0, "hazard_frames_witnessed": 0,
-           "hazards": set(), "witnessed": set(), "hazard_category": {},
+           "hazards": set(), "witnessed": set(), "held": set(), "held_moving": set(), "hazard_category": {},
            "brake": [], "cruise": [], "standing": [], "drivers": 0}
     P = cfg.past_steps
     for k in range(K):
@@ -231,6 +236,11 @@ def scene_statistics(tr: _Tracks, cfg: StatsConfig = StatsConfig()) -> dict[str,
             if len(drv) and (holds[:, a] & braking[drv]).any():
                 out["hazard_frames_witnessed"] += 1
                 out["witnessed"].add(i)
+            holders = drv[holds[:, a]] if len(drv) else drv
+            if len(holders):
+                out["held"].add(i)
+                if (tr.speed[rows[holders], k] >= cfg.moving_mps).any():
+                    out["held_moving"].add(i)
     return out
 
 
@@ -239,7 +249,11 @@ def summarize(per_scene: list[dict], annotations: int, keyframes: int, cfg: Stat
     agg = {"hidden": [], "hidden_moving": [], "brake": [], "cruise": [], "standing": []}
     hz = wit = hzf = wf = drivers = 0
     by_kind: dict[str, list[int]] = {}
+    why = dict.fromkeys(UNWITNESSED, 0)
     for s in per_scene:
+        for i in s["hazards"] - s["witnessed"]:
+            why[UNWITNESSED[0] if i not in s["held"] else UNWITNESSED[1] if i not in s["held_moving"]
+                else UNWITNESSED[2]] += 1
         for key in agg:
             agg[key].extend(s[key])
         hz += len(s["hazards"])
@@ -266,6 +280,7 @@ def summarize(per_scene: list[dict], annotations: int, keyframes: int, cfg: Stat
         "hazard_frames": hzf,
         "hazard_frame_witnessed_share": wf / hzf if hzf else float("nan"),
         "hazards_by_kind": {k: {"hazards": v[0], "witnessed": v[1]} for k, v in sorted(by_kind.items())},
+        "unwitnessed_hazards": why,
         "driver_samples": drivers,
         "standing_driver_share": float(np.mean(agg["standing"])) if agg["standing"] else float("nan"),
         "braking_samples": len(agg["brake"]),
