@@ -64,6 +64,7 @@ def main() -> None:
 def replay_statistics(cache_path: Path, gap: bool = True) -> dict:
     """Critical share (all scenes, per split) and the gap by class in critical scenes."""
     import torch
+    from scipy.stats import binomtest
 
     from bivo.data.cache import open_cache
     from bivo.data.splits import split_scene_rows
@@ -86,7 +87,10 @@ def replay_statistics(cache_path: Path, gap: bool = True) -> dict:
         rows = np.asarray(rows)
         n_crit = int(np.isin(rows, crit).sum())
         out["critical"][name] = {"scenes": int(len(rows)), "critical_scenes": n_crit,
-                                 "critical_share": n_crit / len(rows) if len(rows) else float("nan")}
+                                 "critical_share": n_crit / len(rows) if len(rows) else float("nan"),
+                                 # scenes are independent draws: a binomial interval over them
+                                 "interval_95": list(binomtest(n_crit, len(rows)).proportion_ci(method="wilson"))
+                                 if len(rows) else [float("nan"), float("nan")]}
     out["replay_s"] = time.perf_counter() - t0
     if not gap:
         return out

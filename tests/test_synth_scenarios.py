@@ -46,10 +46,15 @@ def hazard_scenes():
 
 
 @pytest.fixture(scope="module")
-def stats(tmp_path_factory):
+def stats_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth-stats") / "ds"
     synthesize(root, SynthConfig(scenes=N_STATS, seed=0), workers=2, progress=False)
-    return dataset_statistics(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def stats(stats_root):
+    return dataset_statistics(stats_root)
 
 
 def _frame_los(scene, k):
@@ -212,6 +217,26 @@ def test_statistics_of_the_test_bed(stats):
     # Every unwitnessed hazard has exactly one reason (`statistics.UNWITNESSED`).
     why = stats["unwitnessed_hazards"]
     assert sum(why.values()) == stats["hazards"] - stats["hazards_witnessed"], why
+
+
+def test_scene_bootstrap_equals_summaries_of_resampled_scenes(stats_root, stats):
+    """The vectorized bootstrap against `summarize` of each resampled scene list (same draws)."""
+    from bivo.synth.statistics import BOOTSTRAPPED, StatsConfig, scene_bootstrap, scene_table, summarize
+
+    per_scene, ann, kf = scene_table(stats_root)
+    draws = 40
+    got = scene_bootstrap(per_scene, ann, kf, draws=draws, level=0.8, seed=3)
+    idx = np.random.default_rng(3).integers(0, len(per_scene), (draws, len(per_scene)))
+    summaries = [summarize([per_scene[i] for i in row], sum(ann[i] for i in row), sum(kf[i] for i in row),
+                           StatsConfig()) for row in idx]
+    for key in BOOTSTRAPPED:
+        v = np.array([s[key] for s in summaries], float)
+        want = np.quantile(v[np.isfinite(v)], [0.1, 0.9])
+        np.testing.assert_allclose(got[key], want, rtol=1e-12, err_msg=key)
+    # The full statistics carry 95 % intervals that hold their own point estimates.
+    for key in BOOTSTRAPPED:
+        lo, hi = stats["intervals"][key]
+        assert lo <= stats[key] <= hi, (key, lo, stats[key], hi)
 
 
 def _visible(scene, k):

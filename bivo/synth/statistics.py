@@ -292,12 +292,69 @@ def summarize(per_scene: list[dict], annotations: int, keyframes: int, cfg: Stat
     }
 
 
-def dataset_statistics(dataroot, version: str = "v1.0-trainval", cfg: StatsConfig = StatsConfig(),
-                       scenes: int | None = None) -> dict:
-    """Item-5 statistics of a synthetic (or real) nuScenes dataset; see the module docstring."""
+#: The statistics `scene_bootstrap` gives intervals for, each a ratio of two per-scene sums.
+BOOTSTRAPPED = ("hazard_witnessed_share", "lift", "p_moving_hidden_braking", "p_moving_hidden_cruising",
+                "standing_driver_share", "hidden_per_keyframe", "annotations_per_keyframe")
+
+
+def _scene_sums(s: dict, annotations: int, keyframes: int) -> list[float]:
+    """One scene's numerators and denominators of `BOOTSTRAPPED` (see `scene_bootstrap`)."""
+    return [len(s["witnessed"]), len(s["hazards"]), sum(s["brake"]), len(s["brake"]), sum(s["cruise"]),
+            len(s["cruise"]), sum(s["standing"]), len(s["standing"]), sum(s["hidden"]), len(s["hidden"]),
+            annotations, keyframes]
+
+
+def scene_bootstrap(per_scene: list[dict], annotations: list[int], keyframes: list[int], draws: int = 1000,
+                    level: float = 0.95, seed: int = 0) -> dict[str, list[float]]:
+    """Percentile intervals of `BOOTSTRAPPED` over `draws` samples of the scenes drawn with
+    replacement (the scene is the unit: its hazards and driver samples are not independent).
+
+    `annotations`, `keyframes`: per scene. Draws with no hazard (or no braking or cruising
+    sample) have no value and are left out of that statistic's quantiles. Fixed `seed`: the
+    same scenes give the same intervals.
+    """
+    sums = np.array([_scene_sums(s, a, k) for s, a, k in zip(per_scene, annotations, keyframes, strict=True)], float)
+    idx = np.random.default_rng(seed).integers(0, len(per_scene), (draws, len(per_scene)))
+    t = sums[idx].sum(1)  # [draws, 12]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = t[:, 0::2] / t[:, 1::2]  # witnessed, braking, cruising, standing, hidden, annotations
+        values = {"hazard_witnessed_share": ratio[:, 0], "lift": ratio[:, 1] / ratio[:, 2],
+                  "p_moving_hidden_braking": ratio[:, 1], "p_moving_hidden_cruising": ratio[:, 2],
+                  "standing_driver_share": ratio[:, 3], "hidden_per_keyframe": ratio[:, 4],
+                  "annotations_per_keyframe": ratio[:, 5]}
+    q = [(1 - level) / 2, (1 + level) / 2]
+    out = {}
+    for key in BOOTSTRAPPED:
+        v = values[key][np.isfinite(values[key])]
+        out[key] = np.quantile(v, q).tolist() if len(v) else [float("nan"), float("nan")]
+    return out
+
+
+def scene_table(dataroot, version: str = "v1.0-trainval", cfg: StatsConfig = StatsConfig(),
+                scenes: int | None = None) -> tuple[list[dict], list[int], list[int]]:
+    """Per scene of the dataset (the first `scenes`): `scene_statistics`, annotations and keyframes."""
     nusc = load_nuscenes(dataroot, version)
     recs = list(nusc.scene)[:scenes]
     per_scene = [scene_statistics(_tracks(nusc, sc), cfg) for sc in recs]
-    tokens = {r["token"] for r in recs}
-    samples = [s for s in nusc.sample if s["scene_token"] in tokens]
-    return summarize(per_scene, sum(len(s["anns"]) for s in samples), len(samples), cfg)
+    counts: dict[str, list[int]] = {r["token"]: [0, 0] for r in recs}
+    for smp in nusc.sample:
+        c = counts.get(smp["scene_token"])
+        if c is not None:
+            c[0] += len(smp["anns"])
+            c[1] += 1
+    annotations = [counts[r["token"]][0] for r in recs]
+    keyframes = [counts[r["token"]][1] for r in recs]
+    return per_scene, annotations, keyframes
+
+
+def dataset_statistics(dataroot, version: str = "v1.0-trainval", cfg: StatsConfig = StatsConfig(),
+                       scenes: int | None = None, draws: int = 1000) -> dict:
+    """Item-5 statistics of a synthetic (or real) nuScenes dataset; see the module docstring.
+
+    `intervals`: 95 % scene-bootstrap intervals of `BOOTSTRAPPED` (`draws` samples; 0: none).
+    """
+    per_scene, annotations, keyframes = scene_table(dataroot, version, cfg, scenes)
+    out = summarize(per_scene, sum(annotations), sum(keyframes), cfg)
+    if draws:
+        out["intervals"] = scene_bootstrap(per_scene, annotations, keyframes, draws=draws)
+    return out
