@@ -299,7 +299,7 @@ def build_maps(dataroot: str | Path, jobs: list[SceneInput], cfg: PreprocessConf
 
         # Imported here once, so that the forked builders inherit the devkit's map API and
         # ours instead of each importing them; the frozen heap keeps their collector off the
-        # parent's pages.
+        # parent's objects (docs/preprocessing.md: together about 1.4 s on the small maps).
         import nuscenes.map_expansion.map_api  # noqa: F401
 
         import bivo.data.lanes  # noqa: F401
