@@ -13,14 +13,14 @@ import pytest
 import torch
 import zarr
 
-from bivo.data.block_rows import ArraySource, BlockRows, keep_batch
+from bivo.data.block_rows import ArraySource, BlockRows, keep_batch, read_all
 from bivo.data.datamodules import (
     DriverSensorDataModule,
     GeneratorDataModule,
     split_scenes,
     vehicle_categories,
 )
-from bivo.data.sampler import ChunkBlockSampler
+from bivo.data.sampler import ChunkBlockSampler, _sort_batches
 from bivo.errors import BivoError
 
 # Small blocks, so that the 6-scene cache has several blocks and shuffle windows.
@@ -460,3 +460,36 @@ def test_a_workers_batch_arrives_as_the_same_batch(monkeypatch, pipe_bytes):
     for k in batch:
         assert got[k].dtype == batch[k].dtype
         torch.testing.assert_close(got[k], batch[k], rtol=0, atol=0)
+
+
+def test_read_all_equals_plain_reads(tmp_path):
+    # Numbers decode straight into their outputs (one gathered read), strings and
+    # non-contiguous outputs go through plain reads; each output must equal array[start:stop].
+    root = zarr.open_group(str(tmp_path / "g.zarr"), mode="w")
+    rng = np.random.default_rng(5)
+    grid = root.create_array("grid", shape=(50, 3, 4), chunks=(7, 3, 4), dtype="uint8")
+    grid[:] = rng.integers(0, 255, (50, 3, 4), dtype=np.uint8)
+    pose = root.create_array("pose", shape=(50, 2), chunks=(16, 2), dtype="float32")
+    pose[:] = rng.normal(size=(50, 2)).astype(np.float32)
+    names = root.create_array("name", shape=(50,), chunks=(8,), dtype=str)
+    names[:] = np.array([f"token{i}" for i in range(50)])
+    spans = [(0, 7), (9, 23), (40, 50), (3, 4)]
+    jobs = [(grid, s, e, np.empty((e - s, 3, 4), np.uint8)) for s, e in spans]
+    jobs += [(pose, s, e, np.empty((e - s, 2), np.float32)) for s, e in spans]
+    jobs += [(names, s, e, np.empty(e - s, object)) for s, e in spans]
+    strided = np.empty((14, 4), np.float32)[:, ::2]  # not C-contiguous
+    jobs.append((pose, 9, 23, strided))
+    read_all(jobs)
+    for array, s, e, out in jobs:
+        np.testing.assert_array_equal(out, array[s:e])
+
+
+def test_sort_batches_orders_each_batch_by_key_then_item():
+    # Against a sort per batch in Python, on the packed-int path and the lexsort path (keys so
+    # large that key * n + item would overflow int64).
+    rng = np.random.default_rng(2)
+    items = rng.permutation(1000)
+    for key in (rng.integers(0, 9, 1000), rng.integers(0, 9, 1000) * 2**60):
+        got = _sort_batches(items.copy(), key, 64)
+        want = np.concatenate([sorted(items[s:s + 64], key=lambda i: (key[i], i)) for s in range(0, 1000, 64)])
+        np.testing.assert_array_equal(got, want)

@@ -12,11 +12,11 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
 from abc import ABC, abstractmethod
 from collections import OrderedDict
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +25,7 @@ import torch
 import zarr
 from torch.utils.data import Dataset, get_worker_info
 from zarr.core.buffer import default_buffer_prototype
+from zarr.core.sync import sync
 
 from bivo.data.cache import Cache, open_cache
 from bivo.errors import BivoError
@@ -44,12 +45,20 @@ class Block:
 
     rows: dict[str, np.ndarray]
     shared: dict[str, np.ndarray] = field(default_factory=dict)
-    #: Arrays that blocks read together share: `rows[k]` is `whole[k][offset : offset + len]`.
+    #: Arrays that blocks read together share (one dict for all of them): `rows[k]` is
+    #: `whole[k][offset : offset + len]`.
     whole: dict[str, np.ndarray] = field(default_factory=dict)
     offset: int = 0
 
     def __len__(self) -> int:
         return len(self.rows["row"])
+
+    def read(self) -> Block | None:
+        """All the rows read with this block, as one block (row positions `offset + i`), or
+        None when the read's blocks share no `whole` of every array."""
+        if self.whole.keys() != self.rows.keys():
+            return None
+        return Block(self.whole, self.shared, self.whole, 0)
 
 
 #: The rows of a batch, block by block: (block, positions in that block), concatenated in turn.
@@ -60,43 +69,53 @@ def take(pieces: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """`concatenate([arr[idx] for arr, idx in pieces])`, written once into one output array
     (`np.take` into the output slice: several times faster than fancy indexing of
     multi-dimensional uint8 arrays, and no intermediate copies)."""
+    if len(pieces) == 1:
+        return pieces[0][0].take(pieces[0][1], axis=0, mode="clip")
     first = pieces[0][0]
     out = np.empty((sum(len(i) for _, i in pieces), *first.shape[1:]), first.dtype)
     s = 0
     for arr, idx in pieces:
-        np.take(arr, idx, axis=0, out=out[s : s + len(idx)], mode="clip")  # "clip": unbuffered; idx are valid
+        arr.take(idx, axis=0, out=out[s : s + len(idx)], mode="clip")  # "clip": unbuffered; idx are valid
         s += len(idx)
     return out
 
 
+def _decodes_into(array: zarr.Array, out: np.ndarray) -> bool:
+    """Whether zarr can decode `array`'s chunks straight into `out` (numbers, C-contiguous)."""
+    return array.dtype.kind in "biufc" and out.flags.c_contiguous
+
+
 def read_into(array: zarr.Array, start: int, stop: int, out: np.ndarray) -> None:
     """`out[:] = array[start:stop]`, decoded straight into `out` (no intermediate array)."""
-    if array.dtype.kind in "biufc" and out.flags.c_contiguous:
+    if _decodes_into(array, out):
         array.get_basic_selection(slice(start, stop), out=default_buffer_prototype().nd_buffer.from_numpy_array(out))
     else:  # strings and other object data: zarr returns a new array
         out[...] = array[start:stop]
 
 
-#: Threads that issue the zarr reads of several blocks at once (`read_all`); they mostly wait
-#: on zarr's own event loop and decoding threads, so a few suffice whatever the number of cores.
-READ_THREADS = 4
-
-_read_pool: tuple[int, ThreadPoolExecutor] | None = None
+async def _read_gathered(jobs: Sequence[tuple[zarr.Array, int, int, np.ndarray]]) -> None:
+    prototype = default_buffer_prototype()
+    await asyncio.gather(*(
+        array.async_array.get_orthogonal_selection((slice(start, stop),), out=prototype.nd_buffer.from_numpy_array(out))
+        for array, start, stop, out in jobs
+    ))
 
 
 def read_all(jobs: Sequence[tuple[zarr.Array, int, int, np.ndarray]]) -> None:
-    """`read_into(array, start, stop, out)` for every job, all issued at once, so that zarr
-    decodes the chunks of all of them concurrently. Returns when all are done (no read is
-    left running when a DataLoader forks its workers)."""
-    global _read_pool
-    if len(jobs) < 2:
-        for job in jobs:
+    """`read_into(array, start, stop, out)` for every job, issued together as one gathered
+    coroutine on zarr's own event loop (`zarr.core.sync.sync`, what zarr's synchronous API
+    runs on), so that zarr fetches and decodes the chunks of all of them concurrently.
+    Returns when all are done (no read is left running when a DataLoader forks its workers).
+
+    One gather rather than a thread per read: docs/models.md, "One gathered read per window"."""
+    direct = [job for job in jobs if _decodes_into(job[0], job[3])]
+    if len(direct) > 1:
+        sync(_read_gathered(direct))
+    elif direct:
+        read_into(*direct[0])
+    for job in jobs:
+        if not _decodes_into(job[0], job[3]):
             read_into(*job)
-        return
-    if _read_pool is None or _read_pool[0] != os.getpid():  # a forked worker needs its own threads
-        _read_pool = (os.getpid(), ThreadPoolExecutor(READ_THREADS, thread_name_prefix="bivo-read"))
-    for fut in [_read_pool[1].submit(read_into, *job) for job in jobs]:
-        fut.result()
 
 
 def aligned_bounds(n_rows: int, block_rows: int) -> np.ndarray:
@@ -125,6 +144,8 @@ def as_float32(x: torch.Tensor) -> torch.Tensor:
 def merged(parts: Parts, name: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """`take` pieces of array `name` of `parts`, consecutive parts whose blocks were read into
     one array (`Block.offset`) merged into one piece of that array."""
+    if len(parts) == 1 and parts[0][0].offset == 0:
+        return [(parts[0][0].rows[name], parts[0][1])]
     pieces: list[tuple[np.ndarray, list[np.ndarray]]] = []
     for b, i in parts:
         arr, base = b.rows[name], b.whole.get(name)
@@ -261,21 +282,20 @@ class ArraySource(BlockSource):
         # The blocks read together share one array per name, so a batch of rows from several
         # of them is gathered with one `np.take` per name (`collate`).
         offsets = np.cumsum([0] + [e - s for s, e in spans]).tolist()
-        blocks = [Block({"row": np.arange(s, e, dtype=np.int64)}, offset=o) for (s, e), o in zip(spans, offsets)]
+        whole = {"row": np.concatenate([np.arange(s, e, dtype=np.int64) for s, e in spans])}
         jobs = []
         for a in self.arrays:
             if a in self.held:  # given by row_arrays
                 continue
             array = self.array(f"{self.group}/{a}")
-            whole = np.empty((offsets[-1], *array.shape[1:]), array.dtype)
-            for block, (s, e), o in zip(blocks, spans, offsets):
-                block.whole[a], block.rows[a] = whole, whole[o : o + e - s]
-                jobs.append((array, s, e, block.rows[a]))
+            whole[a] = np.empty((offsets[-1], *array.shape[1:]), array.dtype)
+            jobs += [(array, s, e, whole[a][o : o + e - s]) for (s, e), o in zip(spans, offsets)]
         read_all(jobs)
-        return blocks
+        return [Block({k: v[o : o + e - s] for k, v in whole.items()}, whole=whole, offset=o)
+                for (s, e), o in zip(spans, offsets)]
 
     def row_arrays(self, rows: np.ndarray) -> dict[str, np.ndarray]:
-        return {"row": rows, **{a: np.take(h, rows, axis=0) for a, h in self.held.items()}}
+        return {"row": rows, **{a: h.take(rows, axis=0) for a, h in self.held.items()}}
 
     def collate(self, parts: Parts) -> Batch:
         names = [n for n in parts[0][0].rows if n != "row"]
@@ -313,6 +333,8 @@ class BlockRows(Dataset):
         last = np.append(first[1:], len(rows)) - 1
         self._spans = {int(b): (int(rows[f]), int(rows[e]) + 1) for b, f, e in zip(blocks, first, last)}
         self._decoded: OrderedDict[int, Block] = OrderedDict()
+        #: Per decoded block: its row minus its row's position in the arrays of its read.
+        self._read_shift = np.zeros(int(blocks[-1]) + 1 if len(blocks) else 0, np.int64)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -338,6 +360,7 @@ class BlockRows(Dataset):
         if missing:
             for b, block in zip(missing, self.source.read_blocks([self._spans[b] for b in missing])):
                 decoded[b] = block
+                self._read_shift[b] = self._spans[b][0] - block.offset
         for b in needed:
             decoded.move_to_end(b)
         while len(decoded) > max(self.keep_blocks, len(needed)):
@@ -358,7 +381,13 @@ class BlockRows(Dataset):
             starts, stops = [0, *cuts], [*cuts, len(idx)]
             run_blocks = blk[starts].tolist()  # the block of each run of rows (the sampler groups them)
             blocks = self._blocks(list(dict.fromkeys(run_blocks)))
-            parts = [(blocks[b], rows[s:e] - self._spans[b][0]) for b, s, e in zip(run_blocks, starts, stops)]
+            first = blocks[run_blocks[0]]
+            read = first.read()
+            if read is not None and all(b.whole is first.whole for b in blocks.values()):
+                # All from one read (the usual case): one part, positions in the read's arrays.
+                parts = [(read, rows - self._read_shift[blk])]
+            else:
+                parts = [(blocks[b], rows[s:e] - self._spans[b][0]) for b, s, e in zip(run_blocks, starts, stops)]
         batch = self.source.collate(parts)
         batch.update({k: torch.from_numpy(v) for k, v in self.source.row_arrays(rows).items()})
         return batch

@@ -67,7 +67,8 @@ class OccludedSource(BlockSource):
             names["ego_ogm"] = "fused/ego_ogm"
         frames = [(int(self.occ_frame[s]), int(self.occ_frame[e - 1]) + 1) for s, e in spans]
         f_off = np.cumsum([0] + [f1 - f0 for f0, f1 in frames]).tolist()
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("row", "agent", "frame", "frame_local", "future")}
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("row", "agent", "frame", "frame_local")}
+        jobs, agent_futures = [], []  # every read of the blocks, issued at once below
         for (s, e), (f0, _), off in zip(spans, frames, f_off):
             agent, frame = self.occ_agent[s:e], self.occ_frame[s:e]
             a0, a1 = int(agent[0]), int(agent[-1]) + 1  # occluded rows are in agent order
@@ -75,16 +76,18 @@ class OccludedSource(BlockSource):
             parts["agent"].append(agent)
             parts["frame"].append(frame)
             parts["frame_local"].append(frame - f0 + off)
-            parts["future"].append(future[a0:a1][agent - a0])
-        whole = {k: np.concatenate(v) for k, v in parts.items()}
-        for k, a in (("category", self.occ_category), ("cls", self.occ_class), ("state", self.occ_state)):
-            whole[k] = np.concatenate([a[s:e] for s, e in spans])
-        shared, jobs = {}, []
+            agent_futures.append(np.empty((a1 - a0, *future.shape[1:]), future.dtype))
+            jobs.append((future, a0, a1, agent_futures[-1]))
+        shared = {}
         for name, path in names.items():
             array = self.array(path)
             shared[name] = out = np.empty((f_off[-1], *array.shape[1:]), array.dtype)
             jobs += [(array, f0, f1, out[off : off + f1 - f0]) for (f0, f1), off in zip(frames, f_off)]
         read_all(jobs)
+        whole = {k: np.concatenate(v) for k, v in parts.items()}
+        whole["future"] = np.concatenate([f[agent - agent[0]] for f, agent in zip(agent_futures, parts["agent"])])
+        for k, a in (("category", self.occ_category), ("cls", self.occ_class), ("state", self.occ_state)):
+            whole[k] = np.concatenate([a[s:e] for s, e in spans])
         offsets = np.cumsum([0] + [e - s for s, e in spans]).tolist()
         return [Block({k: v[o : o + e - s] for k, v in whole.items()}, shared, whole, o)
                 for (s, e), o in zip(spans, offsets)]

@@ -32,15 +32,21 @@ def resolve_distributed(rank: int | None = None, world_size: int | None = None) 
     return 0, 1
 
 
-def _sort_within(group: np.ndarray, key: np.ndarray) -> np.ndarray:
-    """The permutation sorting by (group, key), both int64 >= 0 with unique pairs: one int64 key
-    (several times faster than `np.lexsort`) unless it could overflow."""
-    if not len(key):
-        return np.zeros(0, np.int64)
-    span = int(key.max()) + 1
-    if span * (int(group.max()) + 1) >= 2**62:
-        return np.lexsort((key, group))
-    return np.argsort(group * span + key)
+def _sort_batches(items: np.ndarray, key: np.ndarray, batch_size: int) -> np.ndarray:
+    """`items` (distinct ints in [0, n)) sorted by `key[items]` (ints >= 0) within each
+    consecutive run of `batch_size` (the batches; the last may be short). Sorting one int64
+    per item, `key * n + item`, row by row of a [batches, batch_size] view is several times
+    faster than one argsort of the epoch; `np.lexsort` where that int could overflow."""
+    if not len(items):
+        return items
+    n = int(items.max()) + 1
+    if (int(key.max()) + 1) * n >= 2**62:
+        return items[np.lexsort((items, key[items], np.arange(len(items)) // batch_size))]
+    packed = key[items] * n + items
+    full = len(packed) // batch_size * batch_size
+    packed[:full].reshape(-1, batch_size).sort(axis=1)
+    packed[full:].sort()
+    return packed % n
 
 
 class ChunkBlockSampler(DistributedSampler):
@@ -114,10 +120,9 @@ class ChunkBlockSampler(DistributedSampler):
         mine = order[a:b]
         if self.batch_size is None or not len(mine):
             return mine
-        batch_of = np.arange(len(mine)) // self.batch_size
         # Inside a batch: by block, then item (the order inside a batch carries no meaning).
-        mine = mine[_sort_within(batch_of, block_rank[mine] * len(self.blocks) + mine)]
-        n_batches, n = int(batch_of[-1]) + 1, self.num_workers
+        mine = _sort_batches(mine, block_rank, self.batch_size)
+        n_batches, n = -(-len(mine) // self.batch_size), self.num_workers
         if not self.shuffle or n <= 1 or n_batches < 2:
             return mine
         # Worker w gets the w-th contiguous share of batches; DataLoader hands batch i to worker
