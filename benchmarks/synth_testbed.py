@@ -7,8 +7,10 @@ Writes the dataset (`bivo synth`) and its cache (`bivo preprocess`) where they d
 then measures (1) `bivo.synth.statistics.dataset_statistics` on the tables and (2) on the
 cache, the open-loop replay of Oracle and Occlusion agnostic over ALL scenes (the critical
 share, overall and per split) and the Agnostic-to-Oracle gap in critical scenes by agent
-class (`bivo.evaluation.gap_by_class`), over all critical scenes and over the test split's. No
-trained model is needed. Prints one JSON object (also written to --out).
+class (`bivo.evaluation.gap_by_class`), over all critical scenes and over the test split's, and
+(`critical_by_relation`) by the hidden mover's relation to the ego at t: in the ego's lane ahead
+or behind, other lanes in the ego's direction, oncoming, crossing. No trained model is needed.
+Prints one JSON object (also written to --out).
 """
 
 from __future__ import annotations
@@ -98,6 +100,10 @@ def replay_statistics(cache_path: Path, gap: bool = True) -> dict:
     with torch.no_grad():
         ol = run_open_loop(LoggedScenes(cache, crit, read_fused=False), methods, planner, cfg)
     out["critical_breakdown"] = critical_breakdown(ol, methods[0].name, methods[1].name, cfg.critical_tol)
+    rel_methods = ordered_methods(relation_methods(list(cache.attrs["category_names"])))
+    with torch.no_grad():
+        rel_ol = run_open_loop(LoggedScenes(cache, crit, read_fused=False), rel_methods, planner, cfg)
+    out["critical_by_relation"] = by_relation(rel_ol, rel_methods[0].name, rel_methods[1].name, cfg.critical_tol)
     out["gap_by_class"] = {}
     for name in ("all", "test"):
         keep = np.isin(ol.scenes, splits[name])
@@ -144,6 +150,71 @@ def critical_breakdown(ol, oracle: str, agnostic: str, tol: float) -> dict:
         "scenes_with_gap_below_1pct": int((rel_a < 0.01).sum()),
         "scenes_with_gap_below_0.1pct": int((rel_a < 0.001).sum()),
     }
+
+
+#: Lateral offset (m, ego frame at t) within which a hidden mover counts as in the ego's lane.
+EGO_LANE_HALF_WIDTH_M = 1.75
+RELATIONS = ("ego lane ahead", "ego lane behind", "other lanes, same direction", "oncoming", "crossing")
+
+
+def relation_masks(state):
+    """Relation of each agent to the ego from its state at t [..., 7] (ego frame: ego at the
+    origin heading +x): same direction within pi/4 of the ego's heading, oncoming beyond 3 pi/4,
+    crossing between; same-direction agents in the ego's lane (|y| < 1.75 m) ahead (x > 0) or behind."""
+    import math
+
+    import torch
+
+    dyaw = torch.remainder(state[..., 2] + math.pi, 2 * math.pi) - math.pi
+    same, oncoming = dyaw.abs() < math.pi / 4, dyaw.abs() > 3 * math.pi / 4
+    in_lane = state[..., 1].abs() < EGO_LANE_HALF_WIDTH_M
+    ahead = state[..., 0] > 0
+    return dict(zip(RELATIONS, (same & in_lane & ahead, same & in_lane & ~ahead, same & ~in_lane, oncoming,
+                                ~same & ~oncoming)))
+
+
+def relation_methods(category_names):
+    """Perfect samples (weight 1) of the hidden road users that move, one relation to the ego at a time."""
+    from bivo.evaluation.gap_by_class import ClassReplayModel, class_codes
+    from bivo.evaluation.methods import SampledMethod
+
+    codes = [c for kind in ("pedestrian", "cyclist", "vehicle") for c in class_codes(category_names, kind)]
+
+    class RelationReplayModel(ClassReplayModel):
+        def __init__(self, relation: str) -> None:
+            super().__init__(codes, "moving")
+            self.relation = relation
+
+        def sample(self, frames_batch):
+            xy, mask, mass = super().sample(frames_batch)
+            keep = relation_masks(frames_batch["visible_state"])[self.relation]
+            return xy, mask & keep[..., None], mass * keep.to(mass.dtype)
+
+        def describe(self):
+            return {**super().describe(), "relation": self.relation}
+
+    return [SampledMethod(f"perfect {r}", RelationReplayModel(r), pi_e=1.0, start_filter=False) for r in RELATIONS]
+
+
+def by_relation(ol, oracle: str, agnostic: str, tol: float) -> dict:
+    """Per relation: its share of the critical scenes' gap (as `gap_by_class.decompose`), the
+    critical frames its perfect samples alone fix, and the critical scenes whose every
+    critical frame they alone fix."""
+    h_or, h_ag = ol.hindsight[oracle], ol.hindsight[agnostic]
+    gap = float(np.mean(h_ag) - np.mean(h_or))
+    crit = np.abs(h_ag - h_or) > tol
+    out: dict = {"definition": "perfect samples (weight 1) of the hidden moving road users of one relation to the "
+                 "ego at t (benchmarks/synth_testbed.py relation_masks); share of the critical-scene gap, critical "
+                 "frames fixed alone, critical scenes all of whose critical frames it fixes alone",
+                 "critical_frames": int(crit.sum()), "relations": {}}
+    scenes = np.unique(ol.scenes)
+    for r in RELATIONS:
+        h = ol.hindsight[f"perfect {r}"]
+        fixed = crit & (np.abs(h - h_or) <= tol)
+        whole = sum(bool(fixed[ol.scenes == s].sum() == crit[ol.scenes == s].sum()) for s in scenes)
+        out["relations"][r] = {"share": (float(np.mean(h_ag)) - float(np.mean(h))) / gap if gap > 0 else float("nan"),
+                               "critical_frames_fixed": int(fixed.sum()), "critical_scenes_fixed": int(whole)}
+    return out
 
 
 if __name__ == "__main__":

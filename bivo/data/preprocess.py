@@ -28,7 +28,7 @@ import numpy as np
 from bivo.data.categories import NUSCENES_CATEGORIES
 from bivo.data.config import AGENT_PREFIXES, PreprocessConfig
 from bivo.data.drivers import driver_samples, parked_instances
-from bivo.data.geometry import box_cells
+from bivo.data.geometry import STATE_FIELDS, box_cells
 from bivo.data.grid import Bounds, points_bounds, union_bounds
 from bivo.data.lanereach import LaneReach
 from bivo.data.nusc import SceneInput, load_map, load_nuscenes, no_gc, scene_input, select_scenes, source_attrs
@@ -40,8 +40,6 @@ from bivo.errors import BivoError
 if TYPE_CHECKING:
     from bivo.data.lanes import LaneGraph
     from bivo.data.raster import MapRaster
-
-STATE_FIELDS = ["x", "y", "yaw", "vx", "vy", "ax", "ay"]
 
 
 class MapRegion(NamedTuple):
@@ -342,7 +340,7 @@ def prepare(dataroot: str | Path, version: str, cfg: PreprocessConfig, split: st
     attrs = {
         "source": source_attrs(dataroot, version),
         "ego_grid": cfg.ego_grid.to_attrs(), "driver_grid": cfg.driver_grid.to_attrs(),
-        "road_channels": list(cfg.road_layers), "state_fields": STATE_FIELDS,
+        "road_channels": list(cfg.road_layers), "state_fields": list(STATE_FIELDS),
         "category_names": _CATEGORIES, "dt_s": cfg.dt_s, "past_steps": cfg.past_steps,
         "future_steps": cfg.future_steps, "driver_steps": cfg.driver_steps,
     }

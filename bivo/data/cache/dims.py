@@ -8,8 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-#: Field names of the state vector F, in order (root attr `state_fields`).
-STATE_FIELDS: tuple[str, ...] = ("x", "y", "yaw", "vx", "vy", "ax", "ay")
+from bivo.data.geometry import STATE_FIELDS  # field names of the state vector F (root attr `state_fields`)
 
 #: Units of the state fields, in the same order.
 STATE_UNITS = "m, m, rad, m/s, m/s, m/s^2, m/s^2"
