@@ -95,10 +95,13 @@ def read_into(array: zarr.Array, start: int, stop: int, out: np.ndarray) -> None
 
 async def _read_gathered(jobs: Sequence[tuple[zarr.Array, int, int, np.ndarray]]) -> None:
     prototype = default_buffer_prototype()
-    await asyncio.gather(*(
+    results = await asyncio.gather(*(
         array.async_array.get_orthogonal_selection((slice(start, stop),), out=prototype.nd_buffer.from_numpy_array(out))
         for array, start, stop, out in jobs
-    ))
+    ), return_exceptions=True)  # every read finished before any error is raised
+    for result in results:
+        if isinstance(result, BaseException):
+            raise result
 
 
 def read_all(jobs: Sequence[tuple[zarr.Array, int, int, np.ndarray]]) -> None:
