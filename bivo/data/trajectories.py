@@ -25,6 +25,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bivo.data.encoding import OBS_PROBABILITY
+from bivo.data.occlusion import OCCLUDED
+
 
 @dataclass(frozen=True)
 class DynamicLimits:
@@ -108,7 +111,8 @@ def feasible(traj: Tensor, limits: DynamicLimits | Tensor, dt_s: float = 0.5) ->
 
 
 def starts_occluded(traj: Tensor, obs: Tensor, cell_to_frame: Tensor) -> Tensor:
-    """bool [B, n]: the sample's first point lies in an ego-occluded cell (obs code 2 or prob 0.5).
+    """bool [B, n]: the sample's first point lies in an ego-occluded cell (obs code `OCCLUDED`, or
+    its probability in `OBS_PROBABILITY`).
 
     `obs` [B, H, W] holds codes {0, 1, 2} or probabilities {0, 1, 0.5}; `cell_to_frame` is the
     ego grid's 3x3 affine (row, col, 1) -> (x, y, 1).
@@ -122,7 +126,7 @@ def starts_occluded(traj: Tensor, obs: Tensor, cell_to_frame: Tensor) -> Tensor:
     inside = (r >= 0) & (r < H) & (c >= 0) & (c < W)
     rr, cc = r.clamp(0, H - 1), c.clamp(0, W - 1)
     val = obs.flatten(1).gather(1, rr * W + cc).float()
-    occluded = (val == 2) | (val == 0.5)
+    occluded = (val == OCCLUDED) | (val == float(OBS_PROBABILITY[OCCLUDED]))
     return inside & occluded
 
 

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from bivo.data.occlusion import OCCLUDED
+
 if TYPE_CHECKING:
     from bivo.data.cache import Cache
 
@@ -144,7 +146,7 @@ def examples_figure(path: Path, cache: Cache, frames: np.ndarray, obs: np.ndarra
         ident = P.frame_title(cache.scene_names[s], f - span.start, len(span), f,
                               (int(ts[f]) - int(ts[span.start])) / 1e6)
         road = cache.frames["road"][f]
-        hidden = obs[i] == 2
+        hidden = obs[i] == OCCLUDED
         for ax, what in zip(row, ("observed", "fused M_ego, P(occupied) on hidden cells", "truth"), strict=True):
             info = P.draw_frame(ax, grid, road=road, road_channels=channels, obs_ogm=obs[i],
                                 fused=fused[i] if what.startswith("fused") else None,

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from bivo.data.grid import GridSpec
+from bivo.data.occlusion import OCCLUDED
 from bivo.plot.style import FUSED_CMAP, HIDDEN_RGBA, ROAD_STYLE
 
 
@@ -32,15 +33,15 @@ def road_rgb(road: np.ndarray, channels: Sequence[str]) -> tuple[np.ndarray, lis
 
 
 def hidden_rgba(obs_ogm: np.ndarray) -> np.ndarray:
-    """[H, W, 4]: `HIDDEN_RGBA` on cells with obs_ogm == 2 (occluded), transparent elsewhere."""
+    """[H, W, 4]: `HIDDEN_RGBA` on cells with obs_ogm == OCCLUDED, transparent elsewhere."""
     out = np.zeros((*np.shape(obs_ogm), 4))
-    out[np.asarray(obs_ogm) == 2] = HIDDEN_RGBA
+    out[np.asarray(obs_ogm) == OCCLUDED] = HIDDEN_RGBA
     return out
 
 
 def hidden_outline(obs_ogm: np.ndarray, grid: GridSpec) -> list[np.ndarray]:
     """Segments [2, 2] (ego-frame metres) along the cell edges between hidden and other cells."""
-    hid = np.asarray(obs_ogm) == 2
+    hid = np.asarray(obs_ogm) == OCCLUDED
     res, x0, y1 = grid.resolution_m, grid.x_min, grid.y_max
     segs = []
     r, c = np.nonzero(hid[:-1] != hid[1:])  # edge below row r
@@ -62,5 +63,5 @@ def fused_rgba(fused: np.ndarray, obs_ogm: np.ndarray, max_alpha: float = 0.8) -
 
     p = np.clip(np.asarray(fused, np.float64), 0.0, 1.0)
     out = matplotlib.colormaps[FUSED_CMAP](0.25 + 0.75 * p)
-    out[..., 3] = np.where(np.asarray(obs_ogm) == 2, max_alpha * p, 0.0)
+    out[..., 3] = np.where(np.asarray(obs_ogm) == OCCLUDED, max_alpha * p, 0.0)
     return out
