@@ -14,7 +14,8 @@ from contextlib import contextmanager
 #: (message regex, why it is filtered) of the warnings dropped.
 WARNINGS: tuple[tuple[str, str], ...] = (
     ("LightningCLI's args parameter is intended",
-     "bivo passes args= itself (the rewritten --model); sys.argv holds the same command"),
+     "bivo passes args= itself (its own --model NAME taken out by a pre-parser and given as parser "
+     "defaults); sys.argv holds the same command"),
     (r"`isinstance\(treespec, LeafSpec\)` is deprecated",
      "Lightning's own pytree helper (lightning/pytorch/utilities/_pytree.py) uses a torch API that this torch "
      "deprecates; nothing bivo calls"),
