@@ -546,3 +546,44 @@ def test_an_interrupted_result_write_keeps_the_previous_file(tmp_path, monkeypat
     for mod in (eval_elbo, table2):
         src = inspect.getsource(mod)
         assert ".write_text(" not in src and 'open(out / "' not in src, mod.__name__
+
+
+def test_publish_dir_swaps_whole_folders_and_puts_the_old_one_back_on_failure(tmp_path, monkeypatch):
+    """bivo.data.paths.publish_dir, which the cache build, bivo export and bivo fuse publish through."""
+    import os
+
+    import bivo.data.paths as paths
+
+    out, aside = tmp_path / "out", tmp_path / "out.previous"
+    old, new = tmp_path / "old", tmp_path / "new"
+    old.mkdir()
+    (old / "a").write_text("old")
+    old.rename(out)
+    new.mkdir()
+    (new / "a").write_text("new")
+    aside.mkdir()  # a leftover of an earlier swap is removed first
+    (aside / "stale").write_text("x")
+    real_replace = os.replace
+
+    def failing(src, dst):
+        if Path(src) == new:
+            raise OSError("disk gone")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(paths.os, "replace", failing)
+    with pytest.raises(OSError):
+        paths.publish_dir(new, out, aside=aside)
+    assert (out / "a").read_text() == "old" and not aside.exists() and (new / "a").exists()
+    monkeypatch.setattr(paths.os, "replace", real_replace)
+    paths.publish_dir(new, out, aside=aside)
+    assert (out / "a").read_text() == "new" and not aside.exists() and not new.exists()
+    # An `out` that is a link (e.g. to a cache elsewhere) is replaced, not followed.
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    out2 = tmp_path / "link"
+    out2.symlink_to(elsewhere)
+    newer = tmp_path / "newer"
+    newer.mkdir()
+    paths.publish_dir(newer, out2)
+    assert out2.is_dir() and not out2.is_symlink() and elsewhere.is_dir()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".link")]  # the old link is gone too

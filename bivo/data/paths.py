@@ -83,28 +83,37 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def remove_path(path: Path) -> None:
+    """Remove the folder, file or link at `path`, if there is one."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
 def publish_dir(tmp: Path, out: Path, aside: Path | None = None) -> None:
     """Make the finished folder `tmp` visible as `out` with one rename.
 
-    An existing `out` is first renamed to `aside` (default: a hidden sibling) and deleted
-    only once `tmp` is in its place; if that rename fails, the old `out` is put back. A
-    process killed between the two renames leaves the old folder whole at `aside`.
+    An existing `out` (folder, file or link) is first renamed to `aside` (default: a hidden
+    sibling; whatever is there already is removed) and deleted only once `tmp` is in its
+    place; if that rename fails, the old `out` is put back. A process killed between the two
+    renames leaves the old folder whole at `aside`.
     """
     aside = aside if aside is not None else out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
     moved = False
-    if out.exists():
-        if aside.exists():
-            shutil.rmtree(aside)
-        out.rename(aside)
+    if out.exists() or out.is_symlink():
+        remove_path(aside)
+        os.replace(out, aside)
         moved = True
     try:
-        tmp.rename(out)
+        os.replace(tmp, out)
     except OSError:
-        if moved and not out.exists():
-            aside.rename(out)
+        if moved and not (out.exists() or out.is_symlink()):
+            os.replace(aside, out)
         raise
     if moved:
-        shutil.rmtree(aside, ignore_errors=True)
+        with contextlib.suppress(OSError):  # the new folder is in place; a leftover old one is only space
+            remove_path(aside)
     fsync_dir(out.parent)
 
 

@@ -9,7 +9,7 @@ import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
@@ -374,8 +374,8 @@ def write_gif(path: str | Path, views: Sequence[FrameView], grid: GridSpec, dpi:
         raise ValueError("an animation needs at least one frame")
     images = gif_images(views, grid, dpi, ego_size_m, layers, plans)
 
-    def save(tmp: Path) -> None:
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps),
+    def save(f: BinaryIO) -> None:
+        images[0].save(f, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps),
                        loop=0)
 
     return P.atomic_save(path, save)

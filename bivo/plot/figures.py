@@ -6,30 +6,25 @@
 
 from __future__ import annotations
 
-import os
-import uuid
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
 from bivo.data.grid import GridSpec
+from bivo.data.paths import atomic_file
 from bivo.plot.layers import draw_frame, fused_colourbar
 from bivo.plot.style import FONT_PT, frame_title, plt
 
 
-def atomic_save(path: str | Path, save: Callable[[Path], Any]) -> Path:
-    """Calls `save(tmp)` for a temporary sibling of `path`, then renames it to `path` (no partial file)."""
+def atomic_save(path: str | Path, save: Callable[[BinaryIO], Any]) -> Path:
+    """Calls `save(f)` with a binary file open on a temporary sibling of `path`, which then
+    replaces `path` with one rename (`bivo.data.paths.atomic_file`: no partial file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        save(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_file(path, "wb") as f:
+        save(f)
     return path
 
 

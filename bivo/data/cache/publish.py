@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from bivo.data.paths import fsync_dir
+from bivo.data.paths import fsync_dir, publish_dir, remove_path
 from bivo.errors import BivoError
 
 
@@ -28,14 +28,6 @@ def fsync_tree(path: Path) -> None:
             finally:
                 os.close(fd)
         fsync_dir(Path(dirpath))
-
-
-def remove_path(path: Path) -> None:
-    """Remove the folder, file or link at `path`, if there is one."""
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
 
 
 @contextmanager
@@ -75,16 +67,11 @@ def is_bivo_store(path: Path) -> bool:
 
 
 def publish(tmp: Path, out: Path, overwrite: bool) -> None:
-    """Move the assembled store to `out`; an old store is removed only after the swap."""
-    aside = sibling(out, ".previous")
-    if out.exists() or out.is_symlink():
-        if not overwrite:
-            raise BivoError(f"{out} appeared during the build; not replacing it (use --overwrite)")
-        os.replace(out, aside)
-    os.replace(tmp, out)
-    fsync_dir(out.parent)
-    if aside.exists() or aside.is_symlink():
-        remove_path(aside)
+    """Move the assembled store to `out` (`publish_dir`, the old store aside at `<out>.previous`
+    until the swap is done: `recover_swap` finishes a swap a killed process cut short)."""
+    if (out.exists() or out.is_symlink()) and not overwrite:
+        raise BivoError(f"{out} appeared during the build; not replacing it (use --overwrite)")
+    publish_dir(tmp, out, aside=sibling(out, ".previous"))
 
 
 def recover_swap(out: Path) -> None:
