@@ -45,20 +45,12 @@ class Block:
 
     rows: dict[str, np.ndarray]
     shared: dict[str, np.ndarray] = field(default_factory=dict)
-    #: Arrays that blocks read together share (one dict for all of them): `rows[k]` is
-    #: `whole[k][offset : offset + len]`.
+    #: Arrays that blocks read together share: `rows[k]` is `whole[k][offset : offset + len]`.
     whole: dict[str, np.ndarray] = field(default_factory=dict)
     offset: int = 0
 
     def __len__(self) -> int:
         return len(self.rows["row"])
-
-    def read(self) -> Block | None:
-        """All the rows read with this block, as one block (row positions `offset + i`), or
-        None when the read's blocks share no `whole` of every array."""
-        if self.whole.keys() != self.rows.keys():
-            return None
-        return Block(self.whole, self.shared, self.whole, 0)
 
 
 #: The rows of a batch, block by block: (block, positions in that block), concatenated in turn.
@@ -336,8 +328,6 @@ class BlockRows(Dataset):
         last = np.append(first[1:], len(rows)) - 1
         self._spans = {int(b): (int(rows[f]), int(rows[e]) + 1) for b, f, e in zip(blocks, first, last)}
         self._decoded: OrderedDict[int, Block] = OrderedDict()
-        #: Per decoded block: its row minus its row's position in the arrays of its read.
-        self._read_shift = np.zeros(int(blocks[-1]) + 1 if len(blocks) else 0, np.int64)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -363,7 +353,6 @@ class BlockRows(Dataset):
         if missing:
             for b, block in zip(missing, self.source.read_blocks([self._spans[b] for b in missing])):
                 decoded[b] = block
-                self._read_shift[b] = self._spans[b][0] - block.offset
         for b in needed:
             decoded.move_to_end(b)
         while len(decoded) > max(self.keep_blocks, len(needed)):
@@ -384,13 +373,7 @@ class BlockRows(Dataset):
             starts, stops = [0, *cuts], [*cuts, len(idx)]
             run_blocks = blk[starts].tolist()  # the block of each run of rows (the sampler groups them)
             blocks = self._blocks(list(dict.fromkeys(run_blocks)))
-            first = blocks[run_blocks[0]]
-            read = first.read()
-            if read is not None and all(b.whole is first.whole for b in blocks.values()):
-                # All from one read (the usual case): one part, positions in the read's arrays.
-                parts = [(read, rows - self._read_shift[blk])]
-            else:
-                parts = [(blocks[b], rows[s:e] - self._spans[b][0]) for b, s, e in zip(run_blocks, starts, stops)]
+            parts = [(blocks[b], rows[s:e] - self._spans[b][0]) for b, s, e in zip(run_blocks, starts, stops)]
         batch = self.source.collate(parts)
         batch.update({k: torch.from_numpy(v) for k, v in self.source.row_arrays(rows).items()})
         return batch
