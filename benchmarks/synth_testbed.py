@@ -211,9 +211,9 @@ def by_relation(ol, oracle: str, agnostic: str, tol: float) -> dict:
     for r in RELATIONS:
         h = ol.hindsight[f"perfect {r}"]
         fixed = crit & (np.abs(h - h_or) <= tol)
-        whole = sum(bool(fixed[ol.scenes == s].sum() == crit[ol.scenes == s].sum()) for s in scenes)
+        scenes_fixed = sum(bool(fixed[ol.scenes == s].sum() == crit[ol.scenes == s].sum()) for s in scenes)
         out["relations"][r] = {"share": (float(np.mean(h_ag)) - float(np.mean(h))) / gap if gap > 0 else float("nan"),
-                               "critical_frames_fixed": int(fixed.sum()), "critical_scenes_fixed": int(whole)}
+                               "critical_frames_fixed": int(fixed.sum()), "critical_scenes_fixed": int(scenes_fixed)}
     return out
 
 
