@@ -103,14 +103,13 @@ def read_all(jobs: Sequence[tuple[zarr.Array, int, int, np.ndarray]]) -> None:
     Returns when all are done (no read is left running when a DataLoader forks its workers).
 
     One gather rather than a thread per read: docs/models.md, "One gathered read per window"."""
-    direct = [job for job in jobs if _decodes_into(job[0], job[3])]
-    if len(direct) > 1:
-        sync(_read_gathered(direct))
-    elif direct:
-        read_into(*direct[0])
+    direct, other = [], []
     for job in jobs:
-        if not _decodes_into(job[0], job[3]):
-            read_into(*job)
+        (direct if _decodes_into(job[0], job[3]) else other).append(job)
+    if direct:
+        sync(_read_gathered(direct))
+    for job in other:
+        read_into(*job)
 
 
 def aligned_bounds(n_rows: int, block_rows: int) -> np.ndarray:
@@ -139,8 +138,6 @@ def as_float32(x: torch.Tensor) -> torch.Tensor:
 def merged(parts: Parts, name: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """`take` pieces of array `name` of `parts`, consecutive parts whose blocks were read into
     one array (`Block.offset`) merged into one piece of that array."""
-    if len(parts) == 1 and parts[0][0].offset == 0:
-        return [(parts[0][0].rows[name], parts[0][1])]
     pieces: list[tuple[np.ndarray, list[np.ndarray]]] = []
     for b, i in parts:
         arr, base = b.rows[name], b.whole.get(name)
